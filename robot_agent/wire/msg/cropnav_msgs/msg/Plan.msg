@@ -1,0 +1,30 @@
+# One planning cycle: every sampled command sequence, its predicted future and
+# its sub-costs, so that a dashboard can draw and explain all of them.
+# Arrays are flat and row-major; K = num_samples, H = horizon, C = len(cost_names).
+std_msgs/Header header
+# Frame of every position below: base_link at the time the plan was made.
+string model
+uint32 num_samples
+uint32 horizon
+# Seconds between steps.
+float32 dt
+# (K, H, 3) predicted positions, m.
+float32[] positions
+# (K, H, 3) predicted roll, pitch, yaw, rad.
+float32[] orientations
+# (K, H) predicted bumpiness (variance of z acceleration over 1 s, m^2/s^4).
+float32[] bumpiness
+# (K, H, 2) commands: speed m/s, steering rad.
+float32[] commands
+# Names of the sub-costs, e.g. goal, bumpy, ori, z.
+string[] cost_names
+# (K, C) sub-costs, weighted.
+float32[] costs
+# (K,) total cost.
+float32[] total_cost
+# Index of the sequence executed.
+int32 chosen
+# The goal in the same frame as the positions.
+geometry_msgs/Point goal
+# Seconds from the camera frame to the plan, inference included.
+float32 latency

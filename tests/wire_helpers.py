@@ -1,0 +1,59 @@
+"""Shared helpers for the wire tests: free loopback ports and sample readings."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from planner.geometry import CameraModel
+from robot_agent.driver import CameraFrame, ImuSample, VioPose
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_for(predicate, timeout: float = 5.0, interval: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()
+
+
+def camera() -> CameraModel:
+    T = np.eye(4)
+    # optical (z fwd, x right, y down) -> base (x fwd, y left, z up)
+    T[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=float)
+    T[:3, 3] = [0.2, 0.0, 0.45]
+    return CameraModel(width=336, height=188, fx=180.0, fy=180.0, cx=168.0, cy=94.0, T_base_camera=T)
+
+
+def frame(t: float = 1.5, seed: int = 0) -> CameraFrame:
+    rng = np.random.default_rng(seed)
+    rgb = np.zeros((188, 336, 3), np.uint8)
+    rgb[:, :168] = (200, 180, 120)
+    rgb[:, 168:] = (40, 90, 30)
+    rgb[:, :, 2] = np.linspace(0, 255, 336, dtype=np.uint8)[None, :]  # a smooth ramp jpeg keeps
+    depth = rng.uniform(0.3, 20.0, (188, 336)).astype(np.float32)
+    depth[0, 0] = 0.0
+    return CameraFrame(stamp=t, rgb=rgb, depth=depth)
+
+
+def imu(t: float = 1.51) -> ImuSample:
+    return ImuSample(stamp=t, linear_acceleration=np.array([0.1, -0.2, 9.81]), angular_velocity=np.array([0.01, 0.02, -0.3]))
+
+
+def vio(t: float = 1.52) -> VioPose:
+    return VioPose(
+        stamp=t,
+        position=np.array([1.0, 2.0, 0.1]),
+        orientation=np.array([0.0, 0.0, np.sin(0.25), np.cos(0.25)]),
+        linear_velocity=np.array([1.2, 0.0, 0.0]),
+        angular_velocity=np.array([0.0, 0.0, 0.4]),
+    )
