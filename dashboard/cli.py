@@ -1,0 +1,84 @@
+"""The `cropnav` command: one entry point over every layer.
+
+It lives in the top layer because it reaches all of them. Each subcommand is
+a module with ``main(argv) -> int`` that parses its own arguments; modules are
+imported only when their command runs, so `cropnav --help` is instant, and a
+command is listed only once its module exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+# name -> (module with main(argv), one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("dashboard.demo", "start the simulated agent and the dashboard, print the URL"),
+    "agent": ("robot_agent.agent_main", "run the onboard agent (simulator by default)"),
+    "dashboard": ("dashboard.server", "serve the browser dashboard"),
+    "collect": ("robot_agent.collect", "headless random-command data collection in the simulator"),
+    "dataset": ("planner.dataset", "build a labelled dataset from recorded episodes"),
+    "train": ("planner.train", "train Crop-LSTM or a baseline"),
+    "eval": ("planner.evaluate", "offline (Table 1) and closed-loop (Tables 2-3) evaluation"),
+    "replay": ("dashboard.replay", "open a log in the dashboard's replay view"),
+}
+
+# cropnav bench NAME -> module
+BENCHES: dict[str, tuple[str, str]] = {
+    "bus": ("robot_agent.wire.bench", "latency and loss of live sensor traffic; recorder write rate"),
+    "sim": ("robot_agent.sim.bench", "simulator real-time factor and time per rendered frame"),
+    "terrain": ("robot_agent.sim.terrain_check", "z-acceleration variance per terrain type"),
+    "plan": ("planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
+    "dashboard": ("dashboard.bench", "frame publication to browser paint latency"),
+}
+
+
+def _available(table: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
+    out = {}
+    for name, (module, help_) in table.items():
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ModuleNotFoundError:
+            found = False
+        if found:
+            out[name] = (module, help_)
+    return out
+
+
+def _run(module: str, argv: list[str]) -> int:
+    return int(importlib.import_module(module).main(argv) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    commands = _available(COMMANDS)
+    benches = _available(BENCHES)
+    parser = argparse.ArgumentParser(
+        prog="cropnav",
+        description="Learn an off-road car's dynamics from cropped image features and drive it safely.",
+        epilog="Run `cropnav COMMAND --help` for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in commands.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    bench = sub.add_parser("bench", help="benchmarks that print their figures", add_help=False)
+    bench_help = "\n".join(f"  {n:10s} {h}" for n, (_, h) in benches.items())
+
+    args, rest = parser.parse_known_args(argv[:1])
+    rest = argv[1:]
+    if args.command is None:
+        parser.print_help()
+        return 0 if not argv else 2
+    if args.command == "bench":
+        if not rest or rest[0] in ("-h", "--help") or rest[0] not in benches:
+            print(f"usage: cropnav bench NAME [options]\n\nbenchmarks:\n{bench_help}")
+            return 0 if (not rest or rest[0] in ("-h", "--help")) else 2
+        return _run(benches[rest[0]][0], rest[1:])
+    del bench
+    return _run(commands[args.command][0], rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
