@@ -1,0 +1,31 @@
+"""The `cropnav` command lists what exists and dispatches to it."""
+
+import subprocess
+import sys
+
+from dashboard import cli
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "dashboard.cli", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_help_lists_existing_commands_only():
+    out = run("--help")
+    assert out.returncode == 0
+    assert "bench" in out.stdout
+    for name, (module, _) in cli.COMMANDS.items():
+        listed = f"    {name} " in out.stdout
+        assert listed == (name in cli._available(cli.COMMANDS)), name
+
+
+def test_bench_lists_benchmarks_and_dispatches():
+    out = run("bench")
+    assert out.returncode == 0 and "bus" in out.stdout
+    out = run("bench", "bus", "--help")
+    assert out.returncode == 0 and "--seconds" in out.stdout
+
+
+def test_unknown_command_is_an_error():
+    assert run("fly").returncode == 2
+    assert run("bench", "nothing").returncode == 2
