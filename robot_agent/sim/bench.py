@@ -1,0 +1,79 @@
+"""`cropnav bench sim`: how fast the simulator runs in lockstep.
+
+Drives the course with a path follower at 10 Hz, every sensor on (RGB-D at
+10 Hz, IMU at 100 Hz, VIO at 30 Hz), and prints the real-time factor (sim
+seconds per wall second of ``advance``) and the time per rendered frame,
+colour and depth separately; then the same without the camera. On a shared
+machine the wall-clock figures depend on the other jobs, so it also prints
+the CPU time (all threads, llvmpipe's included) per simulated second: its
+inverse estimates the real-time factor on otherwise idle cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from robot_agent.sim.driver import SimDriver
+from robot_agent.sim.scenarios import follow_command
+
+
+def _run(seed: int, seconds: float, render: bool) -> dict:
+    t0 = time.perf_counter()
+    drv = SimDriver(world_seed=seed, render=render)
+    build = time.perf_counter() - t0
+    if render:  # the first frame creates the GL context: not part of the rate
+        drv.advance(0.1)
+        r = drv._renderer
+        r.time_rgb = r.time_depth = 0.0
+        r.frames = 0
+    n_read = 0
+    adv = 0.0
+    cpu = 0.0
+    steps = int(round(seconds * 10))
+    for k in range(steps):
+        drv.send(follow_command(drv, 0.0, 1.0 + 0.8 * ((k // 30) % 2)))
+        t, c = time.perf_counter(), time.process_time()
+        n_read += len(drv.advance(0.1))
+        adv += time.perf_counter() - t
+        cpu += time.process_time() - c
+        if drv.termination() is not None:
+            drv.reset()
+    out = {"build_s": build, "sim_s": steps * 0.1, "wall_s": adv, "rtf": steps * 0.1 / adv,
+           "cpu_per_sim_s": cpu / (steps * 0.1), "readings": n_read}
+    if render:
+        r = drv._renderer
+        out["rgb_ms"] = 1e3 * r.time_rgb / max(r.frames, 1)
+        out["depth_ms"] = 1e3 * r.time_depth / max(r.frames, 1)
+        out["frames"] = r.frames
+    drv.close()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="cropnav bench sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
+    ap.add_argument("--world-seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"cropnav bench sim: world seed {args.world_seed}, {args.seconds:.0f} s simulated, "
+          f"{cores} cores, load {load:.1f}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    full = _run(args.world_seed, args.seconds, render=True)
+    print(f"all sensors on : real-time factor {full['rtf']:.2f}x "
+          f"({full['sim_s']:.1f} s simulated in {full['wall_s']:.2f} s, {full['readings']} readings)")
+    print(f"  per rendered frame (336x188): RGB {full['rgb_ms']:.1f} ms, depth {full['depth_ms']:.1f} ms "
+          f"({full['frames']} frames)")
+    print(f"  CPU time {full['cpu_per_sim_s']:.3f} s per simulated second (all threads): about "
+          f"{1 / full['cpu_per_sim_s']:.1f}x real time on otherwise idle cores")
+    print(f"  world build {full['build_s']:.1f} s (course, texture, models)")
+    blind = _run(args.world_seed, args.seconds, render=False)
+    print(f"camera off     : real-time factor {blind['rtf']:.1f}x (physics, IMU, VIO; "
+          f"CPU {blind['cpu_per_sim_s']:.3f} s per simulated second)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,272 @@
+"""MuJoCo models of a course: one for physics, one for rendering.
+
+The physics model holds the collision height field (``course.res`` spacing),
+tree trunks as cylinders, and the car with its actuators and IMU. The render
+model holds what the camera sees: the ground as square mesh tiles, each in a coarse
+and a fine version, textured from one ground image (so the
+renderer can draw near tiles fine, far ones coarse, and skip those behind the
+camera: llvmpipe's cost is mostly triangles), trees with crowns, markers, the
+car's visual geoms and the camera. Both share the car's joint layout, so the
+physics ``qpos`` drives the render model directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+
+from robot_agent.sim import car as carmod
+from robot_agent.sim.course import Appearance, Course, ground_texture
+
+__all__ = ["PhysicsWorld", "RenderWorld", "build_physics", "build_render"]
+
+TIMESTEP = 1.0 / 300.0
+HIDDEN_GROUP = 5
+LOD_STEPS = (2, 8)  # fine and coarse render tiles: every 2nd / 8th physics vertex
+
+
+@dataclasses.dataclass(eq=False)
+class PhysicsWorld:
+    model: mujoco.MjModel
+    chassis: int  # body id
+    wheels: np.ndarray  # (4,) body ids of the wheels (fl, fr, rl, rr)
+    tree_geoms: tuple[int, int]  # [first, last) geom ids of the trunks
+    car_geoms: tuple[int, int]  # [first, last) geom ids of the car
+    terrain_geom: int
+    accel_adr: int
+    gyro_adr: int
+    drive_act: np.ndarray  # (4,) actuator ids
+    steer_act: np.ndarray  # (2,) actuator ids
+
+
+@dataclasses.dataclass(eq=False)
+class RenderWorld:
+    model: mujoco.MjModel
+    camera: int  # the zed camera id
+    tile_centres: np.ndarray  # (T, 2)
+    tile_geoms: np.ndarray  # (T, 2): fine, coarse geom ids
+    tree_xy: np.ndarray  # (N, 2)
+    tree_geoms: list[list[int]]
+
+
+def _ground_height(course: Course, x: float, y: float) -> float:
+    return float(course.height_at(x, y))
+
+
+def build_physics(course: Course, car: carmod.CarParams) -> PhysicsWorld:
+    h = course.heights
+    ny, nx = h.shape
+    zmin, zmax = float(h.min()), float(h.max())
+    zr = max(zmax - zmin, 1e-3)
+    xmin, xmax, ymin, ymax = course.bounds
+    hx, hy = 0.5 * (xmax - xmin), 0.5 * (ymax - ymin)
+    trees = []
+    for i, t in enumerate(course.trees):
+        z = _ground_height(course, t.x, t.y)
+        trees.append(
+            f'<geom name="tree{i}" type="cylinder" size="{t.radius:.4f} {0.5 * t.height + 0.2:.4f}"'
+            f' pos="{t.x:.4f} {t.y:.4f} {z - 0.2 + 0.5 * t.height + 0.2:.4f}" contype="1" conaffinity="0" friction="0.6"/>'
+        )
+    tree_xml = "\n".join(trees) if trees else ""
+    xml = f"""<mujoco model="cropnav_physics">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{TIMESTEP:.10f}" integrator="implicitfast"/>
+<asset><hfield name="terrain" nrow="{ny}" ncol="{nx}" size="{hx:.6f} {hy:.6f} {zr:.6f} 0.5"/></asset>
+<worldbody>
+<geom name="terrain" type="hfield" hfield="terrain" pos="{xmin + hx:.6f} {ymin + hy:.6f} {zmin:.6f}"
+ contype="1" conaffinity="0" friction="0.9 0.02 0.002"/>
+{tree_xml}
+{carmod.car_xml(car, physics=True)}
+</worldbody>
+{carmod.actuators_xml(car)}
+{carmod.sensors_xml()}
+</mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    m.hfield_data[:] = ((h - zmin) / zr).reshape(-1)
+    name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
+    B, G, A, S = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_SENSOR
+    chassis = name(B, "chassis")
+    car_geom_ids = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0]
+    tg = (name(G, "tree0"), name(G, "tree0") + len(course.trees)) if course.trees else (0, 0)
+    return PhysicsWorld(
+        model=m,
+        chassis=chassis,
+        wheels=np.array([name(B, f"{w}_wheel") for w in carmod.WHEELS]),
+        tree_geoms=tg,
+        car_geoms=(min(car_geom_ids), max(car_geom_ids) + 1),
+        terrain_geom=name(G, "terrain"),
+        accel_adr=int(m.sensor_adr[name(S, "accel")]),
+        gyro_adr=int(m.sensor_adr[name(S, "gyro")]),
+        drive_act=np.array([name(A, f"{w}_drive") for w in carmod.WHEELS]),
+        steer_act=np.array([name(A, f"{w}_steer") for w in ("fl", "fr")]),
+    )
+
+
+def _rgb(v) -> str:
+    return " ".join(f"{min(max(float(x), 0.0), 1.0):.4f}" for x in v)
+
+
+def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
+                 *, max_width: int = 1280, max_height: int = 720) -> RenderWorld:
+    p = course.params
+    ap = appearance
+    tex = ground_texture(course, ap)
+    h = course.heights
+    xmin, xmax, ymin, ymax = course.bounds
+    T = p.tile
+    na, nb = int(round((xmax - xmin) / T)), int(round((ymax - ymin) / T))
+    cells = int(round(T / course.res))
+    b = ap.brightness
+    sun = ap.sun_direction
+
+    assets = [
+        f'<texture name="sky" type="skybox" builtin="gradient" rgb1="{_rgb(np.array([0.55, 0.70, 0.90]) * b)}"'
+        f' rgb2="{_rgb(np.array([0.90, 0.92, 0.95]) * b)}" width="32" height="192"/>',
+        '<material name="bark" rgba="0.33 0.27 0.21 1" specular="0" shininess="0"/>',
+        '<material name="bark2" rgba="0.42 0.37 0.31 1" specular="0" shininess="0"/>',
+    ]
+    crown_cols = [np.array([0.16, 0.30, 0.11]), np.array([0.22, 0.36, 0.13]), np.array([0.28, 0.38, 0.14])]
+    for k, c in enumerate(crown_cols):
+        c = c * (1.0 + 0.25 * (ap.grass_amount - 0.3))
+        assets.append(f'<material name="crown{k}" rgba="{_rgb(c)} 1" specular="0" shininess="0"/>')
+    geoms = []
+    ny_t, nx_t = tex.shape[:2]
+    assets.append(f'<texture name="ground" type="2d" builtin="flat" width="{nx_t}" height="{ny_t}" rgb1="0.5 0.5 0.5"/>')
+    assets.append('<material name="ground" texture="ground" specular="0" shininess="0" reflectance="0"/>')
+    rng = np.random.default_rng(np.random.SeedSequence([course.seed, 0x7BEE]))
+    tree_geom_names = []
+    for i, t in enumerate(course.trees):
+        z = _ground_height(course, t.x, t.y)
+        names = [f"trunk{i}", f"crown{i}a", f"crown{i}b"]
+        bark = "bark" if rng.random() < 0.6 else "bark2"
+        cm = f"crown{int(rng.integers(0, 3))}"
+        geoms.append(
+            f'<geom name="{names[0]}" type="cylinder" size="{t.radius:.4f} {0.5 * t.height + 0.2:.4f}"'
+            f' pos="{t.x:.4f} {t.y:.4f} {z + 0.5 * t.height - 0.2 + 0.2:.4f}" material="{bark}" contype="0" conaffinity="0"/>'
+        )
+        for nm, (dx, dy, dz, sc) in zip(names[1:], [(0, 0, 0, 1.0), tuple(rng.uniform(-0.5, 0.5, 3)) + (0.7,)]):
+            r = t.crown_radius * sc
+            geoms.append(
+                f'<geom name="{nm}" type="ellipsoid" size="{r:.3f} {r:.3f} {0.8 * r:.3f}"'
+                f' pos="{t.x + dx:.3f} {t.y + dy:.3f} {z + t.crown_z + dz:.3f}" material="{cm}" contype="0" conaffinity="0"/>'
+            )
+        tree_geom_names.append(names)
+    for i, (x, y, z, r, col) in enumerate(p.markers):
+        assets.append(f'<material name="marker{i}" rgba="{_rgb(col)} 1" emission="1" specular="0"/>')
+        geoms.append(f'<geom name="marker{i}" type="sphere" size="{r}" pos="{x} {y} {z}" material="marker{i}" contype="0" conaffinity="0"/>')
+    sd = -sun
+    xml = f"""<mujoco model="cropnav_render">
+<compiler angle="radian" autolimits="true"/>
+<statistic extent="5" center="0 0 0"/>
+<visual>
+<global offwidth="{max_width}" offheight="{max_height}"/>
+<quality shadowsize="0" offsamples="0" numslices="12" numstacks="6"/>
+<headlight ambient="0.08 0.08 0.08" diffuse="0 0 0" specular="0 0 0"/>
+<map znear="0.005" zfar="12" fogstart="3" fogend="8"/>
+<rgba fog="{_rgb(np.array([0.78, 0.82, 0.86]) * b)} 1" haze="{_rgb(np.array([0.85, 0.88, 0.92]) * b)} 1"/>
+</visual>
+<asset>
+{chr(10).join(assets)}
+</asset>
+<worldbody>
+<light name="sun" directional="true" castshadow="false" dir="{sd[0]:.4f} {sd[1]:.4f} {sd[2]:.4f}"
+ diffuse="{_rgb([0.72 * b] * 3)}" ambient="{_rgb([0.32 * b] * 3)}" specular="0 0 0"/>
+{chr(10).join(geoms)}
+{carmod.car_xml(car, physics=False)}
+</worldbody>
+</mujoco>"""
+    spec = mujoco.MjSpec.from_string(xml)
+    # ground: mesh tiles (fine and coarse) with texture coordinates into the one ground texture
+    faces = {}
+    for lod, step in enumerate(LOD_STEPS):
+        n = cells // step + 1
+        a_ = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+        faces[lod] = np.stack([a_, a_ + 1, a_ + n + 1, a_, a_ + n + 1, a_ + n], axis=1).ravel().tolist()
+    W_m, H_m = xmax - xmin, ymax - ymin
+    centres, names = [], []
+    for a in range(na):
+        for bb in range(nb):
+            k = len(centres)
+            cx, cy = xmin + (a + 0.5) * T, ymin + (bb + 0.5) * T
+            centres.append((cx, cy))
+            j0, i0 = a * cells, bb * cells
+            for lod, step in enumerate(LOD_STEPS):
+                sub = h[i0: i0 + cells + 1: step, j0: j0 + cells + 1: step].astype(np.float64)
+                n = sub.shape[0]
+                gx = xmin + (j0 + np.arange(n) * step) * course.res
+                gy = ymin + (i0 + np.arange(n) * step) * course.res
+                X, Y = np.meshgrid(gx, gy)
+                me = spec.add_mesh(name=f"tile{k}_{lod}")
+                me.uservert = np.stack([X - cx, Y - cy, sub], axis=-1).ravel().tolist()
+                me.userface = faces[lod]
+                me.usertexcoord = np.stack([(X - xmin) / W_m, (Y - ymin) / H_m], axis=-1).ravel().tolist()
+                me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+                g = spec.worldbody.add_geom()
+                g.name = f"tile{k}_{lod}"
+                g.type = mujoco.mjtGeom.mjGEOM_MESH
+                g.meshname = f"tile{k}_{lod}"
+                g.material = "ground"
+                g.pos = [cx, cy, 0.0]
+                g.contype = 0
+                g.conaffinity = 0
+                g.group = HIDDEN_GROUP
+            names.append(k)
+    m = spec.compile()
+    G = mujoco.mjtObj.mjOBJ_GEOM
+    tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "ground")
+    adr = m.tex_adr[tid]
+    m.tex_data[adr: adr + tex.size] = tex.reshape(-1)
+    tile_geoms = np.array([[mujoco.mj_name2id(m, G, f"tile{k}_{lod}") for lod in range(2)] for k in names], np.int64)
+    tree_geoms = [[mujoco.mj_name2id(m, G, n) for n in names] for names in tree_geom_names]
+    return RenderWorld(
+        model=m,
+        camera=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "zed"),
+        tile_centres=np.array(centres, np.float64),
+        tile_geoms=tile_geoms,
+        tree_xy=np.array([(t.x, t.y) for t in course.trees], np.float64).reshape(-1, 2),
+        tree_geoms=tree_geoms,
+    )
+
+
+def lod_groups(world: RenderWorld, cam_pos: np.ndarray, cam_forward: np.ndarray, hfov: float,
+               *, fine_dist: float = 5.0, max_dist: float = 42.0) -> None:
+    """Show near tiles fine and far ones coarse, hide what is behind or beyond
+    ``max_dist`` (writes ``model.geom_group``, which only affects drawing)."""
+    m = world.model
+    fwd = np.asarray(cam_forward[:2], np.float64)
+    nf = np.linalg.norm(fwd)
+    rel = world.tile_centres - cam_pos[:2]
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    half_diag = 0.5 * math.sqrt(2.0) * (world.tile_centres[1, 1] - world.tile_centres[0, 1]
+                                        if len(world.tile_centres) > 1 else 4.0)
+    if nf < 1e-3:  # looking straight down: everything within range
+        vis = dist < max_dist
+    else:
+        fwd = fwd / nf
+        ang = np.abs(np.arctan2(fwd[0] * rel[:, 1] - fwd[1] * rel[:, 0], rel @ fwd))
+        slack = np.arcsin(np.clip(half_diag / np.maximum(dist, 1e-6), 0, 1))
+        vis = (dist < half_diag + 1.0) | ((ang < 0.5 * hfov + slack) & (dist < max_dist))
+    fine = vis & (dist < fine_dist + half_diag)
+    m.geom_group[world.tile_geoms[:, 0]] = np.where(fine, 0, HIDDEN_GROUP)
+    m.geom_group[world.tile_geoms[:, 1]] = np.where(vis & ~fine, 0, HIDDEN_GROUP)
+    if len(world.tree_xy):
+        rel = world.tree_xy - cam_pos[:2]
+        d = np.hypot(rel[:, 0], rel[:, 1])
+        if nf < 1e-3:
+            tv = d < max_dist
+        else:
+            ang = np.abs(np.arctan2(fwd[0] * rel[:, 1] - fwd[1] * rel[:, 0], rel @ fwd))
+            tv = (d < 3.0) | ((ang < 0.5 * hfov + np.arcsin(np.clip(2.5 / np.maximum(d, 1e-6), 0, 1))) & (d < max_dist))
+        for g, v in zip(world.tree_geoms, tv):
+            m.geom_group[g] = 0 if v else HIDDEN_GROUP
+
+
+def set_all_tiles(world: RenderWorld, lod: int) -> None:
+    m = world.model
+    m.geom_group[world.tile_geoms[:, lod]] = 0
+    m.geom_group[world.tile_geoms[:, 1 - lod]] = HIDDEN_GROUP
+    for g in world.tree_geoms:
+        m.geom_group[g] = 0
