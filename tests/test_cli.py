@@ -1,5 +1,6 @@
 """The `cropnav` command lists what exists and dispatches to it."""
 
+import re
 import subprocess
 import sys
 
@@ -15,7 +16,7 @@ def test_help_lists_existing_commands_only():
     assert out.returncode == 0
     assert "bench" in out.stdout
     for name, (module, _) in cli.COMMANDS.items():
-        listed = f"    {name} " in out.stdout
+        listed = re.search(rf"^\s+{name}\b", out.stdout, re.M) is not None
         assert listed == (name in cli._available(cli.COMMANDS)), name
 
 

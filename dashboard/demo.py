@@ -1,0 +1,104 @@
+"""`cropnav demo`: the simulated agent and the dashboard, with one command.
+
+Starts the agent as a child process (``python -m robot_agent.agent_main``,
+the MuJoCo simulator, listening on tcp/127.0.0.1:7447; or, with ``--agent
+synthetic``, the lightweight :mod:`dashboard.synthetic` stand-in), then serves
+the dashboard in this process and prints its URL. Ctrl-C stops both.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from robot_agent.wire import DEFAULT_ENDPOINT
+
+from .server import build_parser, serve
+
+__all__ = ["main", "agent_command"]
+
+
+def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
+    if kind == "sim":
+        cmd = [sys.executable, "-m", "robot_agent.agent_main"]
+        if endpoint != DEFAULT_ENDPOINT:
+            cmd += ["--listen", endpoint]
+        return cmd + extra
+    if kind == "synthetic":
+        return [sys.executable, "-m", "dashboard.synthetic", "--listen", endpoint, "--episode-dir", tempfile.mkdtemp(prefix="cropnav-demo-")] + extra
+    raise ValueError(f"unknown agent kind {kind!r}")
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 6.0) -> int | None:
+    if proc.poll() is not None:
+        return proc.returncode
+    try:
+        proc.send_signal(signal.SIGINT)
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        try:
+            return proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser("cropnav demo", connect=False)
+    parser.description = "Start the simulated agent and the dashboard on 127.0.0.1; print the URL. Ctrl-C stops both."
+    parser.add_argument("--agent", choices=["sim", "synthetic"], default="sim", help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: a light stand-in without a simulator")
+    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--agent-args", default="", help="extra arguments for the agent, as one quoted string")
+    parser.add_argument("--no-agent", action="store_true", help="do not start an agent (one already runs)")
+    args = parser.parse_args(argv)
+    args.connect = [args.endpoint]
+
+    proc: subprocess.Popen | None = None
+    if not args.no_agent:
+        cmd = agent_command(args.agent, args.endpoint, shlex.split(args.agent_args))
+        print("starting the agent:", " ".join(shlex.quote(c) for c in cmd), flush=True)
+        env = dict(os.environ)
+        env.setdefault("MUJOCO_GL", "egl")
+        proc = subprocess.Popen(cmd, env=env)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        if proc.poll() is not None:
+            print(
+                f"the agent exited at once (code {proc.returncode}).\n"
+                + ("  robot_agent.agent_main may not be installed yet: try `cropnav demo --agent synthetic`.\n" if args.agent == "sim" else ""),
+                file=sys.stderr,
+                flush=True,
+            )
+            return 1
+
+        def watch() -> None:
+            code = proc.wait()
+            if code not in (0, -signal.SIGINT, 130):
+                print(f"\nthe agent exited with code {code}; the dashboard keeps running (Ctrl-C to stop)", file=sys.stderr, flush=True)
+
+        threading.Thread(target=watch, daemon=True).start()
+
+    def ready(url: str) -> None:
+        print(f"\ncropnav demo: open {url} in a browser (Ctrl-C stops the dashboard and the agent)\n", flush=True)
+
+    try:
+        code = serve(args, on_ready=ready)
+    except KeyboardInterrupt:
+        code = 0
+    finally:
+        if proc is not None:
+            print("stopping the agent...", flush=True)
+            _stop(proc)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,642 @@
+"""What the dashboard knows about the robot, kept live from the bus.
+
+:class:`LiveState` subscribes to the agent's topics through
+``robot_agent.wire.Bus`` and keeps the latest of each (frame, depth, camera
+model, plan, status, odometry) plus the path and the plot series. It turns
+them into the messages the page draws and hands them to a :class:`Hub`,
+which keeps, for every browser, only the latest message of each kind: a slow
+browser skips frames, it never makes a queue grow.
+
+Zenoh delivers on its own threads; the hub hops onto the asyncio loop with
+``call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import json
+import logging
+import math
+import os
+import struct
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from planner.geometry import CameraModel, quat_to_matrix
+from robot_agent.wire import (
+    DEFAULT_ENDPOINT,
+    TOPICS,
+    Bus,
+    camera_model_from_info,
+    decode_depth,
+    plan_view,
+    stamp_seconds,
+)
+
+from .overlay import plan_payload
+
+__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header"]
+
+log = logging.getLogger(__name__)
+
+SERIES = ("zacc", "bumpiness", "speed", "cost", "latency")
+SERIES_SECONDS = 120.0
+PATH_MAX = 20000
+PATH_STEP = 0.05  # m between path points
+DEPTH_VIEW_MAX = 12.0  # m at the end of the depth colour map
+
+
+def encode_frame(header: dict[str, Any], jpeg: bytes) -> bytes:
+    """A binary WebSocket message: uint32 LE header length, JSON header, JPEG."""
+    h = json.dumps(header, separators=(",", ":")).encode()
+    return struct.pack("<I", len(h)) + h + jpeg
+
+
+def decode_frame_header(data: bytes) -> tuple[dict[str, Any], bytes]:
+    (n,) = struct.unpack_from("<I", data)
+    return json.loads(data[4 : 4 + n]), data[4 + n :]
+
+
+# --- fan-out to browsers ------------------------------------------------------------
+
+
+class ClientSlot:
+    """One browser's mailbox: the latest message per kind (plus bounded lists for
+    incremental kinds such as series and notices)."""
+
+    APPEND_KINDS = ("series", "notice")
+    APPEND_MAX = 64
+
+    def __init__(self, client: str):
+        self.client = client
+        self.want_depth = False
+        self.pending: dict[str, Any] = {}
+        self.appended: dict[str, collections.deque] = {k: collections.deque(maxlen=self.APPEND_MAX) for k in self.APPEND_KINDS}
+        self.event = asyncio.Event()
+        self.sent_frames = 0
+        self.dropped_frames = 0
+        self.connected_at = time.time()
+
+    def put(self, kind: str, message: Any) -> None:
+        if kind in self.appended:
+            self.appended[kind].append(message)
+        else:
+            if kind == "frame" and "frame" in self.pending:
+                self.dropped_frames += 1
+            self.pending[kind] = message
+        self.event.set()
+
+    def take(self) -> list[Any]:
+        """Everything waiting, frames last (so that the overlay data is there first)."""
+        out: list[Any] = []
+        for kind in self.appended:
+            out.extend(self.appended[kind])
+            self.appended[kind].clear()
+        frame = self.pending.pop("frame", None)
+        out.extend(self.pending.values())
+        self.pending.clear()
+        if frame is not None:
+            out.append(frame)
+        self.event.clear()
+        return out
+
+
+class Hub:
+    """Every connected browser's slot; posting is safe from any thread."""
+
+    def __init__(self) -> None:
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.slots: set[ClientSlot] = set()
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+
+    def add(self, client: str) -> ClientSlot:
+        slot = ClientSlot(client)
+        self.slots.add(slot)
+        return slot
+
+    def remove(self, slot: ClientSlot) -> None:
+        self.slots.discard(slot)
+
+    def clients(self) -> list[str]:
+        return sorted({s.client for s in self.slots})
+
+    @property
+    def depth_wanted(self) -> bool:
+        return any(s.want_depth for s in self.slots)
+
+    def post(self, kind: str, message: Any, *, depth: bool | None = None) -> None:
+        """Give ``message`` to every browser (``depth`` True/False: only to those
+        that view depth / colour)."""
+        loop = self.loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(self._post, kind, message, depth)
+        except RuntimeError:  # loop closing
+            pass
+
+    def _post(self, kind: str, message: Any, depth: bool | None) -> None:
+        for slot in list(self.slots):
+            if depth is None or slot.want_depth == depth:
+                slot.put(kind, message)
+
+
+# --- state ---------------------------------------------------------------------------
+
+
+class GoalError(Exception):
+    """A goal request the dashboard cannot turn into a point (status code, message)."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+class Series:
+    """A time series for a plot: bounded history plus the points not yet flushed."""
+
+    def __init__(self, name: str, *, min_dt: float = 0.0):
+        self.name = name
+        self.min_dt = min_dt
+        self.points: collections.deque = collections.deque()
+        self.new: list[list[float]] = []
+        self._bucket: tuple[float, float] | None = None  # peak-preserving decimation
+        self._bucket_t0 = -math.inf
+
+    def add(self, t: float, v: float, *, peak_of: float | None = None) -> None:
+        if not (math.isfinite(t) and math.isfinite(v)):
+            return
+        if self.min_dt > 0:
+            # keep, per min_dt bucket, the sample farthest from peak_of (or the last)
+            if self._bucket is not None and t - self._bucket_t0 < self.min_dt:
+                if peak_of is not None and abs(v - peak_of) > abs(self._bucket[1] - peak_of):
+                    self._bucket = (t, v)
+                return
+            if self._bucket is not None:
+                self._emit(*self._bucket)
+            self._bucket = (t, v)
+            self._bucket_t0 = t
+            return
+        self._emit(t, v)
+
+    def _emit(self, t: float, v: float) -> None:
+        p = [round(t, 3), round(float(v), 5)]
+        self.points.append(p)
+        self.new.append(p)
+        while self.points and self.points[0][0] < t - SERIES_SECONDS:
+            self.points.popleft()
+        if len(self.new) > 5000:
+            del self.new[:-5000]
+
+    def flush(self) -> list[list[float]]:
+        out, self.new = self.new, []
+        return out
+
+
+@dataclasses.dataclass
+class Collection:
+    """The recording's live numbers, as far as the dashboard can see them."""
+
+    recording: bool = False
+    episode: str = ""
+    started: float | None = None  # status stamp when recording began
+    duration: float = 0.0
+    frames: int = 0  # colour frames seen while recording
+    episodes: int = 0
+    disk_bytes: int | None = None  # the episode directory's .mcap files, when on this machine
+    episode_bytes: int | None = None
+    _dir_checked: float = 0.0
+    _others_bytes: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "recording": self.recording,
+            "episode": self.episode,
+            "duration": round(self.duration, 1),
+            "frames": self.frames,
+            "episodes": self.episodes,
+            "disk_bytes": self.disk_bytes,
+            "episode_bytes": self.episode_bytes,
+        }
+
+
+class LiveState:
+    """Subscribes to the robot's topics and keeps what the page needs."""
+
+    def __init__(self, *, connect: str | list[str] = DEFAULT_ENDPOINT, robot: str = "raicart", hub: Hub | None = None):
+        self.endpoints = [connect] if isinstance(connect, str) else list(connect)
+        self.robot = robot
+        self.hub = hub or Hub()
+        self.lock = threading.RLock()
+        self.seq = 0
+        self.frame_jpeg: bytes | None = None
+        self.frame_header: dict[str, Any] | None = None
+        self.depth_msg: Any = None
+        self.depth_stamp: float | None = None
+        self.depth_frame: bytes | None = None
+        self.depth_header: dict[str, Any] | None = None
+        self._depth_cache: tuple[Any, np.ndarray] | None = None
+        self.info: Any = None
+        self.tf: Any = None
+        self.camera: CameraModel | None = None
+        self.plan: Any = None  # PlanView
+        self.plan_json: dict[str, Any] | None = None
+        self.status: Any = None
+        self.status_json: dict[str, Any] | None = None
+        self.status_time: float | None = None  # monotonic receive time
+        self.frame_time: float | None = None
+        self.odom_position: np.ndarray | None = None
+        self.odom_quat: np.ndarray | None = None
+        self.odom_speed = 0.0
+        self.odom_stamp: float | None = None
+        self.path: collections.deque = collections.deque(maxlen=PATH_MAX)
+        self.series = {
+            "zacc": Series("zacc", min_dt=0.05),
+            "bumpiness": Series("bumpiness"),
+            "speed": Series("speed", min_dt=0.1),
+            "cost": Series("cost"),
+            "latency": Series("latency"),
+        }
+        self.collection = Collection()
+        self.counts = collections.Counter()
+        self.listeners: list[Any] = []  # callables(kind) for the 3D scene
+        self.bus = Bus(connect=self.endpoints, robot=robot)
+        sub = self.bus.subscribe
+        self.subs = {
+            "color": sub(TOPICS.COLOR, self._on_color),
+            "depth": sub(TOPICS.DEPTH, self._on_depth),
+            "info": sub(TOPICS.CAMERA_INFO, self._on_info),
+            "tf": sub(TOPICS.TF_STATIC, self._on_tf),
+            "plan": sub(TOPICS.PLAN, self._on_plan),
+            "status": sub(TOPICS.STATUS, self._on_status),
+            "odom": sub(TOPICS.ODOM, self._on_odom),
+            "imu": sub(TOPICS.IMU, self._on_imu),
+        }
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def _notify(self, kind: str) -> None:
+        for f in list(self.listeners):
+            try:
+                f(kind)
+            except Exception:  # noqa: BLE001
+                log.exception("live listener failed")
+
+    # --- camera ---------------------------------------------------------------
+
+    def _on_color(self, msg: Any) -> None:
+        t = stamp_seconds(msg.header.stamp)
+        jpeg = np.asarray(msg.data, dtype=np.uint8).tobytes()
+        with self.lock:
+            self.seq += 1
+            self.counts["color"] += 1
+            if self.collection.recording:
+                self.collection.frames += 1
+            header = {
+                "type": "frame",
+                "kind": "color",
+                "seq": self.seq,
+                "stamp": t,
+                "recv": time.time(),
+                "format": str(msg.format),
+                "speed": round(self.odom_speed, 3),
+                "goal_px": self._goal_pixel(),
+            }
+            self.frame_jpeg, self.frame_header = jpeg, header
+            self.frame_time = time.monotonic()
+        self.hub.post("frame", encode_frame(header, jpeg), depth=False)
+        self._notify("color")
+
+    def _on_depth(self, msg: Any) -> None:
+        with self.lock:
+            self.depth_msg = msg
+            self.depth_stamp = stamp_seconds(msg.header.stamp)
+            self.counts["depth"] += 1
+        if self.hub.depth_wanted:
+            frame = self.depth_view_frame()
+            if frame is not None:
+                self.hub.post("frame", frame, depth=True)
+        self._notify("depth")
+
+    def depth_array(self) -> np.ndarray | None:
+        """The latest depth image in metres (decoded once per message)."""
+        with self.lock:
+            msg = self.depth_msg
+            cache = self._depth_cache
+        if msg is None:
+            return None
+        if cache is not None and cache[0] is msg:
+            return cache[1]
+        depth = decode_depth(msg)
+        with self.lock:
+            self._depth_cache = (msg, depth)
+        return depth
+
+    def depth_view_frame(self) -> bytes | None:
+        """The latest depth as a colour-mapped JPEG frame message (near = bright)."""
+        depth = self.depth_array()
+        if depth is None:
+            return None
+        valid = depth > 0
+        scaled = np.clip(depth / DEPTH_VIEW_MAX, 0.0, 1.0)
+        gray = np.where(valid, 255 - scaled * 255, 0).astype(np.uint8)
+        bgr = cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO)
+        bgr[~valid] = (40, 20, 20)
+        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        if not ok:
+            return None
+        with self.lock:
+            header = {
+                "type": "frame",
+                "kind": "depth",
+                "seq": self.seq,
+                "stamp": self.depth_stamp,
+                "recv": time.time(),
+                "format": "jpeg",
+                "speed": round(self.odom_speed, 3),
+                "goal_px": self._goal_pixel(),
+                "depth_max": DEPTH_VIEW_MAX,
+            }
+        return encode_frame(header, jpeg.tobytes())
+
+    def _on_info(self, msg: Any) -> None:
+        with self.lock:
+            self.info = msg
+        self._update_camera()
+
+    def _on_tf(self, msg: Any) -> None:
+        if not msg.transforms:
+            return
+        with self.lock:
+            self.tf = msg
+        self._update_camera()
+
+    def _update_camera(self) -> None:
+        with self.lock:
+            if self.info is None or self.tf is None:
+                return
+            try:
+                camera = camera_model_from_info(self.info, self.tf)
+            except Exception as exc:  # noqa: BLE001 - a bad CameraInfo must not stop the dashboard
+                self.counts["bad_camera"] += 1
+                log.warning("cannot build the camera model: %s", exc)
+                return
+            old = self.camera
+            changed = old is None or not (
+                old.width == camera.width
+                and old.height == camera.height
+                and np.allclose(old.K, camera.K)
+                and np.allclose(old.T_base_camera, camera.T_base_camera)
+            )
+            if not changed:
+                return
+            self.camera = camera
+            plan = self.plan
+        self.hub.post("camera", self.camera_json())
+        if plan is not None:
+            self._publish_plan(plan)
+
+    def camera_json(self) -> dict[str, Any] | None:
+        cam = self.camera
+        if cam is None:
+            return None
+        return {
+            "type": "camera",
+            "width": cam.width,
+            "height": cam.height,
+            "fx": cam.fx,
+            "fy": cam.fy,
+            "cx": cam.cx,
+            "cy": cam.cy,
+            "frame_id": cam.frame_id,
+        }
+
+    # --- plan, status, odometry, imu --------------------------------------------
+
+    def _on_plan(self, msg: Any) -> None:
+        try:
+            view = plan_view(msg)
+        except ValueError as exc:
+            self.counts["bad_plan"] += 1
+            log.warning("%s", exc)
+            return
+        if view.positions.shape[0] == 0:
+            return
+        with self.lock:
+            self.plan = view
+            self.counts["plan"] += 1
+            if 0 <= view.chosen < len(view.total_cost):
+                self.series["cost"].add(view.stamp, float(view.total_cost[view.chosen]))
+            self.series["latency"].add(view.stamp, view.latency)
+        self._publish_plan(view)
+        self._notify("plan")
+
+    def _publish_plan(self, view: Any) -> None:
+        payload = plan_payload(view, self.camera)
+        with self.lock:
+            self.plan_json = payload
+        self.hub.post("plan", payload)
+
+    def _on_status(self, msg: Any) -> None:
+        t = stamp_seconds(msg.header.stamp)
+        with self.lock:
+            self.status = msg
+            self.status_time = time.monotonic()
+            self.counts["status"] += 1
+            self.series["bumpiness"].add(t, float(msg.bumpiness))
+            self._update_collection(msg, t)
+            payload = self.status_dict()
+            self.status_json = payload
+        self.hub.post("status", payload)
+        self._notify("status")
+
+    def _update_collection(self, msg: Any, t: float) -> None:
+        c = self.collection
+        c.episodes = int(msg.episodes)
+        if msg.recording and not c.recording:
+            c.started, c.frames = t, 0
+        c.recording = bool(msg.recording)
+        if msg.episode:
+            c.episode = str(msg.episode)
+        if c.recording and c.started is not None:
+            c.duration = max(0.0, t - c.started)
+        if c.episode:
+            # only when the agent writes on this machine (the demo); else n/a
+            now = time.monotonic()
+            try:
+                c.episode_bytes = os.stat(c.episode).st_size
+            except OSError:
+                c.episode_bytes = None
+            if now - c._dir_checked > 5.0 or c._others_bytes is None:
+                c._dir_checked = now
+                folder = Path(c.episode).parent
+                try:
+                    c._others_bytes = sum(p.stat().st_size for p in folder.glob("*.mcap") if str(p) != c.episode)
+                except OSError:
+                    c._others_bytes = None
+            if c.episode_bytes is None:
+                c.disk_bytes = None
+            else:
+                c.disk_bytes = (c._others_bytes or 0) + c.episode_bytes
+
+    def status_dict(self) -> dict[str, Any]:
+        s = self.status
+        if s is None:
+            return {"type": "status", "connected": False}
+        return {
+            "type": "status",
+            "connected": True,
+            "stamp": stamp_seconds(s.header.stamp),
+            "robot": s.robot,
+            "mode": s.mode,
+            "speed": _r(s.speed),
+            "pose": [_r(s.pose.position.x), _r(s.pose.position.y), _r(s.pose.position.z)],
+            "last_command": {"speed": _r(s.last_command.speed), "steering": _r(s.last_command.steering_angle)},
+            "faults": list(s.faults),
+            "recording": bool(s.recording),
+            "episode": s.episode,
+            "rejected_commands": int(s.rejected_commands),
+            "controller": s.controller,
+            "has_goal": bool(s.has_goal),
+            "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
+            "bumpiness": _r(s.bumpiness),
+            "plan_latency": _r(s.plan_latency),
+            "world_seed": int(s.world_seed),
+            "episodes": int(s.episodes),
+            "collection": self.collection.as_dict(),
+        }
+
+    def _on_odom(self, msg: Any) -> None:
+        p = msg.pose.pose.position
+        q = msg.pose.pose.orientation
+        v = msg.twist.twist.linear
+        t = stamp_seconds(msg.header.stamp)
+        pos = np.array([p.x, p.y, p.z], dtype=float)
+        quat = np.array([q.x, q.y, q.z, q.w], dtype=float)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat)) and np.linalg.norm(quat) > 1e-6):
+            self.counts["bad_odom"] += 1
+            return
+        with self.lock:
+            self.odom_position, self.odom_quat, self.odom_stamp = pos, quat, t
+            self.odom_speed = float(math.copysign(math.hypot(v.x, v.y), v.x)) if math.isfinite(v.x) else 0.0
+            if not self.path or np.linalg.norm(pos - np.asarray(self.path[-1])) >= PATH_STEP:
+                self.path.append(pos.tolist())
+            self.series["speed"].add(t, self.odom_speed)
+            self.counts["odom"] += 1
+
+    def _on_imu(self, msg: Any) -> None:
+        t = stamp_seconds(msg.header.stamp)
+        with self.lock:
+            self.series["zacc"].add(t, float(msg.linear_acceleration.z), peak_of=9.81)
+            self.counts["imu"] += 1
+
+    # --- geometry for goals ----------------------------------------------------------
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """base_link in odom: (R 3x3, t 3), from odometry, else the status."""
+        with self.lock:
+            if self.odom_position is not None:
+                return quat_to_matrix(self.odom_quat), self.odom_position.copy()
+            s = self.status
+        if s is None:
+            return None
+        o = s.pose.orientation
+        q = np.array([o.x, o.y, o.z, o.w])
+        if np.linalg.norm(q) < 1e-6:
+            return None
+        return quat_to_matrix(q), np.array([s.pose.position.x, s.pose.position.y, s.pose.position.z])
+
+    def base_to_odom(self, p_base: np.ndarray) -> np.ndarray:
+        pose = self.pose()
+        if pose is None:
+            raise GoalError(503, "no odometry from the agent yet: cannot place a base_link goal")
+        R, t = pose
+        return R @ np.asarray(p_base, float) + t
+
+    def _goal_pixel(self) -> list[float] | None:
+        s, cam = self.status, self.camera
+        if s is None or cam is None or not s.has_goal:
+            return None
+        pose = self.pose()
+        if pose is None:
+            return None
+        R, t = pose
+        g_base = R.T @ (np.array([s.goal.x, s.goal.y, s.goal.z]) - t)
+        uv, ok = cam.project_base(g_base.reshape(1, 3))
+        if not ok[0] or not np.all(np.isfinite(uv)):
+            return None
+        return np.round(np.clip(uv[0], -1e4, 1e4), 1).tolist()
+
+    def pixel_to_goal(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """The odom point seen at colour pixel (u, v), from the latest depth:
+        (point_odom, point_base, depth_m). Raises GoalError with the reason."""
+        cam = self.camera
+        if cam is None:
+            raise GoalError(503, "no camera model yet (camera_info and tf_static not received)")
+        if not (0 <= u <= cam.width - 1 and 0 <= v <= cam.height - 1):
+            raise GoalError(422, f"pixel ({u:.1f}, {v:.1f}) is outside the {cam.width}x{cam.height} image")
+        depth = self.depth_array()
+        if depth is None:
+            raise GoalError(503, "no depth image yet: cannot turn a pixel into a point")
+        h, w = depth.shape
+        # depth may come at another resolution than colour: scale the pixel
+        du, dv = (u + 0.5) * w / cam.width - 0.5, (v + 0.5) * h / cam.height - 0.5
+        iu, iv = int(round(du)), int(round(dv))
+        window = depth[max(iv - 2, 0) : iv + 3, max(iu - 2, 0) : iu + 3]
+        valid = window[(window > 0) & np.isfinite(window)]
+        if valid.size == 0:
+            raise GoalError(422, f"no depth at pixel ({u:.0f}, {v:.0f}) (sky or out of range): click on the ground")
+        d = float(np.median(valid))
+        p_base = cam.unproject(u, v, d)
+        p_odom = self.base_to_odom(p_base)
+        return p_odom, p_base, d
+
+    # --- snapshots -----------------------------------------------------------------
+
+    def agent_age(self) -> float:
+        t = self.status_time
+        return math.inf if t is None else time.monotonic() - t
+
+    def frame_age(self) -> float:
+        t = self.frame_time
+        return math.inf if t is None else time.monotonic() - t
+
+    def flush_series(self) -> dict[str, list[list[float]]]:
+        with self.lock:
+            return {name: s.flush() for name, s in self.series.items()}
+
+    def series_history(self) -> dict[str, list[list[float]]]:
+        with self.lock:
+            return {name: list(s.points) for name, s in self.series.items()}
+
+    def summary(self) -> dict[str, Any]:
+        with self.lock:
+            return {
+                "robot": self.robot,
+                "connect": self.endpoints,
+                "seq": self.seq,
+                "counts": dict(self.counts),
+                "agent_age": None if math.isinf(self.agent_age()) else round(self.agent_age(), 3),
+                "frame_age": None if math.isinf(self.frame_age()) else round(self.frame_age(), 3),
+                "camera": self.camera_json(),
+                "status": self.status_json,
+                "has_plan": self.plan is not None,
+                "path_points": len(self.path),
+                "clients": self.hub.clients(),
+            }
+
+
+def _r(v: float, digits: int = 4) -> float | None:
+    v = float(v)
+    return round(v, digits) if math.isfinite(v) else None

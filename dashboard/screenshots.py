@@ -1,0 +1,188 @@
+"""`python -m dashboard.screenshots`: the screenshots in docs/screenshots/.
+
+Starts the synthetic agent (``dashboard.synthetic``) and the dashboard with
+its 3D scene on free loopback ports, drives to a goal so that there is a path
+and a plan, and photographs each view in Debian's headless Chromium (WebGL
+through SwiftShader for the 3D scene). Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import threading
+import time
+from pathlib import Path
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _hover(page) -> None:
+    """Put the mouse on a sample that is not the chosen one, so the tooltip shows."""
+    for _ in range(10):
+        plan = page.evaluate("__dash.plan")
+        k = (plan["chosen"] + plan["K"] // 3) % plan["K"]
+        runs = plan["polylines"][k]
+        if runs and len(runs[0]) >= 2:
+            u, v = runs[0][len(runs[0]) // 2]
+            box = page.locator("#camera").bounding_box()
+            page.mouse.move(box["x"] + (u + 0.5) / 336 * box["width"], box["y"] + (v + 0.5) / 188 * box["height"])
+            try:
+                page.locator("#tooltip").wait_for(state="visible", timeout=500)
+                return
+            except Exception:  # noqa: BLE001 - the plan moved under the mouse: again
+                pass
+        page.wait_for_timeout(200)
+
+
+def _sim_shots(args, out: Path) -> None:
+    """The real agent on the simulator, driving random commands (it has no planner here)."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    import httpx
+    import uvicorn
+    from playwright.sync_api import sync_playwright
+
+    from .server import create_app
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    rec = tempfile.mkdtemp(prefix="cropnav-shots-sim-")
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    proc = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--listen", endpoint, "--record-dir", rec, "--log-level", "WARNING"], env=env)
+    app = create_app(connect=endpoint, viser_port=0)
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(base + "/api/state", timeout=1).json()["camera"]:
+                    break
+            except Exception:  # noqa: BLE001
+                pass
+            time.sleep(0.5)
+        httpx.post(base + "/api/collection", json={"start": True}, headers={"X-Client-Id": "screenshots"}, timeout=10).raise_for_status()
+        time.sleep(6.0)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1500, "height": 1000})
+            page.goto(base + "/")
+            page.wait_for_function("window.__dash && __dash.frames > 3", timeout=20000)
+            page.wait_for_timeout(6000)
+            for frame in page.frames:
+                if frame is not page.main_frame:
+                    frame.add_style_tag(content="[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }")
+            page.screenshot(path=str(out / "sim-dashboard.png"))
+            box = page.locator("#scene-panel").bounding_box()
+            page.screenshot(path=str(out / "sim-scene-3d.png"), clip=box)
+            browser.close()
+        httpx.post(base + "/api/collection", json={"start": False}, headers={"X-Client-Id": "screenshots"}, timeout=10)
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        proc.terminate()
+        proc.wait(15)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import httpx
+    import uvicorn
+    from playwright.sync_api import sync_playwright
+
+    from .server import create_app
+    from .synthetic import SyntheticAgent
+
+    p = argparse.ArgumentParser(prog="python -m dashboard.screenshots", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="docs/screenshots", help="folder for the PNGs (default docs/screenshots)")
+    p.add_argument("--chromium", default="/usr/bin/chromium")
+    p.add_argument("--samples", type=int, default=64, help="plan samples K (default 64)")
+    p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) in collect mode: sim-*.png")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    if args.sim:
+        _sim_shots(args, out)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    import tempfile
+
+    agent = SyntheticAgent(endpoint, num_samples=args.samples, start_pose=(0.0, 0.4, 0.15), episode_dir=tempfile.mkdtemp(prefix="cropnav-shots-")).start()
+    app = create_app(connect=endpoint, viser_port=0)
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{port}"
+    try:
+        while not server.started:
+            time.sleep(0.05)
+        time.sleep(1.5)
+        http = httpx.Client(base_url=base, timeout=5)
+        H = {"X-Client-Id": "screenshots"}
+        http.post("/api/recording", json={"start": True, "label": "screenshot"}, headers=H)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1500, "height": 1000})
+            page.goto(base + "/")
+            page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan", timeout=15000)
+            page.wait_for_timeout(3000)  # the 3D scene loads, plots fill
+            http.post("/api/goal", json={"x": 30.0, "y": -0.5}, headers=H).raise_for_status()
+            http.post("/api/mode", json={"mode": "navigate"}, headers=H).raise_for_status()
+            page.wait_for_timeout(4000)  # a path behind the robot
+            for frame in page.frames:  # viser's "software WebGL" notice: true here, noise in a picture
+                if frame is not page.main_frame:
+                    frame.add_style_tag(content="[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }")
+            _hover(page)
+
+            def shot(selector: str, name: str) -> None:
+                box = page.locator(selector).bounding_box()
+                page.screenshot(path=str(out / name), clip=box, full_page=True)
+
+            page.screenshot(path=str(out / "dashboard.png"))
+            shot("#live", "live-overlay.png")
+            shot("#scene-panel", "scene-3d.png")
+            shot("#plots", "plots.png")
+            shot("#controls", "controls.png")
+            page.mouse.move(5, 5)
+            page.check("#depth-toggle")
+            page.wait_for_function("__dash.header.kind === 'depth'", timeout=5000)
+            page.wait_for_timeout(300)
+            shot("#camera-wrap", "depth.png")
+            browser.close()
+        live = app.state.live
+        print(f"agent published {agent.frames_published} frames, the dashboard got {live.seq}; agent mode {agent.mode}; requests {[n for n, _ in agent.received.requests]}")
+        http.post("/api/recording", json={"start": False}, headers=H)
+        http.post("/api/mode", json={"mode": "idle"}, headers=H)
+        print("\n".join(str(p) for p in sorted(out.glob("*.png"))))
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        agent.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,816 @@
+// cropnav dashboard page. No build step, no libraries: one WebSocket (/ws) for
+// everything live, REST (/api/...) for every request. See docs/DASHBOARD.md.
+"use strict";
+
+(() => {
+  // --- identity ------------------------------------------------------------------
+  function newId() {
+    if (window.crypto && crypto.randomUUID) return crypto.randomUUID().replace(/-/g, "").slice(0, 16);
+    return Math.random().toString(36).slice(2, 10) + Math.random().toString(36).slice(2, 10);
+  }
+  let CLIENT = sessionStorage.getItem("cropnav-client");
+  if (!CLIENT || !/^[A-Za-z0-9_-]{4,64}$/.test(CLIENT)) {
+    CLIENT = newId();
+    sessionStorage.setItem("cropnav-client", CLIENT);
+  }
+
+  // Same stops as dashboard/overlay.py (matplotlib viridis at 17 points).
+  const VIRIDIS = [
+    [0x44, 0x01, 0x54], [0x48, 0x18, 0x6a], [0x47, 0x2d, 0x7b], [0x42, 0x40, 0x86],
+    [0x3b, 0x52, 0x8b], [0x33, 0x63, 0x8d], [0x2c, 0x72, 0x8e], [0x26, 0x82, 0x8e],
+    [0x21, 0x91, 0x8c], [0x1f, 0xa0, 0x88], [0x28, 0xae, 0x80], [0x3f, 0xbc, 0x73],
+    [0x5e, 0xc9, 0x62], [0x84, 0xd4, 0x4b], [0xad, 0xdc, 0x30], [0xd8, 0xe2, 0x19],
+    [0xfd, 0xe7, 0x25],
+  ];
+  const CHOSEN = "rgb(255,0,170)";
+  const GOAL = "rgb(255,64,32)";
+  const SCALE = 2; // canvas pixels per image pixel
+
+  function viridis(t) {
+    if (!(t >= 0)) t = 0;
+    if (t > 1) t = 1;
+    const x = t * (VIRIDIS.length - 1);
+    const i = Math.min(Math.floor(x), VIRIDIS.length - 2);
+    const f = x - i;
+    const a = VIRIDIS[i], b = VIRIDIS[i + 1];
+    return [0, 1, 2].map((c) => Math.round(a[c] * (1 - f) + b[c] * f));
+  }
+
+  const $ = (id) => document.getElementById(id);
+  const state = {
+    client: CLIENT,
+    connected: false,
+    seq: 0,
+    frames: 0,
+    header: null,
+    bitmap: null,
+    plan: null,
+    status: null,
+    camera: null,
+    control: { holder: null },
+    health: null,
+    hover: -1,
+    pinned: -1,
+    depth: false,
+    showAll: true,
+    series: { zacc: [], bumpiness: [], speed: [], cost: [], latency: [] },
+    teleopSent: [],
+    lastCommand: { speed: 0, steering: 0 },
+    viserPort: null,
+    notices: [],
+  };
+  const paints = []; // {seq, stamp, kind, t}: wall-clock ms of each paint, for tests and the bench
+  window.__paints = paints;
+  window.__dash = state;
+
+  // --- notices ---------------------------------------------------------------------
+  function notify(level, text) {
+    const li = document.createElement("li");
+    li.className = level;
+    const t = document.createElement("span");
+    t.className = "t";
+    t.textContent = new Date().toLocaleTimeString();
+    li.appendChild(t);
+    li.appendChild(document.createTextNode(text));
+    const ul = $("notices");
+    ul.insertBefore(li, ul.firstChild);
+    while (ul.children.length > 30) ul.removeChild(ul.lastChild);
+    state.notices.push({ level, text });
+    if (state.notices.length > 100) state.notices.shift();
+  }
+
+  // --- REST ------------------------------------------------------------------------
+  async function api(path, body, { quiet = false } = {}) {
+    let r, j = {};
+    try {
+      r = await fetch(path, {
+        method: "POST",
+        headers: { "Content-Type": "application/json", "X-Client-Id": CLIENT },
+        body: JSON.stringify(body === undefined ? {} : body),
+      });
+    } catch (e) {
+      if (!quiet) notify("error", `${path}: dashboard unreachable (${e})`);
+      return { ok: false, status: 0, body: {} };
+    }
+    try { j = await r.json(); } catch (e) { j = {}; }
+    if (!r.ok && !quiet) notify("error", `${path.replace("/api/", "")}: ${j.detail || r.statusText} (${r.status})`);
+    return { ok: r.ok, status: r.status, body: j };
+  }
+
+  // --- WebSocket ---------------------------------------------------------------------
+  let ws = null;
+  let backoff = 250;
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss" : "ws";
+    ws = new WebSocket(`${proto}://${location.host}/ws?client=${encodeURIComponent(CLIENT)}`);
+    ws.binaryType = "arraybuffer";
+    ws.onopen = () => {
+      state.connected = true;
+      backoff = 250;
+      setPill("conn", "ok", "live");
+      if (state.depth) send({ type: "view", depth: true });
+    };
+    ws.onclose = () => {
+      state.connected = false;
+      setPill("conn", "bad", "offline");
+      setTimeout(connect, backoff);
+      backoff = Math.min(backoff * 2, 4000);
+    };
+    ws.onmessage = (ev) => {
+      if (typeof ev.data === "string") onJson(JSON.parse(ev.data));
+      else onFrame(ev.data);
+    };
+  }
+  function send(obj) {
+    if (ws && ws.readyState === 1) ws.send(JSON.stringify(obj));
+  }
+
+  const decoder = new TextDecoder();
+  let decoding = 0;
+  function onFrame(buf) {
+    const n = new DataView(buf).getUint32(0, true);
+    const header = JSON.parse(decoder.decode(new Uint8Array(buf, 4, n)));
+    const blob = new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" });
+    decoding++;
+    createImageBitmap(blob).then((bmp) => {
+      decoding--;
+      // a frame that decoded after a newer one is stale: drop it
+      if (state.header && header.kind === state.header.kind && header.seq < state.header.seq) { bmp.close(); return; }
+      if (state.bitmap) state.bitmap.close();
+      state.bitmap = bmp;
+      state.header = header;
+      state.seq = header.seq;
+      state.frames++;
+      fpsTimes.push(performance.now());
+      requestDraw(true);
+    }).catch(() => { decoding--; });
+  }
+
+  function onJson(m) {
+    switch (m.type) {
+      case "hello":
+        $("robot-name").textContent = m.robot;
+        setScene(m.viser_port);
+        break;
+      case "camera":
+        state.camera = m;
+        resizeCanvas();
+        break;
+      case "plan":
+        state.plan = m;
+        if (state.pinned >= m.K) state.pinned = -1;
+        state.hover = -1;
+        drawColorbar();
+        updateTrajInfo();
+        requestDraw(false);
+        break;
+      case "status":
+        state.status = m;
+        updateStatus();
+        break;
+      case "control":
+        state.control = m;
+        updateControl();
+        break;
+      case "series":
+        addSeries(m.data, m.reset);
+        break;
+      case "health":
+        state.health = m;
+        updateHealth();
+        if (m.holder !== state.control.holder) { state.control.holder = m.holder; updateControl(); }
+        break;
+      case "notice":
+        notify(m.level || "info", m.text);
+        break;
+    }
+  }
+
+  // --- camera + overlay ----------------------------------------------------------------
+  const canvas = $("camera");
+  const ctx = canvas.getContext("2d");
+  let drawPending = false, pendingIsFrame = false;
+  const fpsTimes = [];
+
+  function imageSize() {
+    if (state.camera) return [state.camera.width, state.camera.height];
+    if (state.bitmap) return [state.bitmap.width, state.bitmap.height];
+    return [336, 188];
+  }
+  function resizeCanvas() {
+    const [w, h] = imageSize();
+    if (canvas.width !== w * SCALE || canvas.height !== h * SCALE) {
+      canvas.width = w * SCALE;
+      canvas.height = h * SCALE;
+    }
+  }
+  function requestDraw(isFrame) {
+    pendingIsFrame = pendingIsFrame || isFrame;
+    if (drawPending) return;
+    drawPending = true;
+    requestAnimationFrame(() => {
+      drawPending = false;
+      const wasFrame = pendingIsFrame;
+      pendingIsFrame = false;
+      draw();
+      if (wasFrame && state.header) {
+        paints.push({ seq: state.header.seq, stamp: state.header.stamp, kind: state.header.kind, t: performance.timeOrigin + performance.now() });
+        if (paints.length > 5000) paints.splice(0, paints.length - 5000);
+      }
+    });
+  }
+
+  function draw() {
+    resizeCanvas();
+    if (!state.bitmap) return;
+    $("no-frame").hidden = true;
+    ctx.drawImage(state.bitmap, 0, 0, canvas.width, canvas.height);
+    drawPlan();
+    drawGoal();
+  }
+
+  function strokeRuns(runs) {
+    for (const run of runs) {
+      if (run.length < 2) continue;
+      ctx.moveTo(run[0][0] * SCALE, run[0][1] * SCALE);
+      for (let i = 1; i < run.length; i++) ctx.lineTo(run[i][0] * SCALE, run[i][1] * SCALE);
+    }
+  }
+
+  function drawPlan() {
+    const p = state.plan;
+    if (!p || !p.polylines) return;
+    const span = p.hi - p.lo || 1;
+    ctx.lineJoin = "round";
+    ctx.lineCap = "round";
+    if (state.showAll) {
+      // one path per colour bin: thousands of samples stay cheap
+      const BINS = 32;
+      const bins = Array.from({ length: BINS }, () => []);
+      for (let k = 0; k < p.K; k++) {
+        if (k === p.chosen) continue;
+        const t = p.total[k] === null ? 1 : (p.total[k] - p.lo) / span;
+        bins[Math.max(0, Math.min(BINS - 1, Math.floor(t * BINS)))].push(k);
+      }
+      ctx.globalAlpha = 0.35;
+      ctx.strokeStyle = "#000";
+      ctx.lineWidth = 4;
+      ctx.beginPath();
+      for (let k = 0; k < p.K; k++) if (k !== p.chosen) strokeRuns(p.polylines[k]);
+      ctx.stroke();
+      ctx.globalAlpha = 1;
+      ctx.lineWidth = 2;
+      for (let b = 0; b < BINS; b++) {
+        if (!bins[b].length) continue;
+        const c = viridis((b + 0.5) / BINS);
+        ctx.strokeStyle = `rgb(${c[0]},${c[1]},${c[2]})`;
+        ctx.beginPath();
+        for (const k of bins[b]) strokeRuns(p.polylines[k]);
+        ctx.stroke();
+      }
+    }
+    const sel = state.pinned >= 0 ? state.pinned : state.hover;
+    if (sel >= 0 && sel !== p.chosen && p.polylines[sel]) {
+      ctx.strokeStyle = "#fff";
+      ctx.lineWidth = 5;
+      ctx.beginPath();
+      strokeRuns(p.polylines[sel]);
+      ctx.stroke();
+      const c = viridis(((p.total[sel] ?? p.hi) - p.lo) / span);
+      ctx.strokeStyle = `rgb(${c[0]},${c[1]},${c[2]})`;
+      ctx.lineWidth = 3;
+      ctx.beginPath();
+      strokeRuns(p.polylines[sel]);
+      ctx.stroke();
+    }
+    if (p.polylines[p.chosen]) {
+      ctx.strokeStyle = "#000";
+      ctx.lineWidth = 10;
+      ctx.beginPath();
+      strokeRuns(p.polylines[p.chosen]);
+      ctx.stroke();
+      ctx.strokeStyle = CHOSEN;
+      ctx.lineWidth = 6;
+      ctx.beginPath();
+      strokeRuns(p.polylines[p.chosen]);
+      ctx.stroke();
+    }
+  }
+
+  function drawGoal() {
+    const g = (state.header && state.header.goal_px) || (state.plan && state.plan.goal_px);
+    if (!g) return;
+    const x = g[0] * SCALE, y = g[1] * SCALE;
+    if (x < -50 || y < -50 || x > canvas.width + 50 || y > canvas.height + 50) return;
+    ctx.lineWidth = 5;
+    ctx.strokeStyle = "#fff";
+    ctx.beginPath(); ctx.arc(x, y, 13, 0, 2 * Math.PI); ctx.stroke();
+    ctx.lineWidth = 3;
+    ctx.strokeStyle = GOAL;
+    ctx.beginPath(); ctx.arc(x, y, 13, 0, 2 * Math.PI); ctx.stroke();
+    ctx.beginPath();
+    ctx.moveTo(x - 20, y); ctx.lineTo(x - 6, y); ctx.moveTo(x + 6, y); ctx.lineTo(x + 20, y);
+    ctx.moveTo(x, y - 20); ctx.lineTo(x, y - 6); ctx.moveTo(x, y + 6); ctx.lineTo(x, y + 20);
+    ctx.stroke();
+    ctx.font = "bold 20px system-ui, sans-serif";
+    ctx.fillStyle = "#fff";
+    ctx.strokeStyle = "#000";
+    ctx.lineWidth = 4;
+    ctx.strokeText("goal", x + 16, y - 14);
+    ctx.fillText("goal", x + 16, y - 14);
+  }
+
+  function drawColorbar() {
+    const cb = $("colorbar");
+    const c = cb.getContext("2d");
+    const W = cb.width, H = cb.height;
+    c.clearRect(0, 0, W, H);
+    const x0 = 66, x1 = W - 44, y0 = 4, h = 14;
+    for (let x = x0; x < x1; x++) {
+      const v = viridis((x - x0) / (x1 - x0));
+      c.fillStyle = `rgb(${v[0]},${v[1]},${v[2]})`;
+      c.fillRect(x, y0, 1, h);
+    }
+    c.fillStyle = "#c8d0db";
+    c.font = "11px system-ui, sans-serif";
+    c.textBaseline = "middle";
+    c.fillText("total cost", 2, y0 + h / 2);
+    const p = state.plan;
+    if (!p) return;
+    c.textBaseline = "top";
+    c.fillText(fmt(p.lo, 3), x0, y0 + h + 2);
+    const hiText = fmt(p.hi, 3);
+    c.fillText(hiText, x1 - c.measureText(hiText).width, y0 + h + 2);
+    const tc = p.total[p.chosen];
+    if (tc !== null && tc !== undefined) {
+      const x = x0 + ((tc - p.lo) / (p.hi - p.lo || 1)) * (x1 - x0);
+      c.fillStyle = CHOSEN;
+      c.fillRect(x - 2, y0 - 3, 4, h + 6);
+      const label = `chosen ${fmt(tc, 3)}`;
+      const lw = c.measureText(label).width;
+      const loW = c.measureText(fmt(p.lo, 3)).width, hiW = c.measureText(hiText).width;
+      let lx = Math.max(x0 + loW + 6, Math.min(x - lw / 2, x1 - hiW - 6 - lw));
+      if (lx + lw <= x1 - hiW - 4 && lx >= x0 + loW + 4) c.fillText(label, lx, y0 + h + 2);
+    }
+    c.fillStyle = "#c8d0db";
+    c.textBaseline = "middle";
+    c.fillText(`K=${p.K}`, x1 + 6, y0 + h / 2);
+  }
+
+  function fmt(v, d = 2) {
+    if (v === null || v === undefined || !isFinite(v)) return "—";
+    const a = Math.abs(v);
+    if (a !== 0 && (a < 10 ** -d || a >= 1e5)) return v.toExponential(1);
+    return v.toFixed(d);
+  }
+
+  // which trajectory is under the cursor (image pixel coordinates)
+  function nearestTrajectory(u, v, maxDist) {
+    const p = state.plan;
+    if (!p || !p.polylines) return -1;
+    let best = -1, bestD = maxDist * maxDist;
+    for (let k = 0; k < p.K; k++) {
+      if (!state.showAll && k !== p.chosen) continue;
+      for (const run of p.polylines[k]) {
+        for (let i = 1; i < run.length; i++) {
+          const d = segDist2(u, v, run[i - 1][0], run[i - 1][1], run[i][0], run[i][1]);
+          if (d < bestD || (d === bestD && k === p.chosen)) { bestD = d; best = k; }
+        }
+      }
+    }
+    return best;
+  }
+  function segDist2(px, py, ax, ay, bx, by) {
+    const dx = bx - ax, dy = by - ay;
+    const L = dx * dx + dy * dy;
+    let t = L > 0 ? ((px - ax) * dx + (py - ay) * dy) / L : 0;
+    t = Math.max(0, Math.min(1, t));
+    const x = ax + t * dx - px, y = ay + t * dy - py;
+    return x * x + y * y;
+  }
+  function eventToImage(ev) {
+    const r = canvas.getBoundingClientRect();
+    const [w, h] = imageSize();
+    return [((ev.clientX - r.left) / r.width) * w - 0.5, ((ev.clientY - r.top) / r.height) * h - 0.5];
+  }
+  function trajTable(k) {
+    const p = state.plan;
+    const rows = p.cost_names.map((n, i) => `<tr><td>${esc(n)}</td><td class="v">${fmt(p.costs[k][i], 3)}</td></tr>`).join("");
+    const cmd = p.command0 && p.command0[k] ? `${fmt(p.command0[k][0])} m/s, ${fmt(p.command0[k][1])} rad` : "—";
+    return `<b>#${k}${k === p.chosen ? " (chosen)" : ""}</b> total <b>${fmt(p.total[k], 3)}</b>` +
+      `<table>${rows}<tr><td>max bumpiness</td><td class="v">${fmt(p.bump_max[k], 3)}</td></tr>` +
+      `<tr><td>first command</td><td class="v">${cmd}</td></tr></table>`;
+  }
+  function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
+  function updateTrajInfo() {
+    const el = $("traj-info");
+    if (state.pinned >= 0 && state.plan) { el.innerHTML = "Pinned (Esc to unpin): " + trajTable(state.pinned); el.classList.remove("muted"); }
+    else if (state.plan) { el.innerHTML = `Plan: ${esc(state.plan.model)}, K=${state.plan.K}, H=${state.plan.H}, latency ${fmt(state.plan.latency, 3)} s. Hover a trajectory for its costs; shift-click to pin it.`; el.classList.add("muted"); }
+  }
+
+  canvas.addEventListener("mousemove", (ev) => {
+    const [u, v] = eventToImage(ev);
+    const k = nearestTrajectory(u, v, 6);
+    const tip = $("tooltip");
+    if (k !== state.hover) { state.hover = k; requestDraw(false); }
+    if (k >= 0) {
+      tip.innerHTML = trajTable(k);
+      tip.hidden = false;
+      const wrap = $("camera-wrap").getBoundingClientRect();
+      let x = ev.clientX - wrap.left + 14, y = ev.clientY - wrap.top + 14;
+      if (x + 190 > wrap.width) x -= 210;
+      if (y + 120 > wrap.height) y -= 140;
+      tip.style.left = x + "px";
+      tip.style.top = y + "px";
+    } else tip.hidden = true;
+  });
+  canvas.addEventListener("mouseleave", () => { $("tooltip").hidden = true; state.hover = -1; requestDraw(false); });
+  canvas.addEventListener("click", async (ev) => {
+    const [u, v] = eventToImage(ev);
+    if (ev.shiftKey || ev.altKey) {
+      state.pinned = nearestTrajectory(u, v, 6);
+      updateTrajInfo();
+      requestDraw(false);
+      return;
+    }
+    if (!$("click-goal").checked) return;
+    const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
+    if (r.ok) {
+      const g = r.body.goal;
+      notify("ok", `goal at (${fmt(g.x)}, ${fmt(g.y)}) odom from pixel (${Math.round(u)}, ${Math.round(v)}), depth ${fmt(r.body.source.depth)} m: ${r.body.message}`);
+    }
+  });
+
+  $("depth-toggle").addEventListener("change", (ev) => {
+    state.depth = ev.target.checked;
+    send({ type: "view", depth: state.depth });
+  });
+  $("show-all").addEventListener("change", (ev) => { state.showAll = ev.target.checked; requestDraw(false); });
+
+  // --- status / HUD ----------------------------------------------------------------
+  function setPill(id, cls, text) {
+    const el = $(id);
+    el.className = "pill " + cls;
+    el.textContent = text;
+  }
+  function updateStatus() {
+    const s = state.status;
+    if (!s || !s.connected) return;
+    const mode = $("hud-mode");
+    mode.textContent = s.mode === "estop" ? "E-STOPPED" : s.mode;
+    mode.className = s.mode === "estop" ? "estop-mode" : "";
+    $("estop").classList.toggle("engaged", s.mode === "estop");
+    $("hud-rec").hidden = !s.recording;
+    $("hud-latency").textContent = s.plan_latency ? `${fmt(s.plan_latency * 1000, 0)} ms` : (state.plan ? `${fmt(state.plan.latency * 1000, 0)} ms (last)` : "—");
+    $("hud-bump").textContent = fmt(s.bumpiness, 3);
+    const faults = $("hud-faults");
+    faults.innerHTML = "";
+    for (const f of s.faults) {
+      const span = document.createElement("span");
+      span.className = "fault";
+      span.textContent = f;
+      faults.appendChild(span);
+    }
+    for (const b of document.querySelectorAll("#modes button")) b.classList.toggle("active", b.dataset.mode === s.mode);
+    const c = s.collection || {};
+    $("c-rec").textContent = s.recording ? "● recording" : "no";
+    $("c-episodes").textContent = s.episodes;
+    $("c-duration").textContent = s.recording ? `${fmt(c.duration, 1)} s` : "—";
+    $("c-frames").textContent = s.recording ? c.frames : "—";
+    $("c-disk").textContent = c.disk_bytes === null || c.disk_bytes === undefined ? "n/a (not on this machine)" : bytes(c.disk_bytes) + (c.episode_bytes ? ` (this episode ${bytes(c.episode_bytes)})` : "");
+    $("c-episode").textContent = s.episode || c.episode || "—";
+    updateControl();
+  }
+  function bytes(n) {
+    if (n < 1024) return `${n} B`;
+    if (n < 1024 ** 2) return `${(n / 1024).toFixed(1)} KiB`;
+    if (n < 1024 ** 3) return `${(n / 1024 ** 2).toFixed(1)} MiB`;
+    return `${(n / 1024 ** 3).toFixed(2)} GiB`;
+  }
+  function updateHealth() {
+    const h = state.health;
+    if (!h) return;
+    if (h.agent_age === null) setPill("agent-health", "bad", "agent: no status yet");
+    else if (h.agent_age > 2.5) setPill("agent-health", "bad", `agent: silent ${fmt(h.agent_age, 0)} s`);
+    else if (h.frame_age === null || h.frame_age > 1.0) setPill("agent-health", "warn", "agent: no camera");
+    else setPill("agent-health", "ok", "agent: live");
+  }
+  setInterval(() => {
+    const now = performance.now();
+    while (fpsTimes.length && fpsTimes[0] < now - 2000) fpsTimes.shift();
+    $("hud-fps").textContent = `${(fpsTimes.length / 2).toFixed(1)} Hz #${state.seq}${state.depth ? " depth" : ""}`;
+    if (state.header) $("hud-speed").textContent = `${fmt(state.header.speed)} m/s`;
+  }, 250);
+
+  // --- modes, e-stop ------------------------------------------------------------------
+  for (const b of document.querySelectorAll("#modes button")) {
+    b.addEventListener("click", async () => {
+      const r = await api("/api/mode", { mode: b.dataset.mode });
+      if (r.ok) notify("ok", r.body.message || `mode ${b.dataset.mode}`);
+    });
+  }
+  async function estop() {
+    const r = await api("/api/estop", {}, { quiet: true });
+    if (r.ok) notify("ok", `E-STOP: ${r.body.message}`);
+    else notify("error", `E-STOP NOT CONFIRMED: ${r.body.detail || r.status}`);
+  }
+  $("estop").addEventListener("click", estop);
+  $("release-estop").addEventListener("click", async () => {
+    const r = await api("/api/release", {});
+    if (r.ok) notify("ok", r.body.message);
+  });
+
+  // --- goals -------------------------------------------------------------------------
+  $("goal-send").addEventListener("click", async () => {
+    const x = parseFloat($("goal-x").value), y = parseFloat($("goal-y").value);
+    const frame = $("goal-frame").value;
+    // NaN becomes null in JSON: the server says what is wrong
+    const r = await api("/api/goal", { x, y, frame });
+    if (r.ok) notify("ok", `goal (${fmt(r.body.goal.x)}, ${fmt(r.body.goal.y)}) odom: ${r.body.message}`);
+  });
+
+  // --- teleop -----------------------------------------------------------------------
+  const keys = new Set();
+  const pad = { active: false, x: 0, y: 0 };
+  let gp = { throttle: 0, steer: 0, id: null, estopWas: false };
+  let seq = Math.floor(Date.now() / 1000) % 100000 * 1000; // increases across page reloads
+  let zerosLeft = 0, wasActive = false, takePending = false, lastRefusal = 0;
+  const KEYMAP = { w: [1, 0], arrowup: [1, 0], s: [-1, 0], arrowdown: [-1, 0], a: [0, 1], arrowleft: [0, 1], d: [0, -1], arrowright: [0, -1] };
+
+  function iHold() { return state.control.holder === CLIENT; }
+  function updateControl() {
+    const el = $("control-state");
+    const h = state.control.holder;
+    if (h === CLIENT) { el.textContent = "you are driving (this browser holds control)"; el.className = "mine"; }
+    else if (h) { el.textContent = `watching: control is held by another browser (${h.slice(0, 8)})`; el.className = "other"; }
+    else { el.textContent = "nobody holds control: press a drive key or Take control"; el.className = "muted"; }
+    $("take").disabled = h === CLIENT;
+    $("give").disabled = h !== CLIENT;
+  }
+  $("take").addEventListener("click", async () => {
+    const r = await api("/api/control/take", {});
+    if (r.ok) { state.control.holder = CLIENT; updateControl(); notify("ok", r.body.message || "control taken"); }
+  });
+  $("give").addEventListener("click", async () => {
+    keys.clear();
+    await sendTeleop(0, 0);
+    const r = await api("/api/control/release", {});
+    if (r.ok) { state.control.holder = null; updateControl(); notify("ok", "control released"); }
+  });
+
+  function currentInput() {
+    let th = 0, st = 0, src = "";
+    for (const k of keys) { const m = KEYMAP[k]; if (m) { th += m[0]; st += m[1]; } }
+    if (keys.size) src = "keys";
+    else if (pad.active) { th = -pad.y; st = -pad.x; src = "pad"; }
+    else if (gp.throttle || gp.steer) { th = gp.throttle; st = gp.steer; src = "gamepad"; }
+    th = Math.max(-1, Math.min(1, th));
+    st = Math.max(-1, Math.min(1, st));
+    return { speed: th * parseFloat($("max-speed").value), steering: st * parseFloat($("max-steer").value), src };
+  }
+
+  async function sendTeleop(speed, steering) {
+    if (!iHold()) return;
+    seq += 1;
+    const body = { seq, speed: Math.round(speed * 1000) / 1000, steering: Math.round(steering * 1000) / 1000 };
+    state.teleopSent.push(body);
+    if (state.teleopSent.length > 200) state.teleopSent.shift();
+    const r = await api("/api/teleop", body, { quiet: true });
+    if (!r.ok && performance.now() - lastRefusal > 2000) {
+      lastRefusal = performance.now();
+      notify("error", `teleop: ${r.body.detail || r.status}`);
+    }
+  }
+
+  async function ensureControl() {
+    if (iHold() || takePending) return;
+    if (state.control.holder) {
+      if (performance.now() - lastRefusal > 3000) {
+        lastRefusal = performance.now();
+        notify("error", "another browser holds control: you are watching");
+      }
+      return;
+    }
+    takePending = true;
+    const r = await api("/api/control/take", {});
+    takePending = false;
+    if (r.ok) { state.control.holder = CLIENT; updateControl(); notify("ok", r.body.message || "control taken"); }
+  }
+
+  function teleopTick() {
+    pollGamepad();
+    const cmd = currentInput();
+    const active = cmd.speed !== 0 || cmd.steering !== 0;
+    $("cmd-out").textContent = `cmd ${fmt(cmd.speed)} m/s, ${fmt(cmd.steering)} rad${cmd.src ? " (" + cmd.src + ")" : ""}`;
+    if (active) {
+      ensureControl();
+      if (iHold()) sendTeleop(cmd.speed, cmd.steering);
+      zerosLeft = 3;
+    } else if (wasActive || zerosLeft > 0) {
+      if (iHold()) sendTeleop(0, 0);
+      zerosLeft = Math.max(0, zerosLeft - 1);
+    }
+    wasActive = active;
+    state.lastCommand = cmd;
+  }
+  setInterval(teleopTick, 100);
+
+  function typing(ev) {
+    const t = ev.target;
+    return t && (t.tagName === "INPUT" && t.type !== "checkbox" && t.type !== "range" || t.tagName === "SELECT" || t.tagName === "TEXTAREA");
+  }
+  window.addEventListener("keydown", (ev) => {
+    if (typing(ev)) return;
+    const k = ev.key.toLowerCase();
+    if (ev.code === "Space" || k === " ") {
+      ev.preventDefault();
+      if (!ev.repeat) estop();
+      return;
+    }
+    if (k === "escape") { state.pinned = -1; updateTrajInfo(); requestDraw(false); return; }
+    if (KEYMAP[k]) {
+      ev.preventDefault();
+      if (!keys.has(k)) { keys.add(k); teleopTick(); }
+    }
+  });
+  window.addEventListener("keyup", (ev) => {
+    const k = ev.key.toLowerCase();
+    if (keys.delete(k)) {
+      ev.preventDefault();
+      const cmd = currentInput();
+      if (cmd.speed === 0 && cmd.steering === 0) { sendTeleop(0, 0); zerosLeft = 3; wasActive = false; }
+      else teleopTick();
+    }
+  });
+  window.addEventListener("blur", () => { if (keys.size) { keys.clear(); sendTeleop(0, 0); zerosLeft = 3; } });
+
+  // on-screen joystick
+  const padCanvas = $("pad");
+  const pctx = padCanvas.getContext("2d");
+  function drawPad() {
+    const W = padCanvas.width, R = W / 2;
+    pctx.clearRect(0, 0, W, W);
+    pctx.strokeStyle = "#3a4350";
+    pctx.lineWidth = 1;
+    pctx.beginPath(); pctx.moveTo(R, 8); pctx.lineTo(R, W - 8); pctx.moveTo(8, R); pctx.lineTo(W - 8, R); pctx.stroke();
+    pctx.fillStyle = "#8b95a3";
+    pctx.font = "11px system-ui";
+    pctx.fillText("fwd", R - 9, 18); pctx.fillText("rev", R - 9, W - 10);
+    const x = R + pad.x * (R - 22), y = R + pad.y * (R - 22);
+    pctx.fillStyle = pad.active ? "#4aa3ff" : "#2b5f9e";
+    pctx.beginPath(); pctx.arc(x, y, 20, 0, 2 * Math.PI); pctx.fill();
+  }
+  function padMove(ev) {
+    const r = padCanvas.getBoundingClientRect();
+    let x = ((ev.clientX - r.left) / r.width) * 2 - 1, y = ((ev.clientY - r.top) / r.height) * 2 - 1;
+    const n = Math.hypot(x, y);
+    if (n > 1) { x /= n; y /= n; }
+    pad.x = Math.abs(x) < 0.08 ? 0 : x;
+    pad.y = Math.abs(y) < 0.08 ? 0 : y;
+    drawPad();
+  }
+  padCanvas.addEventListener("pointerdown", (ev) => { pad.active = true; padCanvas.setPointerCapture(ev.pointerId); padMove(ev); teleopTick(); });
+  padCanvas.addEventListener("pointermove", (ev) => { if (pad.active) padMove(ev); });
+  const padUp = () => { if (!pad.active) return; pad.active = false; pad.x = pad.y = 0; drawPad(); sendTeleop(0, 0); zerosLeft = 3; };
+  padCanvas.addEventListener("pointerup", padUp);
+  padCanvas.addEventListener("pointercancel", padUp);
+  drawPad();
+
+  // gamepad (polled; browsers expose it after a button press)
+  function pollGamepad() {
+    const pads = navigator.getGamepads ? navigator.getGamepads() : [];
+    let g = null;
+    for (const p of pads) if (p && p.connected) { g = p; break; }
+    if (!g) {
+      if (gp.id) { gp = { throttle: 0, steer: 0, id: null, estopWas: false }; $("gamepad").textContent = "gamepad disconnected"; }
+      return;
+    }
+    const dz = (v) => (Math.abs(v) < 0.12 ? 0 : v);
+    const steerAxis = g.axes.length >= 4 ? g.axes[2] : g.axes[0];
+    gp.throttle = -dz(g.axes[1] || 0);
+    gp.steer = -dz(steerAxis || 0);
+    const estopNow = !!(g.buttons[1] && g.buttons[1].pressed);
+    if (estopNow && !gp.estopWas) estop();
+    gp.estopWas = estopNow;
+    if (gp.id !== g.id) { gp.id = g.id; }
+    $("gamepad").textContent = `gamepad: ${g.id.slice(0, 40)} (left stick: speed, ${g.axes.length >= 4 ? "right" : "left"} stick: steering, B: e-stop)`;
+  }
+
+  for (const [id, out, d] of [["max-speed", "max-speed-v", 1], ["max-steer", "max-steer-v", 2]]) {
+    $(id).addEventListener("input", () => { $(out).textContent = parseFloat($(id).value).toFixed(d); });
+  }
+
+  // --- collection ------------------------------------------------------------------
+  $("collect-start").addEventListener("click", async () => {
+    const r = await api("/api/collection", { start: true });
+    if (r.ok) notify("ok", `collection: ${r.body.message}`);
+  });
+  $("collect-stop").addEventListener("click", async () => {
+    const r = await api("/api/collection", { start: false });
+    if (r.ok) notify("ok", `collection stopped: ${r.body.message}`);
+  });
+  $("rec-start").addEventListener("click", async () => {
+    const r = await api("/api/recording", { start: true, label: $("collect-label").value });
+    if (r.ok) notify("ok", r.body.message);
+  });
+  $("rec-stop").addEventListener("click", async () => {
+    const r = await api("/api/recording", { start: false });
+    if (r.ok) notify("ok", r.body.message);
+  });
+  $("reset").addEventListener("click", async () => {
+    const raw = $("reset-seed").value.trim();
+    const body = raw === "" ? {} : { world_seed: Number(raw) };
+    const r = await api("/api/reset", body);
+    if (r.ok) notify("ok", r.body.message);
+  });
+
+  // --- plots --------------------------------------------------------------------------
+  const PLOT_WINDOW = 30;
+  const PLOT_COLORS = { zacc: "#4aa3ff", bumpiness: "#e3b341", speed: "#39c27a", cost: "#ff00aa", latency: "#c792ea" };
+  function addSeries(data, reset) {
+    for (const [name, pts] of Object.entries(data || {})) {
+      if (!state.series[name]) continue;
+      if (reset) state.series[name] = [];
+      const s = state.series[name];
+      for (const p of pts) s.push(p);
+      const last = s.length ? s[s.length - 1][0] : 0;
+      let cut = 0;
+      while (cut < s.length && s[cut][0] < last - 120) cut++;
+      if (cut) s.splice(0, cut);
+    }
+    requestPlots();
+  }
+  let plotsPending = false;
+  function requestPlots() {
+    if (plotsPending) return;
+    plotsPending = true;
+    setTimeout(() => { plotsPending = false; drawPlots(); }, 200);
+  }
+  function drawPlots() {
+    let tMax = -Infinity;
+    for (const s of Object.values(state.series)) if (s.length) tMax = Math.max(tMax, s[s.length - 1][0]);
+    if (!isFinite(tMax)) return;
+    for (const [name, s] of Object.entries(state.series)) {
+      const cv = $("plot-" + name);
+      if (!cv) continue;
+      const c = cv.getContext("2d");
+      const W = cv.width, H = cv.height, L = 36, B = 12;
+      c.clearRect(0, 0, W, H);
+      const pts = s.filter((p) => p[0] >= tMax - PLOT_WINDOW);
+      $("v-" + name).textContent = s.length ? fmt(s[s.length - 1][1], 3) : "";
+      c.strokeStyle = "#2e353f";
+      c.lineWidth = 1;
+      c.beginPath(); c.moveTo(L, 2); c.lineTo(L, H - B); c.lineTo(W - 2, H - B); c.stroke();
+      c.fillStyle = "#8b95a3";
+      c.font = "10px system-ui";
+      c.fillText(`-${PLOT_WINDOW}s`, L, H - 1);
+      c.fillText("now", W - 22, H - 1);
+      if (!pts.length) continue;
+      let lo = Infinity, hi = -Infinity;
+      for (const p of pts) { lo = Math.min(lo, p[1]); hi = Math.max(hi, p[1]); }
+      const nonNegative = name !== "zacc" && lo >= 0;
+      if (nonNegative) lo = 0;
+      if (hi - lo < 1e-6) { hi += 0.5; if (!nonNegative) lo -= 0.5; }
+      const pad = (hi - lo) * 0.08;
+      hi += pad;
+      if (!nonNegative) lo -= pad;
+      c.fillText(fmt(hi, 2), 2, 10);
+      c.fillText(fmt(lo, 2), 2, H - B);
+      const X = (t) => L + ((t - (tMax - PLOT_WINDOW)) / PLOT_WINDOW) * (W - L - 2);
+      const Y = (v) => 2 + (1 - (v - lo) / (hi - lo)) * (H - B - 4);
+      c.strokeStyle = PLOT_COLORS[name];
+      c.lineWidth = 1.5;
+      c.beginPath();
+      pts.forEach((p, i) => (i ? c.lineTo(X(p[0]), Y(p[1])) : c.moveTo(X(p[0]), Y(p[1]))));
+      c.stroke();
+    }
+  }
+
+  // --- 3D scene ---------------------------------------------------------------------
+  const sceneWanted = new URLSearchParams(location.search).get("scene") !== "0"; // ?scene=0: no 3D view (bench)
+  function setScene(port) {
+    state.viserPort = port;
+    if (!sceneWanted) port = null;
+    const wrap = $("scene-wrap");
+    const old = wrap.querySelector("iframe");
+    if (!port) { if (old) old.remove(); $("scene-off").hidden = false; return; }
+    const src = `${location.protocol}//${location.hostname}:${port}/`;
+    if (old && old.dataset.src === src) return;
+    if (old) old.remove();
+    const f = document.createElement("iframe");
+    f.src = src;
+    f.dataset.src = src;
+    f.title = "3D scene (viser)";
+    wrap.appendChild(f);
+    $("scene-off").hidden = true;
+  }
+
+  // test and bench hooks
+  state.imageToCanvas = (u, v) => [u * SCALE, v * SCALE];
+  state.canvasPixel = (x, y) => Array.from(ctx.getImageData(Math.round(x), Math.round(y), 1, 1).data);
+
+  updateControl();
+  drawColorbar();
+  connect();
+  setInterval(() => send({ type: "ping", t: Date.now() }), 2000);
+})();
