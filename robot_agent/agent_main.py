@@ -1,0 +1,104 @@
+"""`cropnav agent`: the onboard process, on the simulator by default.
+
+Listens on the wire interface (tcp/127.0.0.1:7447 unless told otherwise),
+publishes every sensor topic and a 2 Hz status, answers mode, e-stop,
+release, goal, reset and recording requests, and drives at 10 Hz in real
+time (``--lockstep``: as fast as the CPU allows, for tests). SIGINT and
+SIGTERM stop the car, close the episode file and the bus, and exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from .agent import Agent, AgentConfig
+from .collect import DEFAULT_DRIVER, _resolve
+from .wire import DEFAULT_ENDPOINT, Bus
+
+log = logging.getLogger("robot_agent.agent_main")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cropnav agent", description=__doc__.split("\n\n")[0])
+    p.add_argument("--world-seed", type=int, default=0, help="the simulated world (default 0)")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
+    p.add_argument("--lockstep", action="store_true", help="run as fast as possible instead of in real time (tests)")
+    p.add_argument("--record-dir", default="recordings",
+                   help="episode files go to RECORD_DIR/<start time>/ (default recordings)")
+    p.add_argument("--deadman", type=float, default=0.5, help="teleop: stop after this long without a valid command, s")
+    p.add_argument("--sensor-timeout", type=float, default=0.5, help="navigate: stop when the camera is this stale, s")
+    p.add_argument("--max-goal-distance", type=float, default=50.0, help="farthest accepted goal from the robot, m")
+    p.add_argument("--episode-seconds", type=float, default=60.0, help="collect mode: longest episode, s")
+    p.add_argument("--episodes-per-world", type=int, default=4,
+                   help="collect mode: episodes from the start pose of one world before the next world (default 4)")
+    p.add_argument("--mode", default="idle", choices=("idle", "collect"), help="mode at start (default idle)")
+    p.add_argument("--seconds", type=float, default=None, help="exit after this many seconds of driving (tests)")
+    p.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    run_dir = Path(args.record_dir) / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    try:
+        driver = _resolve(args.driver)(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
+    except Exception as exc:  # noqa: BLE001 - say why there is no robot
+        print(f"cropnav agent: cannot start the driver {args.driver}: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    agent = None
+    try:
+        with Bus(listen=listen) as bus:
+            config = AgentConfig(
+                world_seed=args.world_seed,
+                record_dir=run_dir,
+                deadman=args.deadman,
+                sensor_timeout=args.sensor_timeout,
+                max_goal_distance=args.max_goal_distance,
+                episode_seconds=args.episode_seconds,
+                episodes_per_world=args.episodes_per_world,
+                wall_stamps=not args.lockstep,
+                write_index=True,
+            )
+            agent = Agent(driver, bus=bus, config=config, clock=time.monotonic)
+            if args.mode != "idle":
+                reply = agent.set_mode(args.mode)
+                if not reply.ok:
+                    print(f"cropnav agent: {reply.message}", file=sys.stderr)
+                    return 1
+            print(f"cropnav agent: {driver.name} world {args.world_seed}, listening on {', '.join(listen)}, "
+                  f"{'lockstep' if args.lockstep else 'real time'}, mode {agent.mode.value}", flush=True)
+            try:
+                agent.run(seconds=args.seconds, realtime=not args.lockstep, stop=stop)
+            finally:
+                agent.close()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        driver.close()
+    print(f"cropnav agent: stopped after {agent.steps if agent else 0} ticks; "
+          f"{len(agent.episodes) if agent else 0} episode(s) in {run_dir}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

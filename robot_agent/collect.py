@@ -1,0 +1,389 @@
+"""`cropnav collect`: headless random-command data collection, faster than real time.
+
+No bus: each worker process runs a lockstep driver (the simulator by default)
+and an :class:`~robot_agent.agent.Agent` in collect mode, which records every
+topic of each episode in-process. Output::
+
+    OUT/episodes/ep_00000.mcap ...   one MCAP episode (ros2 profile) each
+    OUT/index.json                   what was collected (rewritten after every episode)
+    OUT/index.csv                    the same episode table, for a spreadsheet
+
+Episode ``i`` runs in world ``--world-seed + i // --episodes-per-world``:
+the first episode of a world builds it for its seed (the simulator generates
+its course, a few seconds), the next ones in that world reset the car to the
+start pose (milliseconds; fresh sensor noise). Random commands are seeded by
+``(command seed, i)``. A worker always takes a whole world, in order, so an
+episode's data does not depend on ``--jobs``. An episode ends when the car is
+stuck, flipped, collided or off the map (``driver.termination()``), or after
+``--seconds``; the next one starts from a reset. The random commands are
+described in :mod:`robot_agent.random_commands`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import datetime
+import importlib
+import json
+import logging
+import os
+import queue
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from .agent import Agent, AgentConfig, EpisodeSummary
+from .modes import Mode
+from .random_commands import RandomCommandConfig
+from .wire import software_version
+
+__all__ = ["collect", "main", "write_index", "DEFAULT_DRIVER"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DRIVER = "robot_agent.sim:SimDriver"
+INDEX_FORMAT = "cropnav-episodes"
+CSV_FIELDS = ("file", "index", "kind", "world_seed", "duration_s", "sim_seconds", "frames", "messages", "bytes", "ended_by")
+
+
+def write_index(root: Path, episodes: Iterable[EpisodeSummary | dict], *, info: dict[str, Any] | None = None) -> dict:
+    """Write ``root/index.json`` and ``root/index.csv`` for ``episodes``
+    (file paths made relative to ``root``); returns the index."""
+    root = Path(root)
+    rows = []
+    for ep in episodes:
+        d = ep.to_dict() if isinstance(ep, EpisodeSummary) else dict(ep)
+        d["file"] = Path(os.path.relpath(os.path.abspath(d["file"]), os.path.abspath(root))).as_posix()
+        rows.append(d)
+    rows.sort(key=lambda d: (d.get("kind", ""), d["index"]))
+    ended = collections.Counter(d["ended_by"] for d in rows)
+    index = {
+        "format": INDEX_FORMAT,
+        "version": 1,
+        "software_version": software_version(),
+        "written_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        **(info or {}),
+        "count": len(rows),
+        "total_seconds": round(sum(d["duration_s"] for d in rows), 3),
+        "frames": sum(d["frames"] for d in rows),
+        "ended_by": dict(sorted(ended.items())),
+        "episodes": rows,
+    }
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / ".index.json.tmp"
+    tmp.write_text(json.dumps(index, indent=1))
+    os.replace(tmp, root / "index.json")
+    with open(root / ".index.csv.tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(root / ".index.csv.tmp", root / "index.csv")
+    return index
+
+
+def _resolve(factory: str | Callable[..., Any]) -> Callable[..., Any]:
+    if not isinstance(factory, str):
+        return factory
+    module, _, attr = factory.partition(":")
+    if not attr:
+        raise ValueError(f"a driver is given as module:Name, got {factory!r}")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _make_driver(factory: str | Callable[..., Any], world_seed: int) -> Any:
+    return _resolve(factory)(world_seed=world_seed, realtime=False, render=True)
+
+
+def _run_episode(agent: Agent, index: int, report: Callable[[float, float], None]) -> EpisodeSummary:
+    """One collect episode (index ``index``) on ``agent``, stepping in lockstep.
+    ``report(simulated, credit)``: seconds simulated since the last report, and
+    the unused budget of an episode that ended early (for the progress bar)."""
+    agent.collect_next, agent.collect_left = index, 1
+    reply = agent.set_mode(Mode.COLLECT)
+    if not reply.ok:
+        raise RuntimeError(f"cannot collect: {reply.message}")
+    dt = agent.config.dt
+    pending = 0.0
+    done = len(agent.episodes)
+    while agent.mode is Mode.COLLECT:
+        agent.step()
+        pending += dt
+        if pending >= 1.0 - 1e-9:
+            report(pending, 0.0)
+            pending = 0.0
+    if len(agent.episodes) <= done:
+        raise RuntimeError(f"episode {index} left collect mode without a file")
+    summary = agent.episodes[-1]
+    covered = round(summary.sim_seconds / dt) * dt  # steps already counted, reported or pending
+    report(pending, max(0.0, agent.config.episode_seconds - covered))  # a short episode counts as its full share
+    return summary
+
+
+def _worker(factory: Any, world_seed: int, config: AgentConfig, tasks: Any, results: Any, worker: int) -> None:
+    """A collection process: takes episode indices from ``tasks`` until None."""
+    logging.basicConfig(level=logging.WARNING, format=f"worker {worker}: %(levelname)s %(name)s: %(message)s")
+    driver = agent = None
+    try:
+        driver = _make_driver(factory, world_seed)
+        agent = Agent(driver, config=config)
+        results.put(("ready", worker, driver.name, dataclasses.asdict(driver.limits)))
+        while (task := tasks.get()) is not None:
+            for index in task:
+                summary = _run_episode(agent, index, lambda s, c: results.put(("progress", worker, (s, c))))
+                results.put(("episode", worker, summary.to_dict()))
+    except BaseException:  # noqa: BLE001 - report everything to the parent
+        results.put(("error", worker, traceback.format_exc()))
+    finally:
+        try:
+            if agent is not None:
+                agent.close()
+            if driver is not None:
+                driver.close()
+        finally:
+            results.put(("done", worker, None))
+
+
+@dataclasses.dataclass
+class CollectResult:
+    out: Path
+    index: dict
+    wall_seconds: float
+    sim_seconds: float
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else float("inf")
+
+
+def collect(
+    out: str | os.PathLike,
+    *,
+    episodes: int,
+    seconds: float,
+    world_seed: int = 0,
+    episodes_per_world: int = 4,
+    jobs: int = 1,
+    driver: str | Callable[..., Any] = DEFAULT_DRIVER,
+    commands: RandomCommandConfig | None = None,
+    command_seed: int | None = None,
+    progress: bool = True,
+) -> CollectResult:
+    """Collect ``episodes`` episodes of at most ``seconds`` each into ``out``."""
+    if episodes < 1 or seconds <= 0:
+        raise ValueError("need at least one episode of positive length")
+    out = Path(out)
+    ep_dir = out / "episodes"
+    config = AgentConfig(
+        world_seed=world_seed,
+        episodes_per_world=max(1, episodes_per_world),
+        record_dir=ep_dir,
+        episode_seconds=seconds,
+        commands=commands or RandomCommandConfig(),
+        command_seed=command_seed,
+        wall_stamps=False,
+    )
+    k = config.episodes_per_world
+    worlds = [list(range(w, min(w + k, episodes))) for w in range(0, episodes, k)]
+    jobs = max(1, min(jobs, len(worlds)))
+    info: dict[str, Any] = {
+        "world_seed": world_seed,
+        "episodes_per_world": k,
+        "seed_rule": "episode i: world seed world_seed + i // episodes_per_world, from the start pose; "
+        "random commands seeded by (command_seed, i)",
+        "command_seed": world_seed if command_seed is None else command_seed,
+        "episodes_requested": episodes,
+        "seconds": seconds,
+        "dt": config.dt,
+        "jobs": jobs,
+        "driver": driver if isinstance(driver, str) else getattr(driver, "__qualname__", repr(driver)),
+        "commands": dataclasses.asdict(config.commands),
+        "complete": False,
+    }
+    summaries: list[dict] = []
+    t0 = time.perf_counter()
+
+    from tqdm import tqdm
+
+    # The bar counts the episode budget (episodes x seconds): an episode that ends
+    # early counts in full. The postfix says what was really simulated.
+    bar = tqdm(total=episodes * seconds, desc="collect", disable=not progress, dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s budget [{elapsed}<{remaining}{postfix}]")
+    simulated = [0.0]
+
+    def postfix() -> str:
+        elapsed = max(time.perf_counter() - t0, 1e-9)
+        return f"{len(summaries)}/{episodes} episodes, {simulated[0]:.0f} s simulated, {simulated[0] / elapsed:.1f}x real time"
+
+    def on_episode(d: dict, limits: dict | None, name: str | None) -> None:
+        summaries.append(d)
+        if limits is not None:
+            info["limits"] = limits
+            info["driver_name"] = name
+        elapsed = time.perf_counter() - t0
+        info["wall_seconds"] = round(elapsed, 2)
+        write_index(out, summaries, info=info)
+        bar.set_postfix_str(postfix())
+
+    def advance(stepped: float, credit: float) -> None:
+        simulated[0] += stepped
+        bar.set_postfix_str(postfix(), refresh=False)
+        bar.update(stepped + credit)
+
+    try:
+        if jobs == 1:
+            drv = _make_driver(driver, world_seed)
+            agent = Agent(drv, config=config)
+            limits = dataclasses.asdict(drv.limits)
+            try:
+                for i in range(episodes):
+                    summary = _run_episode(agent, i, advance)
+                    on_episode(summary.to_dict(), limits, drv.name)
+            finally:
+                agent.close()
+                drv.close()
+        else:
+            _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode)
+        info["complete"] = True
+    finally:
+        bar.close()
+        wall = time.perf_counter() - t0
+        sim = sum(d["sim_seconds"] for d in summaries)
+        info["wall_seconds"] = round(wall, 2)
+        info["realtime_factor"] = round(sim / wall, 2) if wall > 0 else None
+        index = write_index(out, summaries, info=info)
+    return CollectResult(out=out, index=index, wall_seconds=wall, sim_seconds=sim)
+
+
+def _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode) -> None:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per worker: no inherited GL/zenoh state
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for world in worlds:  # a task is one world's episodes, run in order by one worker
+        tasks.put(world)
+    for _ in range(jobs):
+        tasks.put(None)
+    procs = [ctx.Process(target=_worker, args=(driver, world_seed, config, tasks, results, w), daemon=True) for w in range(jobs)]
+    for p in procs:
+        p.start()
+    limits: dict[int, tuple[str, dict]] = {}
+    done: set[int] = set()
+    errors: list[str] = []
+    try:
+        while len(done) < jobs:
+            try:
+                kind, worker, payload, *rest = results.get(timeout=1.0)
+            except queue.Empty:
+                for w, p in enumerate(procs):
+                    if w not in done and p.exitcode is not None:
+                        done.add(w)
+                        errors.append(f"worker {w} died (exit code {p.exitcode})")
+                continue
+            if kind == "ready":
+                limits[worker] = (payload, rest[0])
+            elif kind == "progress":
+                advance(*payload)
+            elif kind == "episode":
+                name, lim = limits.get(worker, (None, None))
+                on_episode(payload, lim, name)
+            elif kind == "error":
+                errors.append(f"worker {worker}:\n{payload}")
+                break
+            elif kind == "done":
+                done.add(worker)
+    finally:
+        for p in procs:
+            if errors and p.is_alive():
+                p.terminate()
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    if errors:
+        raise RuntimeError("collection failed:\n" + "\n".join(errors))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="cropnav collect",
+        description="Headless random-command data collection in the simulator (lockstep, faster than real time). "
+        "Writes OUT/episodes/ep_NNNNN.mcap and OUT/index.json (+ index.csv).",
+    )
+    parser.add_argument("--episodes", type=int, default=40, help="number of episodes (default 40)")
+    parser.add_argument("--seconds", type=float, default=60.0, help="longest episode, simulated seconds (default 60)")
+    parser.add_argument("--world-seed", type=int, default=0,
+                        help="episode i runs in world WORLD_SEED + i // EPISODES_PER_WORLD (default 0)")
+    parser.add_argument("--episodes-per-world", type=int, default=4,
+                        help="episodes in one world, each from the start pose, before the next world (default 4)")
+    parser.add_argument("--command-seed", type=int, default=None, help="seed of the random commands (default: the world seed)")
+    parser.add_argument("--out", default="data/collect", help="output folder (default data/collect)")
+    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                        help="worker processes, one simulator each (default: min(2, CPUs))")
+    parser.add_argument("--overwrite", action="store_true", help="write into an output folder that already holds episodes")
+    parser.add_argument("--min-speed", type=float, default=RandomCommandConfig.min_speed, help="slowest random speed, m/s")
+    parser.add_argument("--max-speed", type=float, default=None, help="fastest random speed, m/s (default: the car's limit)")
+    parser.add_argument("--reverse-probability", type=float, default=RandomCommandConfig.reverse_probability)
+    parser.add_argument("--stop-probability", type=float, default=RandomCommandConfig.stop_probability)
+    parser.add_argument("--min-hold", type=float, default=RandomCommandConfig.min_hold, help="shortest hold of a command, s")
+    parser.add_argument("--max-hold", type=float, default=RandomCommandConfig.max_hold, help="longest hold of a command, s")
+    parser.add_argument("--heading-gain", type=float, default=RandomCommandConfig.heading_gain,
+                        help="heading guard, rad of steering per rad of heading error (0: pure uniform random)")
+    parser.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+    out = Path(args.out)
+    holds_episodes = (out / "index.json").exists() or any((out / "episodes").glob("*.mcap"))
+    if holds_episodes and not args.overwrite:
+        print(f"cropnav collect: {out} already holds episodes; pass --overwrite or another --out", file=sys.stderr)
+        return 2
+    if args.overwrite:
+        for old in (out / "episodes").glob("ep_*.mcap"):
+            old.unlink()
+    try:
+        commands = RandomCommandConfig(
+            min_speed=args.min_speed,
+            max_speed=args.max_speed,
+            reverse_probability=args.reverse_probability,
+            stop_probability=args.stop_probability,
+            min_hold=args.min_hold,
+            max_hold=args.max_hold,
+            heading_gain=args.heading_gain,
+        )
+        result = collect(
+            out,
+            episodes=args.episodes,
+            seconds=args.seconds,
+            world_seed=args.world_seed,
+            episodes_per_world=args.episodes_per_world,
+            jobs=args.jobs,
+            driver=args.driver,
+            commands=commands,
+            command_seed=args.command_seed,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(f"cropnav collect: interrupted; {out / 'index.json'} lists the episodes finished so far", file=sys.stderr)
+        return 130
+    except (ValueError, RuntimeError, ImportError) as exc:
+        print(f"cropnav collect: {exc}", file=sys.stderr)
+        return 1
+    idx = result.index
+    ended = ", ".join(f"{k} {v}" for k, v in idx["ended_by"].items())
+    size = sum(e["bytes"] for e in idx["episodes"]) / 1e6
+    print(
+        f"collected {idx['count']} episodes, {result.sim_seconds:.0f} sim s ({idx['frames']} frames, {size:.0f} MB) "
+        f"in {result.wall_seconds:.0f} s wall: {result.realtime_factor:.1f}x real time with {idx['jobs']} job(s)\n"
+        f"ended by: {ended}\nindex: {out / 'index.json'}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

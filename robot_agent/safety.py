@@ -1,0 +1,168 @@
+"""Safety rules: the teleop deadman, who may drive, and stale sensors.
+
+Pure and thread-free: every method takes ``now`` (seconds on whatever clock
+the caller uses consistently) so that tests step time by hand.
+
+Teleop rules (:class:`TeleopGate`):
+
+- Only the client that holds control (the one whose request put the agent in
+  teleop) is obeyed; a command from anyone else is rejected and counted.
+- Each command carries a sequence number; one that is not greater than the
+  last accepted one from the same client (a repeat, or an old one arriving
+  late) is rejected and counted. Granting control resets the client's count,
+  so a restarted tool may start again from 0.
+- Malformed (fields missing or not numbers) and non-finite (NaN, inf)
+  commands are rejected and counted. A rejected command never refreshes the
+  deadman.
+- Deadman: the last accepted command is used only while it is fresh. At a
+  tick at time ``now`` that lasts ``tick`` seconds, it is used only if
+  ``now + tick - received <= deadman``: it never stays applied past
+  ``deadman`` seconds after it arrived, whatever the phase between commands
+  and ticks. With no fresh command the car is stopped.
+
+Stale sensors (:class:`SensorWatchdog`): a stream with no reading for more
+than ``timeout`` seconds is stale. The agent stops the car in navigate at the
+first tick that would end more than ``timeout`` after the last camera frame
+(or odometry pose), and holds it stopped until fresh readings come.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Any
+
+from .control import CommandError, validate_command
+from .driver import Command
+
+__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "REASONS"]
+
+log = logging.getLogger(__name__)
+
+EPS = 1e-6
+
+#: Why a teleop command was rejected.
+REASONS = {
+    "malformed": "fields missing or not numbers",
+    "non_finite": "NaN or infinite speed or steering",
+    "old_seq": "sequence number not greater than the last accepted one",
+    "not_controller": "sent by a client that does not hold control",
+    "not_teleop": "the agent is not in teleop mode",
+    "undecodable": "payload that did not decode as a TeleopCommand",
+}
+
+
+class RejectCounter:
+    """Counts rejected commands by reason; logs the first few of each."""
+
+    def __init__(self) -> None:
+        self.by_reason: collections.Counter[str] = collections.Counter()
+
+    def add(self, reason: str, detail: str = "") -> None:
+        self.by_reason[reason] += 1
+        n = self.by_reason[reason]
+        if n <= 5 or n % 1000 == 0:
+            log.warning("rejected a command (%s, %d so far)%s", reason, n, f": {detail}" if detail else "")
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+
+class TeleopGate:
+    """Decides which teleop commands are obeyed, and for how long."""
+
+    def __init__(self, *, deadman: float = 0.5, tick: float = 0.1):
+        if deadman <= 0:
+            raise ValueError(f"the deadman timeout must be positive, got {deadman}")
+        self.deadman = deadman
+        self.tick = tick
+        self.controller = ""
+        self.rejected = RejectCounter()
+        self._last_seq: dict[str, int] = {}
+        self._command: Command | None = None
+        self._received: float | None = None
+
+    def grant(self, client: str) -> None:
+        """``client`` holds control from now on; no command is in force yet."""
+        self.controller = client
+        self._last_seq.pop(client, None)
+        self._command = None
+        self._received = None
+
+    def revoke(self) -> None:
+        self.controller = ""
+        self._command = None
+        self._received = None
+
+    def offer(self, message: Any, *, now: float) -> str | None:
+        """Consider a cropnav_msgs/msg/TeleopCommand received at ``now``.
+        Returns None if accepted, else the reason it was rejected (counted)."""
+        try:
+            client = message.client
+            seq = message.seq
+            speed, steering = message.drive.speed, message.drive.steering_angle
+            if not isinstance(client, str) or isinstance(seq, bool) or not isinstance(seq, int):
+                raise TypeError(f"client {client!r} / seq {seq!r}")
+        except (AttributeError, TypeError) as exc:
+            return self._reject("malformed", str(exc))
+        if not self.controller:
+            return self._reject("not_teleop", f"from {client!r}")
+        if client != self.controller:
+            return self._reject("not_controller", f"from {client!r}, control is with {self.controller!r}")
+        try:
+            command = validate_command(speed, steering)
+        except CommandError as exc:
+            return self._reject(exc.reason, f"from {client!r}: {exc}")
+        last = self._last_seq.get(client)
+        if last is not None and seq <= last:
+            return self._reject("old_seq", f"seq {seq} from {client!r} after {last}")
+        self._last_seq[client] = seq
+        self._command = command
+        self._received = now
+        return None
+
+    def _reject(self, reason: str, detail: str) -> str:
+        self.rejected.add(reason, detail)
+        return reason
+
+    def active(self, now: float) -> bool:
+        """Whether the last accepted command may still be applied for a tick."""
+        return self._received is not None and now + self.tick - self._received <= self.deadman + EPS
+
+    def command(self, now: float) -> Command | None:
+        """The command to apply during the tick starting at ``now``; None = stop."""
+        return self._command if self.active(now) else None
+
+    @property
+    def last_received(self) -> float | None:
+        return self._received
+
+
+class SensorWatchdog:
+    """When each sensor stream last delivered, and whether it is stale."""
+
+    def __init__(self, *, timeout: float = 0.5, streams: tuple[str, ...] = ("camera", "odom")):
+        self.timeout = timeout
+        self._last: dict[str, float | None] = {name: None for name in streams}
+        self._since = 0.0
+
+    def reset(self, now: float) -> None:
+        """Start counting from ``now`` (a stream is stale only ``timeout`` later)."""
+        self._since = now
+        for name in self._last:
+            self._last[name] = None
+
+    def saw(self, stream: str, stamp: float) -> None:
+        prev = self._last.get(stream)
+        self._last[stream] = stamp if prev is None else max(prev, stamp)
+
+    def age(self, stream: str, now: float) -> float:
+        last = self._last.get(stream)
+        return now - (self._since if last is None else last)
+
+    def stale(self, now: float, *, ahead: float = 0.0) -> list[str]:
+        """Names of the streams that are stale at ``now``, or will be within
+        ``ahead`` seconds (the tick about to start: nothing may drive on a
+        reading older than ``timeout``)."""
+        return [name for name in self._last if self.age(name, now) + ahead > self.timeout + EPS]

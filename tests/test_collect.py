@@ -1,0 +1,60 @@
+"""`cropnav collect`: lockstep collection into a folder of episodes and an index."""
+
+import csv
+import json
+
+import pytest
+
+from robot_agent.collect import collect, main
+from robot_agent.wire import LogReader
+
+from fake_driver import StuckAfterOneSecond
+
+
+def _applied(path):
+    return [(m.log_time, m.decode().drive.speed, m.decode().drive.steering_angle)
+            for m in LogReader(path).messages(topics=["raicart/cmd/applied"])]
+
+
+def test_collect_goes_on_after_terminations_and_indexes_every_episode(tmp_path):
+    out = tmp_path / "run"
+    result = collect(out, episodes=3, seconds=3.0, world_seed=20, episodes_per_world=1, driver=StuckAfterOneSecond,
+                     progress=False)
+    index = json.loads((out / "index.json").read_text())
+    assert index == result.index and index["complete"] and index["count"] == 3
+    assert index["ended_by"] == {"stuck": 3}
+    assert [e["file"] for e in index["episodes"]] == [f"episodes/ep_{i:05d}.mcap" for i in range(3)]
+    assert [e["world_seed"] for e in index["episodes"]] == [20, 21, 22]
+    for e in index["episodes"]:
+        log = LogReader(out / e["file"])
+        assert log.duration == pytest.approx(1.0) == pytest.approx(e["duration_s"])
+        assert e["frames"] == 10 and log.end_metadata["ended_by"] == "stuck"
+        assert {"/raicart/camera/color/compressed", "/raicart/imu", "/raicart/odom", "/raicart/cmd/applied",
+                "/raicart/status", "/raicart/tf_static"} <= set(log.topics)
+        for m in log.messages():
+            m.decode()
+    rows = list(csv.DictReader(open(out / "index.csv")))
+    assert [r["ended_by"] for r in rows] == ["stuck"] * 3 and rows[0]["file"] == "episodes/ep_00000.mcap"
+    assert index["limits"]["max_speed"] == 3.0 and index["commands"]["min_hold"] == 0.3
+    assert result.sim_seconds == pytest.approx(3.0)
+
+
+def test_cli_parallel_jobs_give_the_same_episodes_as_one(tmp_path, capsys):
+    one, two = tmp_path / "one", tmp_path / "two"
+    common = ["--episodes", "4", "--episodes-per-world", "2", "--seconds", "1.5", "--world-seed", "5",
+              "--driver", "fake_driver:FakeDriver", "--no-progress"]
+    assert main([*common, "--out", str(one), "--jobs", "1"]) == 0
+    assert main([*common, "--out", str(two), "--jobs", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "collected 4 episodes" in printed and "x real time" in printed
+    a = json.loads((one / "index.json").read_text())
+    b = json.loads((two / "index.json").read_text())
+    assert b["jobs"] == 2 and a["ended_by"] == b["ended_by"] == {"time_limit": 4}
+    assert [e["world_seed"] for e in b["episodes"]] == [5, 5, 6, 6]
+    for ea, eb in zip(a["episodes"], b["episodes"], strict=True):
+        assert ea["file"] == eb["file"] and ea["world_seed"] == eb["world_seed"]
+        assert ea["duration_s"] == pytest.approx(1.5) and eb["duration_s"] == pytest.approx(1.5)
+        assert _applied(one / ea["file"]) == _applied(two / eb["file"])  # seeded per episode, not per worker
+    # the same folder again is refused unless --overwrite
+    assert main([*common, "--out", str(one)]) == 2
+    assert main([*common, "--out", str(one), "--overwrite", "--jobs", "1"]) == 0
