@@ -21,8 +21,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("robot_agent.collect", "headless random-command data collection in the simulator"),
     "dataset": ("planner.dataset", "build a labelled dataset from recorded episodes"),
     "train": ("planner.train", "train Crop-LSTM or a baseline"),
-    "eval": ("planner.evaluate", "offline (Table 1) and closed-loop (Tables 2-3) evaluation"),
     "replay": ("dashboard.replay", "open a log in the dashboard's replay view"),
+}
+
+# cropnav eval NAME -> module
+EVALS: dict[str, tuple[str, str]] = {
+    "offline": ("planner.evaluate", "prediction error of the models on a data set (Table 1)"),
+    "nav": ("robot_agent.eval_nav", "closed-loop point-goal trials in the simulator (Tables 2-3)"),
 }
 
 # cropnav bench NAME -> module
@@ -54,7 +59,6 @@ def _run(module: str, argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     commands = _available(COMMANDS)
-    benches = _available(BENCHES)
     parser = argparse.ArgumentParser(
         prog="cropnav",
         description="Learn an off-road car's dynamics from cropped image features and drive it safely.",
@@ -63,20 +67,26 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in commands.items():
         sub.add_parser(name, help=help_, add_help=False)
-    bench = sub.add_parser("bench", help="benchmarks that print their figures", add_help=False)
-    bench_help = "\n".join(f"  {n:10s} {h}" for n, (_, h) in benches.items())
+    groups = {
+        "eval": (_available(EVALS), "evaluations that print their tables"),
+        "bench": (_available(BENCHES), "benchmarks that print their figures"),
+    }
+    for name, (members, help_) in groups.items():
+        if members:
+            sub.add_parser(name, help=help_, add_help=False)
 
-    args, rest = parser.parse_known_args(argv[:1])
+    args, _ = parser.parse_known_args(argv[:1])
     rest = argv[1:]
     if args.command is None:
         parser.print_help()
         return 0 if not argv else 2
-    if args.command == "bench":
-        if not rest or rest[0] in ("-h", "--help") or rest[0] not in benches:
-            print(f"usage: cropnav bench NAME [options]\n\nbenchmarks:\n{bench_help}")
+    if args.command in groups:
+        members = groups[args.command][0]
+        listing = "\n".join(f"  {n:10s} {h}" for n, (_, h) in members.items())
+        if not rest or rest[0] in ("-h", "--help") or rest[0] not in members:
+            print(f"usage: cropnav {args.command} NAME [options]\n\n{args.command}:\n{listing}")
             return 0 if (not rest or rest[0] in ("-h", "--help")) else 2
-        return _run(benches[rest[0]][0], rest[1:])
-    del bench
+        return _run(members[rest[0]][0], rest[1:])
     return _run(commands[args.command][0], rest)
 
 
