@@ -37,6 +37,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "terrain": ("robot_agent.sim.terrain_check", "z-acceleration variance per terrain type"),
     "plan": ("planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
     "dashboard": ("dashboard.bench", "frame publication to browser paint latency"),
+    "replay": ("dashboard.bench_replay", "opening and seeking a 10-minute log"),
 }
 
 
