@@ -37,6 +37,9 @@
   }
 
   const $ = (id) => document.getElementById(id);
+  // replay mode (dashboard/replay.py serves this page with <body class="replay">):
+  // no WebSocket; static/replay.js feeds the same handlers with logged messages
+  const REPLAY = document.body.classList.contains("replay");
   const state = {
     client: CLIENT,
     connected: false,
@@ -58,6 +61,8 @@
     lastCommand: { speed: 0, steering: 0 },
     viserPort: null,
     notices: [],
+    replay: REPLAY,
+    drawHooks: [], // extra overlay painters (ctx, SCALE), called after the plan and goal
   };
   const paints = []; // {seq, stamp, kind, t}: wall-clock ms of each paint, for tests and the bench
   window.__paints = paints;
@@ -227,6 +232,7 @@
     ctx.drawImage(state.bitmap, 0, 0, canvas.width, canvas.height);
     drawPlan();
     drawGoal();
+    for (const f of state.drawHooks) f(ctx, SCALE);
   }
 
   function strokeRuns(runs) {
@@ -433,6 +439,7 @@
       requestDraw(false);
       return;
     }
+    if (REPLAY) { if (state.onReplayClick) state.onReplayClick(u, v, ev); return; }
     if (!$("click-goal").checked) return;
     const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
     if (r.ok) {
@@ -620,7 +627,7 @@
     return t && (t.tagName === "INPUT" && t.type !== "checkbox" && t.type !== "range" || t.tagName === "SELECT" || t.tagName === "TEXTAREA");
   }
   window.addEventListener("keydown", (ev) => {
-    if (typing(ev)) return;
+    if (REPLAY || typing(ev)) return; // replay.js has its own keys
     const k = ev.key.toLowerCase();
     if (ev.code === "Space" || k === " ") {
       ev.preventDefault();
@@ -809,8 +816,11 @@
   state.imageToCanvas = (u, v) => [u * SCALE, v * SCALE];
   state.canvasPixel = (x, y) => Array.from(ctx.getImageData(Math.round(x), Math.round(y), 1, 1).data);
 
+  // the handlers replay.js drives
+  window.__cropnav = { onJson, onFrame, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene };
+
   updateControl();
   drawColorbar();
-  connect();
+  if (!REPLAY) connect();
   setInterval(() => send({ type: "ping", t: Date.now() }), 2000);
 })();

@@ -1,0 +1,914 @@
+"""`cropnav replay LOG_OR_FOLDER`: the dashboard's page over recorded logs.
+
+No Zenoh bus: the replay reads files only. The page is the live dashboard's
+(static/index.html, app.js) with ``<body class="replay">``: app.js then opens
+no WebSocket, and static/replay.js drives it: it asks the server for the frame
+at a log time (``GET /api/replay/frame?t=``), which answers with the same
+binary frame message the live stream sends, its JSON header carrying the
+latest plan, status and camera at that time, the path actually driven in the
+next 3 s (projected into the image, the paper's Fig. 7) and the actual
+bumpiness beside the plan's predicted. Play, pause, step and speed live in
+the browser, which asks for frames by time ("as fast as possible" asks for
+the next frame as soon as the previous one is painted).
+
+Only files listed by the library (``*.mcap`` under the folder given on the
+command line) can be opened from the page, and only model files listed by
+``/api/replay/models`` can be run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import math
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from planner.geometry import CameraModel
+from robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
+
+from .live import DEPTH_VIEW_MAX, encode_frame
+from .logs import LogError, LogLibrary, LogSession
+from .overlay import CHOSEN_RGB, cost_colors, plan_payload, project_polyline
+from .requests import valid_client
+from .server import LOOPBACK_HOSTS, STATIC_DIR, _is_loopback, _validation_message
+
+__all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
+
+FUTURE_SECONDS = 3.0  # the actual path drawn ahead of the frame (the paper's horizon)
+MAX_CLIP_FRAMES = 1200
+MAX_SAMPLES = 1024
+MAX_SESSIONS = 8  # open logs (one per page) kept at once
+SHIPPED_MODELS = ("crop_lstm", "badgr_modified")
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "planner" / "weights"
+
+
+# --- request bodies ---------------------------------------------------------------------
+
+
+class OpenBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=1000)
+
+
+class PredictBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    t: float = Field(allow_inf_nan=False)
+    model: str = Field(min_length=1, max_length=200)
+    commands: list[list[float]] | list[list[list[float]]] | None = None
+    samples: int = Field(default=0, ge=0, le=MAX_SAMPLES)
+    logged: bool = True  # include the command sequence the log says was applied
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    max_speed: float = Field(default=2.0, gt=0, le=5.0, allow_inf_nan=False)
+    max_steering: float = Field(default=0.4, gt=0, le=1.0, allow_inf_nan=False)
+
+
+# --- models ---------------------------------------------------------------------------
+
+
+class ModelStore:
+    """The models 'predict here' may run: the shipped ones (planner/weights/),
+    files given with --model, and *.pt files in the log folder. The page names
+    one by its id; nothing else is ever loaded."""
+
+    def __init__(self, *, extra: list[str | os.PathLike] = (), folders: list[Path] = (), weights_dir: Path = WEIGHTS_DIR):
+        self.weights_dir = Path(weights_dir)
+        given = [Path(p).resolve() for p in extra]
+        self.extra = [p for p in given if not p.is_dir()]
+        self.folders = [Path(f) for f in folders] + [p for p in given if p.is_dir()]
+        self._cache: dict[str, tuple[float, Any]] = {}
+        self.lock = threading.Lock()
+
+    def entries(self) -> list[dict[str, Any]]:
+        out = []
+        for name in SHIPPED_MODELS:
+            p = self.weights_dir / f"{name}.pt"
+            out.append({"id": name, "label": f"{name} (shipped)", "path": str(p), "available": p.is_file()})
+        seen = {str(self.weights_dir / f"{n}.pt") for n in SHIPPED_MODELS}
+        files = list(self.extra)
+        for folder in self.folders:
+            with contextlib.suppress(OSError):
+                files.extend(sorted(folder.rglob("*.pt")))
+        for p in files:
+            if str(p) in seen:
+                continue
+            seen.add(str(p))
+            out.append({"id": str(p), "label": f"{p.parent.name}/{p.name}", "path": str(p), "available": p.is_file()})
+        return out
+
+    def load(self, model_id: str) -> Any:
+        entry = next((e for e in self.entries() if e["id"] == model_id), None)
+        if entry is None:
+            raise LookupError(f"unknown model {model_id!r}: choose one of /api/replay/models")
+        if not entry["available"]:
+            raise LookupError(f"model {model_id!r} has no weights file yet ({entry['path']})")
+        path = entry["path"]
+        mtime = os.stat(path).st_mtime
+        with self.lock:
+            cached = self._cache.get(path)
+            if cached is not None and cached[0] == mtime:
+                return cached[1]
+            try:
+                model = _load_model_or_checkpoint(path)
+            except Exception as exc:  # noqa: BLE001
+                raise LookupError(f"cannot load model {entry['label']}: {type(exc).__name__}: {exc}") from None
+            self._cache[path] = (mtime, model)
+            return model
+
+
+def _load_model_or_checkpoint(path: str) -> Any:
+    """A model file (planner.models.save_model) or a training checkpoint
+    (planner.train.save_checkpoint: the model under "model"), in eval mode."""
+    import torch
+
+    from planner.models import model_from_dict
+
+    d = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(d, dict) and d.get("format") != "cropnav-model" and isinstance(d.get("model"), dict):
+        d = d["model"]
+    return model_from_dict(d).eval()
+
+
+# --- what a frame at time t shows -------------------------------------------------------
+
+
+def _r(v: float, d: int = 4) -> float | None:
+    v = float(v)
+    return round(v, d) if math.isfinite(v) else None
+
+
+def status_payload(s: Any) -> dict[str, Any]:
+    """The live dashboard's status message, from a logged AgentStatus."""
+    return {
+        "type": "status",
+        "connected": True,
+        "stamp": stamp_seconds(s.header.stamp),
+        "robot": s.robot,
+        "mode": s.mode,
+        "speed": _r(s.speed),
+        "pose": [_r(s.pose.position.x), _r(s.pose.position.y), _r(s.pose.position.z)],
+        "last_command": {"speed": _r(s.last_command.speed), "steering": _r(s.last_command.steering_angle)},
+        "faults": list(s.faults),
+        "recording": bool(s.recording),
+        "episode": s.episode,
+        "rejected_commands": int(s.rejected_commands),
+        "controller": s.controller,
+        "has_goal": bool(s.has_goal),
+        "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
+        "bumpiness": _r(s.bumpiness),
+        "plan_latency": _r(s.plan_latency),
+        "world_seed": int(s.world_seed),
+        "episodes": int(s.episodes),
+        "collection": {"recording": bool(s.recording), "episode": s.episode, "duration": 0.0, "frames": 0, "episodes": int(s.episodes),
+                       "disk_bytes": None, "episode_bytes": None},
+    }
+
+
+def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
+    if cam is None:
+        return None
+    return {"type": "camera", "width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+            "frame_id": cam.frame_id}
+
+
+class Replay:
+    """The open log plus what the page needs from it at a time t."""
+
+    def __init__(self, session: LogSession, name: str):
+        self.session = session
+        self.name = name
+        self._camera: tuple[tuple[int, int], CameraModel] | None = None
+        self._plans: dict[int, dict[str, Any]] = {}
+        self.lock = threading.Lock()
+        # what the 3D scene reads (the LiveState interface it uses), when there is one
+        self.view = SceneView(self)
+        self.scene_enabled = False
+
+    def camera_at(self, t: float) -> CameraModel | None:
+        s = self.session
+        i, j = s.index_at("info", t), s.index_at("tf", t)
+        if i < 0:
+            i = 0 if s.count("info") else -1
+        if j < 0:
+            j = 0 if s.count("tf") else -1
+        if i < 0 or j < 0:
+            return None
+        key = (i, j)
+        if self._camera is not None and self._camera[0] == key:
+            return self._camera[1]
+        try:
+            cam = camera_model_from_info(s.decode("info", i), s.decode("tf", j))
+        except Exception:  # noqa: BLE001 - a log without a usable camera model draws no overlay
+            return None
+        if self._camera is not None and _same_camera(self._camera[1], cam):
+            cam = self._camera[1]
+        self._camera = (key, cam)
+        return cam
+
+    def plan_at(self, t: float, cam: CameraModel | None) -> tuple[int, Any, dict[str, Any] | None]:
+        s = self.session
+        i = s.index_at("plan", t)
+        if i < 0:
+            return -1, None, None
+        try:
+            view = plan_view(s.decode("plan", i))
+        except ValueError:
+            return i, None, None
+        key = (i, id(cam))
+        cached = self._plans.get(key)
+        if cached is None:
+            cached = plan_payload(view, cam)
+            cached["index"] = i
+            if len(self._plans) > 16:
+                self._plans.clear()
+            self._plans[key] = cached
+        return i, view, cached
+
+    def frame(self, t: float, *, seq: int, have_plan: int = -2, depth: bool = False, future: bool = True) -> bytes:
+        """The binary frame message for log time t (the latest colour frame at t)."""
+        s = self.session
+        t = min(max(t, s.start_time), s.end_time)
+        fi = s.index_at("color", t)
+        if fi < 0:
+            fi = 0
+        t_frame = s.frame_time(fi)
+        color = s.decode("color", fi)
+        cam = self.camera_at(t)
+        pose = s.pose_at(t)
+        speed = 0.0
+        if pose is not None:
+            v = pose[2].twist.twist.linear
+            speed = math.copysign(math.hypot(v.x, v.y), v.x) if math.isfinite(v.x) else 0.0
+        status_i = s.index_at("status", t)
+        status = s.decode("status", status_i) if status_i >= 0 else None
+        plan_i, view, plan_json = self.plan_at(t, cam)
+        extras: dict[str, Any] = {
+            "t": t,
+            "t_frame": t_frame,
+            "index": fi,
+            "frames": s.count("color"),
+            "camera": camera_json(cam),
+            "status": status_payload(status) if status is not None else None,
+            "plan_index": plan_i,
+            "plan": plan_json if plan_i != have_plan else None,
+        }
+        # the truth needs the log after t: a damaged chunk there costs only the truth
+        if future:
+            try:
+                extras["future"] = self.future_json(t, cam)
+            except Exception as exc:  # noqa: BLE001
+                extras["future"] = {"seconds": FUTURE_SECONDS, "times": [], "points": [], "runs": [], "complete": False,
+                                    "error": f"{type(exc).__name__}: {exc}"}
+        if view is not None:
+            try:
+                extras["truth"] = self.plan_truth(view)
+            except Exception as exc:  # noqa: BLE001
+                extras["truth"] = None
+                extras["truth_error"] = f"{type(exc).__name__}: {exc}"
+        goal_px = None
+        if status is not None and status.has_goal and cam is not None and pose is not None:
+            R, p, _ = pose
+            g = R.T @ (np.array([status.goal.x, status.goal.y, status.goal.z]) - p)
+            uv, ok = cam.project_base(g.reshape(1, 3))
+            if ok[0] and np.all(np.isfinite(uv)):
+                goal_px = np.round(np.clip(uv[0], -1e4, 1e4), 1).tolist()
+        header = {
+            "type": "frame",
+            "kind": "depth" if depth else "color",
+            "seq": int(seq),
+            "stamp": stamp_seconds(color.header.stamp),
+            "recv": time.time(),
+            "format": str(color.format),
+            "speed": round(speed, 3),
+            "goal_px": goal_px,
+            "replay": extras,
+        }
+        if depth:
+            di = s.index_at("depth", t_frame)
+            jpeg = self.depth_jpeg(di) if di >= 0 else None
+            if jpeg is None:
+                header["kind"] = "color"
+                jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
+            else:
+                header["depth_max"] = DEPTH_VIEW_MAX
+        else:
+            jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
+        if self.scene_enabled:
+            self.view.update(t, fi, jpeg if not depth else np.asarray(color.data, dtype=np.uint8).tobytes(), cam, pose, view, status)
+        return encode_frame(_sanitize_header(header), jpeg)
+
+    def depth_jpeg(self, di: int) -> bytes | None:
+        depth = decode_depth(self.session.decode("depth", di))
+        valid = depth > 0
+        scaled = np.clip(depth / DEPTH_VIEW_MAX, 0.0, 1.0)
+        gray = np.where(valid, 255 - scaled * 255, 0).astype(np.uint8)
+        bgr = cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO)
+        bgr[~valid] = (40, 20, 20)
+        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        return jpeg.tobytes() if ok else None
+
+    def future_json(self, t: float, cam: CameraModel | None) -> dict[str, Any]:
+        fut = self.session.future_path(t, horizon=FUTURE_SECONDS)
+        self.view.future_odom = fut["odom"]
+        pts = fut["points"]
+        runs = project_polyline(cam, pts) if cam is not None and len(pts) else []
+        return {
+            "seconds": FUTURE_SECONDS,
+            "times": np.round(fut["times"], 3).tolist(),
+            "points": np.round(pts, 3).tolist(),
+            "runs": runs,
+            "complete": bool(len(fut["times"]) and fut["times"][-1] >= FUTURE_SECONDS - 0.1),
+        }
+
+    def plan_truth(self, view: Any) -> dict[str, Any]:
+        """The logged plan against what happened after it: the actual position at
+        each of its steps (odometry, base_link at the plan's time), the chosen
+        trajectory's error, and the actual bumpiness beside the predicted."""
+        s = self.session
+        H = int(view.positions.shape[1])
+        dt = float(view.dt) if view.dt > 0 else 0.3
+        t_plan = view.stamp
+        actual, valid = s.future_at_steps(t_plan, dt, H)
+        times, bump = s.actual_bumpiness(t_plan, dt, H)
+        k = int(view.chosen)
+        pred = view.positions[k] if 0 <= k < view.positions.shape[0] else None
+        err = None
+        if pred is not None and valid.any():
+            d = np.linalg.norm(pred[valid, :2] - actual[valid, :2], axis=1)
+            err = {"ade": _r(d.mean()), "fde": _r(d[-1]), "steps": int(valid.sum())}
+        pb = view.bumpiness[k] if view.bumpiness.size and 0 <= k < view.bumpiness.shape[0] else np.full(H, np.nan)
+        return {
+            "t_plan": t_plan,
+            "dt": dt,
+            "times": np.round(times, 3).tolist(),
+            "actual_positions": [[_r(c, 3) for c in row] if v else None for row, v in zip(actual.tolist(), valid)],
+            "chosen_error": err,
+            "bump_actual": [_r(b) for b in bump],
+            "bump_predicted": [_r(b) for b in np.asarray(pb, float)],
+        }
+
+    # --- predict here -----------------------------------------------------------------
+
+    def predict(self, model: Any, body: PredictBody) -> dict[str, Any]:
+        import torch
+
+        from planner.labels import make_state
+
+        s = self.session
+        if not (s.start_time - 1e-6 <= body.t <= s.end_time + 1e-6):
+            raise ValueError(f"t = {body.t:.3f} is outside the log ({s.start_time:.3f} .. {s.end_time:.3f})")
+        fi = s.index_at("color", body.t)
+        if fi < 0:
+            raise ValueError("no camera frame at or before that time")
+        t_frame = s.frame_time(fi)
+        di = s.index_at("depth", t_frame)
+        if di < 0:
+            raise ValueError("no depth image at that time: the models need RGB-D")
+        pose = s.pose_at(t_frame)
+        if pose is None:
+            raise ValueError("no odometry at that time: the models need the robot's state")
+        cam = self.camera_at(t_frame)
+        if cam is None:
+            raise ValueError("no camera model (camera_info + tf_static) in the log")
+        rgb = decode_color(s.decode("color", fi))
+        depth = decode_depth(s.decode("depth", di))
+        odom = pose[2]
+        lin, ang, q = odom.twist.twist.linear, odom.twist.twist.angular, odom.pose.pose.orientation
+        state = make_state(linear_velocity=np.array([lin.x, lin.y, lin.z]), angular_velocity=np.array([ang.x, ang.y, ang.z]),
+                           quat=np.array([q.x, q.y, q.z, q.w]))
+        H = int(model.config.horizon)
+        dt = float(model.config.dt)
+        seqs, sources = [], []
+        if body.logged:
+            logged = self.logged_commands(t_frame, dt, H)
+            if logged is not None:
+                seqs.append(logged)
+                sources.append("logged")
+        for seq in _typed_sequences(body.commands, H):
+            seqs.append(seq)
+            sources.append("typed")
+        if body.samples:
+            rng = np.random.default_rng(body.seed)
+            hold = rng.integers(1, 5, size=(body.samples, H))
+            for k in range(body.samples):
+                speed = rng.uniform(0.5 if body.max_speed > 0.5 else 0.0, body.max_speed, H)
+                steer = rng.uniform(-body.max_steering, body.max_steering, H)
+                # hold each value a random number of steps, as the sampler does
+                out = np.empty((H, 2))
+                h = 0
+                while h < H:
+                    n = int(hold[k, h])
+                    out[h : h + n] = (speed[h], steer[h])
+                    h += n
+                seqs.append(out)
+                sources.append("sampled")
+        if not seqs:
+            raise ValueError("no command sequences: type some, ask for samples, or keep 'logged'")
+        actions = torch.tensor(np.stack(seqs), dtype=torch.float32)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            image = model.prepare_image(rgb, depth)
+            st = torch.tensor(state, dtype=torch.float32)[None].to(image.device)
+            enc = model.encode(image, st)
+            pred = model.rollout(enc, actions.to(image.device))
+        latency = time.perf_counter() - t0
+        P = pred.positions.cpu().numpy().astype(np.float64)  # (K, H, 3) base_link at t_frame
+        bump = pred.bump.cpu().numpy().astype(np.float64)
+        actual, valid = s.future_at_steps(t_frame, dt, H)
+        _, bump_actual = s.actual_bumpiness(t_frame, dt, H)
+        K = P.shape[0]
+        ade = np.full(K, np.nan)
+        fde = np.full(K, np.nan)
+        if valid.any():
+            d = np.linalg.norm(P[:, valid, :2] - actual[None, valid, :2], axis=2)
+            ade, fde = d.mean(axis=1), d[:, -1]
+        polylines = [project_polyline(cam, P[k]) for k in range(K)]
+        best = int(np.nanargmin(ade)) if np.isfinite(ade).any() else -1
+        return {
+            "t": body.t,
+            "t_frame": t_frame,
+            "index": fi,
+            "model": getattr(model, "name", "model"),
+            "K": K,
+            "H": H,
+            "dt": dt,
+            "latency": round(latency, 4),
+            "sources": sources,
+            "commands": np.round(actions.numpy(), 3).tolist(),
+            "positions": np.round(P, 3).tolist(),
+            "bump": np.round(bump, 4).tolist(),
+            "polylines": polylines,
+            "ade": [_r(x) for x in ade],
+            "fde": [_r(x) for x in fde],
+            "best": best,
+            "actual": {
+                "positions": [[_r(c, 3) for c in row] if v else None for row, v in zip(actual.tolist(), valid)],
+                "steps": int(valid.sum()),
+                "bump": [_r(b) for b in bump_actual],
+            },
+        }
+
+    def logged_commands(self, t: float, dt: float, H: int) -> np.ndarray | None:
+        s = self.session
+        if not s.count("cmd"):
+            return None
+        out = np.zeros((H, 2))
+        for h in range(H):
+            i = s.index_at("cmd", t + dt * h)
+            if i < 0:
+                return None
+            m = s.decode_cheap("cmd", i)
+            out[h] = (m.drive.speed, m.drive.steering_angle)
+        return out
+
+    # --- export ------------------------------------------------------------------------
+
+    def render(self, t: float, *, scale: int = 2, future: bool = True) -> np.ndarray:
+        """The annotated camera view at t as a BGR image (plan, actual path, text)."""
+        s = self.session
+        fi = max(s.index_at("color", t), 0)
+        bgr = cv2.imdecode(np.asarray(s.decode("color", fi).data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        img = cv2.resize(bgr, (bgr.shape[1] * scale, bgr.shape[0] * scale), interpolation=cv2.INTER_LINEAR)
+        cam = self.camera_at(t)
+        _, view, payload = self.plan_at(t, cam)
+        if payload is not None and cam is not None:
+            colors = cost_colors(np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"])
+            for k, runs in enumerate(payload["polylines"]):
+                if k == payload["chosen"]:
+                    continue
+                for run in runs:
+                    if len(run) >= 2:
+                        pts = (np.asarray(run) * scale).astype(np.int32)
+                        cv2.polylines(img, [pts], False, tuple(int(c) for c in colors[k][::-1]), 1, cv2.LINE_AA)
+            for run in payload["polylines"][payload["chosen"]] if 0 <= payload["chosen"] < len(payload["polylines"]) else []:
+                if len(run) >= 2:
+                    pts = (np.asarray(run) * scale).astype(np.int32)
+                    cv2.polylines(img, [pts], False, (0, 0, 0), 6, cv2.LINE_AA)
+                    cv2.polylines(img, [pts], False, CHOSEN_RGB[::-1], 3, cv2.LINE_AA)
+        if future and cam is not None:
+            for run in self.future_json(t, cam)["runs"]:
+                if len(run) >= 2:
+                    pts = (np.asarray(run) * scale).astype(np.int32)
+                    cv2.polylines(img, [pts], False, (0, 0, 0), 6, cv2.LINE_AA)
+                    cv2.polylines(img, [pts], False, (255, 255, 0), 3, cv2.LINE_AA)
+        text = f"t {t - s.start_time:7.2f} s  frame {fi}"
+        cv2.putText(img, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        return img
+
+    def clip(self, start: float, end: float, fmt: str, *, fps: float = 10.0, scale: int = 2) -> tuple[bytes, int]:
+        s = self.session
+        times = s.times("color")
+        sel = times[(times >= start - 1e-9) & (times <= end + 1e-9)]
+        if len(sel) == 0:
+            raise ValueError(f"no frames between {start:.3f} and {end:.3f}")
+        if len(sel) > MAX_CLIP_FRAMES:
+            raise ValueError(f"{len(sel)} frames: a clip holds at most {MAX_CLIP_FRAMES}; choose a shorter span")
+        frames = [self.render(float(t), scale=scale) for t in sel]
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / f"clip.{fmt}"
+            if fmt == "mp4":
+                h, w = frames[0].shape[:2]
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                if not writer.isOpened():
+                    raise RuntimeError("OpenCV cannot write MP4 here")
+                for f in frames:
+                    writer.write(f)
+                writer.release()
+            else:
+                from PIL import Image
+
+                images = [Image.fromarray(cv2.cvtColor(f, cv2.COLOR_BGR2RGB)) for f in frames]
+                images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False)
+            return path.read_bytes(), len(frames)
+
+
+def _same_camera(a: CameraModel, b: CameraModel) -> bool:
+    return a.width == b.width and a.height == b.height and np.allclose(a.K, b.K) and np.allclose(a.T_base_camera, b.T_base_camera)
+
+
+def _sanitize_header(h: Any) -> Any:
+    if isinstance(h, float):
+        return h if math.isfinite(h) else None
+    if isinstance(h, dict):
+        return {k: _sanitize_header(v) for k, v in h.items()}
+    if isinstance(h, (list, tuple)):
+        return [_sanitize_header(v) for v in h]
+    return h
+
+
+def _typed_sequences(commands: Any, H: int) -> list[np.ndarray]:
+    """Typed commands: one sequence [[speed, steer], ...] or several; each padded
+    to H by holding its last command (at most H are used)."""
+    if not commands:
+        return []
+    seqs = commands if isinstance(commands[0][0], list) else [commands]
+    if len(seqs) > 64:
+        raise ValueError("at most 64 typed command sequences")
+    out = []
+    for si, seq in enumerate(seqs):
+        if not seq:
+            raise ValueError(f"command sequence {si} is empty")
+        arr = np.asarray(seq, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != 2:
+            raise ValueError(f"command sequence {si}: each command is [speed m/s, steering rad]")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"command sequence {si}: commands must be finite")
+        if np.any(np.abs(arr[:, 0]) > 5.0) or np.any(np.abs(arr[:, 1]) > 1.0):
+            raise ValueError(f"command sequence {si}: speed must be within ±5 m/s and steering within ±1 rad")
+        arr = arr[:H]
+        if len(arr) < H:
+            arr = np.concatenate([arr, np.repeat(arr[-1:], H - len(arr), axis=0)])
+        out.append(arr)
+    return out
+
+
+class SceneView:
+    """What dashboard.scene.Scene reads from a LiveState, kept at the replayed time."""
+
+    def __init__(self, replay: Replay):
+        self.replay = replay
+        self.lock = threading.RLock()
+        self.camera: CameraModel | None = None
+        self.path: list[list[float]] = []
+        self.plan = None
+        self.status = None
+        self.depth_msg = None
+        self.frame_jpeg: bytes | None = None
+        self.future_odom: np.ndarray | None = None  # the driven path after t, in odom (cyan in the scene)
+        self._pose = None
+        self._depth_index = -1
+        self._depth_cache: tuple[int, np.ndarray] | None = None
+        self.listeners: list[Any] = []
+
+    def update(self, t, fi, jpeg, cam, pose, plan, status) -> None:
+        s = self.replay.session
+        with self.lock:
+            self.camera, self.frame_jpeg, self.plan, self.status = cam, jpeg, plan, status
+            self._pose = None if pose is None else (pose[0], pose[1])
+            self._depth_index = s.index_at("depth", s.frame_time(fi))
+            self.depth_msg = ("depth", self._depth_index)
+            track = s.track
+            if track is not None and len(track["stamps"]):
+                n = int(np.searchsorted(track["stamps"], t, side="right"))
+                pts = track["positions"][:n]
+                self.path = pts[:: max(1, len(pts) // 4000)].tolist()
+
+    def pose(self):
+        with self.lock:
+            return self._pose
+
+    def depth_array(self):
+        i = self._depth_index
+        if i < 0:
+            return None
+        if self._depth_cache is not None and self._depth_cache[0] == i:
+            return self._depth_cache[1]
+        d = decode_depth(self.replay.session.decode("depth", i))
+        self._depth_cache = (i, d)
+        return d
+
+
+# --- the app ----------------------------------------------------------------------------
+
+
+def create_replay_app(
+    library: str | os.PathLike,
+    *,
+    static_dir: str | os.PathLike | None = None,
+    models: list[str | os.PathLike] = (),
+    weights_dir: str | os.PathLike | None = None,
+    viser_port: int | None = None,
+    allowed_hosts: list[str] | None = None,
+    open_name: str | None = None,
+) -> FastAPI:
+    """The replay app over the logs under ``library`` (a folder, or one file)."""
+    static = Path(static_dir) if static_dir else STATIC_DIR
+    lib = LogLibrary(library)
+    store = ModelStore(extra=list(models), folders=[lib.root] if lib.single is None else [], weights_dir=Path(weights_dir) if weights_dir else WEIGHTS_DIR)
+    holder: dict[str, Any] = {"replay": None, "scene": None}
+    open_lock = threading.Lock()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if viser_port is not None:
+            from .scene import Scene
+
+            class _Proxy:  # the Scene reads whichever log is open now
+                def __getattr__(self, name):
+                    r = holder["replay"]
+                    if r is None:
+                        if name == "pose":
+                            return lambda: None
+                        if name == "lock":
+                            return threading.RLock()
+                        return None
+                    return getattr(r.view, name)
+
+            class ReplayScene(Scene):
+                """The live scene, plus the path driven in the next 3 s (cyan)."""
+
+                def update(self) -> None:
+                    super().update()
+                    fut = self.live.future_odom
+                    if fut is not None and self._seen.get("future") is not fut:
+                        self._seen["future"] = fut
+                        if len(fut) >= 2:
+                            segs = np.stack([fut[:-1], fut[1:]], axis=1).astype(np.float32)
+                            self.server.scene.add_line_segments("/future", segs, colors=(0, 255, 255), thickness=4.0, thickness_units="screen")
+
+            scene = await asyncio.to_thread(ReplayScene, _Proxy(), port=viser_port)
+            scene.start()
+            holder["scene"] = scene
+        try:
+            yield
+        finally:
+            if holder["scene"] is not None:
+                await asyncio.to_thread(holder["scene"].close)
+            for r in list(sessions.values()):
+                r.session.close()
+
+    app = FastAPI(title="cropnav replay", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
+    from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts or list(LOOPBACK_HOSTS))
+
+    @app.middleware("http")
+    async def same_origin_only(request: Request, call_next):
+        if request.method == "POST":
+            origin = request.headers.get("origin")
+            if origin and origin.split("://", 1)[-1] != request.headers.get("host", ""):
+                return JSONResponse({"ok": False, "detail": f"cross-origin request from {origin} refused"}, status_code=403)
+        return await call_next(request)
+
+    @app.exception_handler(RequestValidationError)
+    async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        message, errors = _validation_message(exc)
+        return JSONResponse({"ok": False, "detail": message, "errors": errors}, status_code=422)
+
+    @app.exception_handler(HTTPException)
+    async def on_http(request: Request, exc: HTTPException) -> JSONResponse:
+        return JSONResponse({"ok": False, "detail": exc.detail}, status_code=exc.status_code)
+
+    app.state.library = lib
+    app.state.models = store
+    app.state.holder = holder
+
+    # Each page (X-Client-Id header on POSTs, ?client= on GETs) has its own open
+    # log, so two tabs can replay two logs; the 3D scene shows the last one used.
+    sessions: collections.OrderedDict[str, Replay] = collections.OrderedDict()
+
+    def client_of(request: Request) -> str:
+        return valid_client(request.headers.get("x-client-id") or request.query_params.get("client")) or ""
+
+    def current(request: Request) -> Replay:
+        r = sessions.get(client_of(request))
+        if r is None:
+            raise HTTPException(409, "no log is open: open one from the list first")
+        holder["replay"] = r
+        return r
+
+    def check_t(r: Replay, t: float, what: str = "t") -> float:
+        s = r.session
+        if not math.isfinite(t):
+            raise HTTPException(422, f"{what} must be a finite number of seconds")
+        if not (s.start_time - 1.0 <= t <= s.end_time + 1.0):
+            raise HTTPException(422, f"{what} = {t:.3f} is outside the log ({s.start_time:.3f} .. {s.end_time:.3f})")
+        return t
+
+    @app.get("/", include_in_schema=False)
+    async def index() -> Response:
+        html = (static / "index.html").read_text()
+        html = html.replace("<body>", '<body class="replay">', 1).replace("<title>cropnav dashboard</title>", "<title>cropnav replay</title>", 1)
+        return Response(html, media_type="text/html", headers={"Cache-Control": "no-store"})
+
+    if static.is_dir():
+        app.mount("/static", StaticFiles(directory=static), name="static")
+
+    @app.get("/api/config")
+    async def config() -> dict[str, Any]:
+        scene = holder["scene"]
+        return {"mode": "replay", "root": str(lib.root), "viser_port": scene.port if scene is not None else None,
+                "open": open_name, "future_seconds": FUTURE_SECONDS}
+
+    @app.get("/api/logs")
+    def logs() -> dict[str, Any]:
+        return {"root": str(lib.root), "logs": [i.as_dict() for i in lib.list()]}
+
+    @app.post("/api/replay/open")
+    def open_log(body: OpenBody, request: Request) -> dict[str, Any]:
+        try:
+            path = lib.resolve(body.name)
+        except LogError as exc:
+            raise HTTPException(404, str(exc)) from None
+        with open_lock:
+            try:
+                session = LogSession(path)
+            except LogError as exc:
+                raise HTTPException(422, f"cannot open {body.name}: {exc}") from None
+            except Exception as exc:  # noqa: BLE001 - a corrupt file must give a clear answer
+                raise HTTPException(422, f"cannot open {body.name}: {type(exc).__name__}: {exc}") from None
+            client = client_of(request)
+            old = sessions.pop(client, None)
+            replay = Replay(session, body.name)
+            replay.scene_enabled = holder["scene"] is not None
+            sessions[client] = holder["replay"] = replay
+            while len(sessions) > MAX_SESSIONS:
+                sessions.popitem(last=False)[1].session.close()
+            if old is not None:
+                old.session.close()
+        out = session.summary()
+        out["name"] = body.name
+        out["frame_times"] = np.round(session.times("color"), 4).tolist()
+        out["plan_times"] = np.round(session.times("plan"), 4).tolist()
+        out["ok"] = True
+        if session.truncated:
+            out["notice"] = f"{body.name} is truncated: read up to its last complete chunk ({session.damage})"
+        return out
+
+    @app.get("/api/replay/frame")
+    def frame(request: Request, t: float = Query(...), seq: int = Query(0, ge=0), have_plan: int = Query(-2), depth: bool = False,
+              future: bool = True) -> Response:
+        r = current(request)
+        check_t(r, t)
+        try:
+            with r.lock:
+                data = r.frame(t, seq=seq, have_plan=have_plan, depth=depth, future=future)
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk: say so, keep serving
+            raise HTTPException(422, f"cannot read the log at t = {t:.3f}: {type(exc).__name__}: {exc}") from None
+        return Response(data, media_type="application/octet-stream", headers={"Cache-Control": "no-store"})
+
+    @app.get("/api/replay/state")
+    def state(request: Request, t: float = Query(...)) -> dict[str, Any]:
+        """Which message of every topic is the latest at t (index, log time)."""
+        r = current(request)
+        check_t(r, t)
+        s = r.session
+        out = {}
+        for role in s.roles:
+            i = s.index_at(role, t)
+            out[role] = {"index": i, "t": float(s.roles[role].times[i]) if i >= 0 else None, "topic": s.roles[role].topic}
+        return {"t": t, "topics": out}
+
+    @app.get("/api/replay/series")
+    def series(request: Request, format: str = Query("json", pattern="^(json|csv)$"), wait: float = Query(0.0, ge=0.0, le=30.0)) -> Response:
+        r = current(request)
+        s = r.session
+        if format == "csv":
+            name = Path(r.name).stem
+            return Response(s.series_csv(), media_type="text/csv", headers={"Content-Disposition": f'attachment; filename="{name}_series.csv"'})
+        if wait:
+            s._series_done.wait(wait)
+        if s.series is None:
+            return JSONResponse({"ready": s._series_done.is_set(), "progress": round(s.series_progress, 3), "error": s.series_error, "data": {}})
+        data = {k: np.round(v, 5).tolist() for k, v in s.series.items() if k != "zacc_raw"}
+        return JSONResponse({"ready": True, "progress": 1.0, "seconds": s.series_seconds, "error": s.series_error, "data": data})
+
+    @app.get("/api/replay/models")
+    def models_list() -> dict[str, Any]:
+        return {"models": store.entries()}
+
+    @app.post("/api/replay/predict")
+    def predict(body: PredictBody, request: Request) -> dict[str, Any]:
+        r = current(request)
+        check_t(r, body.t)
+        try:
+            model = store.load(body.model)
+        except LookupError as exc:
+            raise HTTPException(404, str(exc)) from None
+        try:
+            with store.lock:
+                return r.predict(model, body)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        except (LogError, OSError, RuntimeError) as exc:
+            raise HTTPException(422, f"cannot predict at t = {body.t:.3f}: {type(exc).__name__}: {exc}") from None
+
+    @app.get("/api/replay/clip")
+    def clip(request: Request, start: float = Query(...), end: float = Query(...), format: str = Query("gif", pattern="^(gif|mp4)$"),
+             fps: float = Query(10.0, gt=0, le=60)) -> Response:
+        r = current(request)
+        check_t(r, start, "start")
+        check_t(r, end, "end")
+        if end <= start:
+            raise HTTPException(422, "end must be after start")
+        try:
+            data, n = r.clip(start, end, format, fps=fps)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        name = f"{Path(r.name).stem}_{start - r.session.start_time:.1f}-{end - r.session.start_time:.1f}.{format}"
+        return Response(data, media_type="image/gif" if format == "gif" else "video/mp4",
+                        headers={"Content-Disposition": f'attachment; filename="{name}"', "X-Frames": str(n)})
+
+    return app
+
+
+# --- command line ----------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cropnav replay", description="Open recorded logs (MCAP) in the dashboard's replay view. No bus: files only.")
+    p.add_argument("log", help="an episode file (.mcap) or a folder of them (searched 4 levels deep)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
+    p.add_argument("--viser-port", type=int, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)")
+    p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
+    p.add_argument("--model", action="append", default=[],
+                   help="a model file or training checkpoint 'predict here' may run, or a folder of them (repeatable)")
+    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import uvicorn
+
+    args = build_parser().parse_args(argv)
+    target = Path(args.log)
+    if not target.exists():
+        print(f"cropnav replay: {target}: no such file or folder")
+        return 2
+    open_name = target.name if target.is_file() else None
+    if not _is_loopback(args.host):
+        print(f"warning: binding {args.host}: anyone who can reach it can read these logs", flush=True)
+    hosts = None if _is_loopback(args.host) else (["*"] if args.host in ("0.0.0.0", "::") else [*LOOPBACK_HOSTS, args.host])
+    try:
+        app = create_replay_app(target, models=args.model, viser_port=None if args.no_scene else args.viser_port,
+                                allowed_hosts=hosts, open_name=open_name)
+    except LogError as exc:
+        print(f"cropnav replay: {exc}")
+        return 2
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level)
+    server = uvicorn.Server(config)
+    url = f"http://{'127.0.0.1' if args.host in ('127.0.0.1', '0.0.0.0') else args.host}:{args.port}"
+
+    async def run() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server.started and not task.done():
+            await asyncio.sleep(0.05)
+        if server.started:
+            print(f"replay: {url}  (logs in {app.state.library.root})", flush=True)
+        await task
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        pass
+    return 0 if server.started else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
