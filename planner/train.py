@@ -15,6 +15,13 @@ position change, orientation change, bumpiness. With ``normalise_loss`` (the
 default) each MSE_k is divided by the label variance of event k (from the
 data set statistics stored in the model), so alpha = (1, 1, 1) weighs the
 three events equally whatever their units; the logged MSEs are always raw SI.
+
+To fit a compute budget: ``--time-budget MINUTES`` stops once training and
+validation have taken that long (the epoch under way is cut short, validated,
+checkpointed and counted in metrics.csv's ``steps``/``samples``);
+``--max-train-samples`` / ``--max-val-samples`` train / validate on a seeded
+random subset of the split; ``--eval-max-samples`` caps each split of
+eval.json. split.json records the split's seed, fraction and what was used.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ class TrainConfig:
     device: str = "auto"  # "auto" = CUDA when available, else CPU
     num_workers: int = 0
     max_steps_per_epoch: int | None = None  # cap, for smoke runs
+    time_budget_s: float | None = None  # stop (after validating) once training steps took this long; None = no limit
     keep_checkpoints: int = 3
     progress: bool = True
 
@@ -235,7 +243,16 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
         _set_rng_state(ck["rng"])
     (out / "train_config.json").write_text(json.dumps({"model": model.name, **config.to_dict()}, indent=1))
 
+    # Wall-clock budget: seconds of training (steps + validation) in this call and,
+    # when resuming, the ones the history already spent.
+    spent = sum(float(h.get("epoch_seconds", 0.0)) for h in history)
+    t_start = time.perf_counter()
+    out_of_time = lambda: (config.time_budget_s is not None  # noqa: E731
+                           and spent + time.perf_counter() - t_start >= config.time_budget_s)
     for epoch in range(start_epoch, config.epochs):
+        if out_of_time():
+            print(f"time budget of {config.time_budget_s:.0f} s spent: stopping before epoch {epoch + 1}", file=sys.stderr)
+            break
         model.train()
         gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
         loader = DataLoader(
@@ -247,8 +264,12 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
         n, t0 = 0, time.perf_counter()
         steps = len(loader) if config.max_steps_per_epoch is None else min(len(loader), config.max_steps_per_epoch)
         bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not config.progress, leave=False)
+        partial, done = False, 0
         for step, batch in enumerate(bar):
             if step >= steps:
+                break
+            if out_of_time():
+                partial = True
                 break
             b = _to(batch, device)  # sample (s_t, a_{t:t+H}, e_{t:t+H}) from D
             pred = model(b["image"], b["state"], b["actions"])  # Algorithm 1: crop, infer, integrate for h = 1..H
@@ -263,6 +284,7 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             for e in EVENTS:
                 sums[e] += float(mse[e]) * k
             n += k
+            done += 1
             bar.set_postfix(loss=f"{sums['loss'] / n:.4g}")
         bar.close()
         train_time = time.perf_counter() - t0
@@ -272,7 +294,7 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
         row.update({f"train_{k}": v / max(n, 1) for k, v in sums.items()})
         row.update({f"val_{k}": val.get(k, math.nan) for k in ("loss", *EVENTS, "traj")})
         row.update({"lr": optimizer.param_groups[0]["lr"], "epoch_seconds": time.perf_counter() - t0,
-                    "step_seconds": train_time / max(steps, 1)})
+                    "step_seconds": train_time / max(done, 1), "steps": done, "samples": n})
         history.append(row)
         val_loss = row["val_loss"] if not math.isnan(row["val_loss"]) else row["train_loss"]
         if val_loss < best_val:
@@ -297,7 +319,20 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             f"({row['epoch_seconds']:.1f} s, {row['step_seconds'] * 1000:.0f} ms/step)",
             file=sys.stderr,
         )
+        if partial:
+            print(f"time budget of {config.time_budget_s:.0f} s spent during epoch {epoch + 1} "
+                  f"({done} of {steps} steps): stopping", file=sys.stderr)
+            break
     return history
+
+
+def subsample(indices: np.ndarray, cap: int | None, *, seed: int = 0) -> np.ndarray:
+    """At most ``cap`` of ``indices``, drawn at random (seeded) and kept in order; all of them if cap is None."""
+    indices = np.asarray(indices)
+    if cap is None or cap >= len(indices):
+        return indices
+    rng = np.random.default_rng(10_007 + seed)
+    return np.sort(rng.choice(indices, size=max(int(cap), 0), replace=False))
 
 
 def _parse_overrides(items: Sequence[str]) -> dict:
@@ -335,6 +370,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--max-steps", type=int, default=None, help="cap on steps per epoch (smoke runs)")
+    p.add_argument("--max-train-samples", type=int, default=None,
+                   help="train on a random (seeded) subset of this many training samples")
+    p.add_argument("--max-val-samples", type=int, default=None,
+                   help="validate each epoch on a random (seeded) subset of this many validation samples")
+    p.add_argument("--eval-max-samples", type=int, default=None,
+                   help="eval.json: at most this many samples per split (random, seeded); default all")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="stop after this much training time (the epoch under way is cut short, validated and saved)")
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="model config fields, e.g. --set crop_channels=32 hidden=128")
     p.add_argument("--no-progress", action="store_true")
@@ -361,13 +404,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         test_eps = uniq[-1:] if len(uniq) > 1 else []
     split = split_indices(episodes, test_episodes=test_eps, val_fraction=args.val_fraction, seed=args.seed)
     sets = {k: data.subset(v) for k, v in split.items()}
+    fit_sets = dict(sets)  # what training reads: maybe subsets of the split
+    for key, cap in (("train", args.max_train_samples), ("val", args.max_val_samples)):
+        fit_sets[key] = data.subset(subsample(split[key], cap, seed=args.seed))
     (out).mkdir(parents=True, exist_ok=True)
-    (out / "split.json").write_text(json.dumps({"test_episodes": list(test_eps), **{k: len(v) for k, v in split.items()}}))
+    (out / "split.json").write_text(json.dumps({
+        "test_episodes": list(test_eps), **{k: len(v) for k, v in split.items()},
+        "seed": args.seed, "val_fraction": args.val_fraction,
+        "max_train_samples": args.max_train_samples, "max_val_samples": args.max_val_samples,
+        "used_train": len(fit_sets["train"]), "used_val": len(fit_sets["val"]),
+    }))
 
     config = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         alpha=tuple(args.alpha), normalise_loss=not args.raw_loss, seed=args.seed, device=args.device,
         num_workers=args.workers, max_steps_per_epoch=args.max_steps, progress=not args.no_progress,
+        time_budget_s=None if args.time_budget is None else args.time_budget * 60.0,
     )
     resume = None
     if args.resume is not None:
@@ -394,7 +446,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"device {resolve_device(config.device)}",
         file=sys.stderr,
     )
-    train(model=model, train_set=sets["train"], val_set=sets["val"], out_dir=out, config=config, resume=resume)
+    train(model=model, train_set=fit_sets["train"], val_set=fit_sets["val"], out_dir=out, config=config, resume=resume)
     if not (out / "model.pt").exists():  # --epochs 0: evaluate the untrained model
         save_model(out / "model.pt", model, metadata={"epoch": 0})
 
@@ -402,7 +454,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     best = load_model(out / "model.pt", map_location=resolve_device(config.device))
     table = {
-        split_name: evaluate(best, ds, batch_size=config.batch_size, device=resolve_device(config.device),
+        split_name: evaluate(best, data.subset(subsample(split[split_name], args.eval_max_samples, seed=args.seed)),
+                             batch_size=config.batch_size, device=resolve_device(config.device),
                              alpha=config.alpha, normalise=config.normalise_loss)
         for split_name, ds in sets.items() if len(ds)
     }
