@@ -49,7 +49,7 @@ from planner.geometry import yaw_of_quat
 
 from .control import STOP, CommandError, CommandShaper, validate_command
 from .driver import CameraFrame, Command, Driver, ImuSample, Reading, Termination, VioPose
-from .modes import Mode, ModeMachine, Observation, Planner, PlanResult, validate_goal
+from .modes import Mode, ModeMachine, NavigationResult, Observation, Planner, PlanResult, validate_goal
 from .random_commands import RandomCommandConfig, RandomCommands
 from .safety import SensorWatchdog, TeleopGate
 from .wire import (
@@ -81,6 +81,7 @@ class AgentConfig:
     status_period: float = 0.5  # s
     max_goal_distance: float = 50.0  # m from the robot
     arrival_radius: float = 1.0  # m: navigate ends (idle) within this of the goal
+    navigate_time_limit: float | None = None  # s: navigate ends as a failure (timeout) after this long
     world_seed: int = 0  # the world at start; collect episode i runs in world_seed + i // episodes_per_world
     episodes_per_world: int = 4  # collect: episodes in one world (each from the start pose) before a new one
     record_dir: Path | None = None  # where episode files go; None = no recording
@@ -178,6 +179,9 @@ class Agent:
         self._plan_due = 0.0
         self.plan_latency = 0.0
         self.planner_errors = 0
+        self.navigation: NavigationResult | None = None  # how the last navigate run ended
+        self._nav_start = 0.0
+        self._nav_fault: str | None = None  # shown in the faults until the next mode or goal request
         self.steps = 0
         self._offset = 0.0
         self._sync_stamps()
@@ -299,6 +303,7 @@ class Agent:
             collect_problem="no record directory is configured (--record-dir)",
         )
         if reply.ok:
+            self._nav_fault = None
             self._mode_changed(old, client)
         log.info("set_mode %s (client %r): %s", getattr(mode, "value", mode), client, reply.message)
         return reply
@@ -331,6 +336,13 @@ class Agent:
             self._end_episode("collect_started")
         if new is Mode.NAVIGATE and old is not Mode.NAVIGATE:
             self._plan, self._plan_due = None, self.driver.time
+            self._nav_start, self.navigation = self.driver.time, None
+            reset = getattr(self.planner, "reset", None)
+            if callable(reset):
+                reset()
+        if old is Mode.NAVIGATE and new is not Mode.NAVIGATE and self.navigation is None:
+            outcome = "estop" if new is Mode.ESTOP else "cancelled"
+            self._finish_navigation(outcome, False, f"{outcome}: mode changed to {new.value}")
         if new in (Mode.IDLE, Mode.ESTOP):
             # stop now, not at the next tick (we are between ticks, on the loop's thread)
             self.applied = self.shaper.stop()
@@ -340,6 +352,7 @@ class Agent:
         goal, reply = validate_goal(point, frame_id=frame_id, pose=self.last_pose, max_distance=self.config.max_goal_distance)
         if goal is not None:
             self.goal = goal
+            self._nav_fault = None
             self._plan_due = self.driver.time  # replan at once towards the new goal
         log.info("goal: %s", reply.message)
         return reply
@@ -528,6 +541,8 @@ class Agent:
         faults.extend(f"stale_{name}" for name in self.watchdog.stale(t, ahead=cfg.dt))
         self.faults = faults
         self._after_advance(t)
+        if self._nav_fault is not None and self._nav_fault not in faults:
+            faults.append(self._nav_fault)
         t = self.driver.time  # a new collect episode may have reset the world
         if t >= self._status_due - EPS:
             self._status_due = t + cfg.status_period
@@ -606,12 +621,17 @@ class Agent:
         self._plan = dataclasses.replace(result, commands=commands)
         self._plan_t = t
         if result.message is not None:
-            self._emit(TOPICS.PLAN, result.message, self._stamp(t))
+            message = result.message
+            h = getattr(message, "header", None)
+            if h is not None and self._offset:  # the planner stamps driver time; the wire carries ours
+                message = dataclasses.replace(message, header=header(self._stamp(t), h.frame_id))
+            self._emit(TOPICS.PLAN, message, self._stamp(t))
 
     def _ingest(self, readings: list[Reading]) -> None:
-        shifted = [dataclasses.replace(r, stamp=self._stamp(r.stamp)) for r in readings] if self._offset else readings
-        for topic, message in reading_messages(shifted, self.driver.camera):
-            self._emit(topic, message, _msg_stamp(message))
+        if self._pubs or self.recorder is not None:  # nobody listens otherwise (lockstep evaluation)
+            shifted = [dataclasses.replace(r, stamp=self._stamp(r.stamp)) for r in readings] if self._offset else readings
+            for topic, message in reading_messages(shifted, self.driver.camera):
+                self._emit(topic, message, _msg_stamp(message))
         for r in readings:  # our own state stays on the driver's clock
             if isinstance(r, CameraFrame):
                 self.last_frame = r
@@ -642,17 +662,38 @@ class Agent:
                 self._end_episode(ended)
                 self._next_collect_episode()
         elif mode is Mode.NAVIGATE:
+            limit = self.config.navigate_time_limit
             if self.termination is not None:
-                log.warning("navigate: %s, stopping (idle)", self.termination.value)
-                self.modes.force(Mode.IDLE)
-                self._mode_changed(Mode.NAVIGATE, "")
-            elif self.goal is not None and self.last_pose is not None:
-                d = float(np.hypot(*(np.asarray(self.last_pose.position[:2]) - self.goal[:2])))
-                if d <= self.config.arrival_radius:
-                    log.info("navigate: arrived (%.2f m from the goal), idle", d)
-                    self.goal = None
-                    self.modes.force(Mode.IDLE)
-                    self._mode_changed(Mode.NAVIGATE, "")
+                self._end_navigation(self.termination.value, False, f"termination: {self.termination.value}")
+            elif self.goal is not None and self.last_pose is not None and (
+                    self._goal_distance() <= self.config.arrival_radius):
+                d = self._goal_distance()
+                self._end_navigation("arrived", True, f"arrived: {d:.2f} m from the goal")
+                self.goal = None
+            elif limit is not None and t - self._nav_start >= limit - EPS:
+                self._end_navigation("timeout", False, f"timeout: goal not reached within {limit:g} s "
+                                                       f"({self._goal_distance():.1f} m left)")
+
+    def _goal_distance(self) -> float:
+        if self.goal is None or self.last_pose is None:
+            return float("nan")
+        return float(np.hypot(*(np.asarray(self.last_pose.position[:2]) - self.goal[:2])))
+
+    def _finish_navigation(self, outcome: str, success: bool, reason: str) -> None:
+        self.navigation = NavigationResult(outcome=outcome, success=success, reason=reason,
+                                           seconds=self.driver.time - self._nav_start,
+                                           distance_to_goal=self._goal_distance())
+        (log.info if success else log.warning)("navigate ended: %s", reason)
+
+    def _end_navigation(self, outcome: str, success: bool, reason: str) -> None:
+        """Agent-driven end of navigate: record how, stop, idle."""
+        self._finish_navigation(outcome, success, reason)
+        self.modes.force(Mode.IDLE)
+        self._mode_changed(Mode.NAVIGATE, "")
+        if not success:
+            self._nav_fault = f"navigate_failed:{outcome}"
+            if self._nav_fault not in self.faults:
+                self.faults.append(self._nav_fault)
 
     # --- running ------------------------------------------------------------------------
 

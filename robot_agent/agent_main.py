@@ -41,6 +41,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-world", type=int, default=4,
                    help="collect mode: episodes from the start pose of one world before the next world (default 4)")
     p.add_argument("--mode", default="idle", choices=("idle", "collect"), help="mode at start (default idle)")
+    p.add_argument("--model", default=None, metavar="PATH|NAME",
+                   help="navigate with this dynamics model: a model file, a shipped name (crop_lstm, badgr_modified: "
+                        "planner/weights/NAME.pt), bicycle (terrain-blind) or oracle (the simulator itself)")
+    p.add_argument("--samples", type=int, default=None, help="navigate: sampled sequences K (default 1024; oracle 32)")
+    p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="navigate: sampler (default mppi)")
+    p.add_argument("--cost-weights", default="", metavar="goal=1,bumpy=1,ori=0.5,z=1",
+                   help="navigate: Eq. 4 weights (unnamed ones keep their defaults)")
+    p.add_argument("--navigate-time-limit", type=float, default=None,
+                   help="navigate: give up (failure 'timeout') after this many seconds")
+    p.add_argument("--plan-samples", type=int, default=None,
+                   help="navigate: trajectories per Plan message, the cheapest (default: all K)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the planner (default 2)")
     p.add_argument("--seconds", type=float, default=None, help="exit after this many seconds of driving (tests)")
     p.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
     p.add_argument("--log-level", default="INFO")
@@ -53,11 +65,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     listen = args.listen or [DEFAULT_ENDPOINT]
     run_dir = Path(args.record_dir) / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    model = None
+    if args.model is not None:
+        # torch/torchvision before the renderer draws its first frame (importing them later crashes)
+        try:
+            model = _load_model(args)
+        except (OSError, ValueError, KeyError, RuntimeError) as exc:
+            print(f"cropnav agent: cannot load the model {args.model}: {exc}", file=sys.stderr)
+            return 1
     try:
         driver = _resolve(args.driver)(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
     except Exception as exc:  # noqa: BLE001 - say why there is no robot
         print(f"cropnav agent: cannot start the driver {args.driver}: {exc}", file=sys.stderr)
         return 1
+    planner = None
+    if args.model is not None:
+        try:
+            planner = _make_planner(args, model, driver)
+        except (ValueError, TypeError) as exc:
+            print(f"cropnav agent: cannot build the planner: {exc}", file=sys.stderr)
+            driver.close()
+            return 1
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -76,17 +104,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 max_goal_distance=args.max_goal_distance,
                 episode_seconds=args.episode_seconds,
                 episodes_per_world=args.episodes_per_world,
+                navigate_time_limit=args.navigate_time_limit,
                 wall_stamps=not args.lockstep,
                 write_index=True,
             )
-            agent = Agent(driver, bus=bus, config=config, clock=time.monotonic)
+            agent = Agent(driver, bus=bus, config=config, clock=time.monotonic, planner=planner)
             if args.mode != "idle":
                 reply = agent.set_mode(args.mode)
                 if not reply.ok:
                     print(f"cropnav agent: {reply.message}", file=sys.stderr)
                     return 1
             print(f"cropnav agent: {driver.name} world {args.world_seed}, listening on {', '.join(listen)}, "
-                  f"{'lockstep' if args.lockstep else 'real time'}, mode {agent.mode.value}", flush=True)
+                  f"{'lockstep' if args.lockstep else 'real time'}, mode {agent.mode.value}"
+                  f"{', planner ' + planner.name if planner is not None else ''}", flush=True)
             try:
                 agent.run(seconds=args.seconds, realtime=not args.lockstep, stop=stop)
             finally:
@@ -98,6 +128,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"cropnav agent: stopped after {agent.steps if agent else 0} ticks; "
           f"{len(agent.episodes) if agent else 0} episode(s) in {run_dir}", flush=True)
     return 0
+
+
+def _load_model(args: argparse.Namespace):
+    """The dynamics model (None for the oracle, whose model is the driver); imports torch."""
+    import torch
+
+    import planner.models  # noqa: F401  (torchvision now, before any rendering)
+
+    from .navigation import load_dynamics_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return None if args.model == "oracle" else load_dynamics_model(args.model)
+
+
+def _make_planner(args: argparse.Namespace, model, driver):
+    import dataclasses
+
+    from planner.cost import CostWeights
+
+    from .navigation import NavigationConfig, NavigationPlanner, build_planner
+
+    config = NavigationConfig(sampler=args.sampler, weights=CostWeights.parse(args.cost_weights),
+                              message_samples=args.plan_samples)
+    if args.model == "oracle":
+        from .oracle import ORACLE_SAMPLES
+
+        if not hasattr(driver, "get_state"):
+            raise ValueError("the oracle needs the simulator driver")
+        config.samples = dataclasses.replace(config.samples, num_samples=args.samples or ORACLE_SAMPLES)
+        return build_planner("oracle", config=config, driver=driver)
+    if args.samples:
+        config.samples = dataclasses.replace(config.samples, num_samples=args.samples)
+    if getattr(model, "name", "") == "bicycle" and hasattr(driver, "car_params"):
+        model.config = dataclasses.replace(model.config, wheelbase=float(driver.car_params.wheelbase))
+    name = args.model if "/" not in args.model and not args.model.endswith(".pt") else getattr(model, "name", "model")
+    return NavigationPlanner(model, config=config, name=name)
 
 
 if __name__ == "__main__":

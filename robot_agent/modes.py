@@ -36,7 +36,7 @@ import numpy as np
 from .driver import CameraFrame, CameraModel, Command, CommandLimits, ImuSample, VioPose
 from .wire import Reply
 
-__all__ = ["Mode", "ModeMachine", "Observation", "PlanResult", "Planner", "validate_goal"]
+__all__ = ["Mode", "ModeMachine", "NavigationResult", "Observation", "PlanResult", "Planner", "validate_goal"]
 
 
 class Mode(str, enum.Enum):
@@ -80,6 +80,17 @@ class PlanResult:
     commands: Sequence[Command]
     command_dt: float = 0.1
     message: Any = None
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NavigationResult:
+    """How a navigate run ended (``Agent.navigation``)."""
+
+    outcome: str  # arrived, timeout, stuck, collision, flipped, off_map, cancelled, estop
+    success: bool
+    reason: str  # for people: why it ended
+    seconds: float  # driver time spent in navigate
+    distance_to_goal: float  # m, horizontal, by odometry, at the end (nan if unknown)
 
 
 @runtime_checkable

@@ -1,0 +1,180 @@
+"""One planning step, as Algorithm 2 of the paper (lines 3-5):
+
+    sample a_{t:t+H}                       (sampler: K sequences, (K, H, 2))
+    dP, dR, B = f_theta(s_t, a_{t:t+H})    (encode the image once, roll out all K in one batch)
+    solve Eq. 3 with Eq. 4                 (cost: (K, 4) sub-costs, argmin of their sum)
+
+and, for MPPI, the sampler's update with the costs. Line 2 (the goal in the
+current robot frame) and line 6 (execute) belong to the caller (the agent's
+navigation planner); so does the torch thread setting.
+
+``model`` is anything with ``encode(image, state) -> encoding`` and
+``rollout(encoding, actions) -> Prediction`` (planner.models, the kinematic
+bicycle, the simulator oracle).
+
+``python -m planner.planning`` times the whole step (sampling, encoder,
+rollout, cost, argmin, update) for K = 256, 1024, 4096.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from planner.cost import COST_NAMES, CostWeights, trajectory_costs
+from planner.sampler import MPPI, RandomShooting, SamplerConfig, make_sampler
+
+__all__ = ["PlanOutput", "plan_step", "choose", "time_plan_step", "main"]
+
+
+@dataclasses.dataclass
+class PlanOutput:
+    """Every sample of one plan and the chosen one. Tensors on the CPU."""
+
+    commands: torch.Tensor  # (K, H, 2) speed m/s, steering rad; step h held dt seconds
+    positions: torch.Tensor  # (K, H, 3) m, base_link at plan time
+    rpy: torch.Tensor  # (K, H, 3) rad, roll pitch yaw in that frame
+    bump: torch.Tensor  # (K, H) (m/s^2)^2
+    costs: torch.Tensor  # (K, 4) weighted sub-costs, COST_NAMES order
+    total: torch.Tensor  # (K,) J
+    chosen: int  # argmin of total
+    goal: torch.Tensor  # (3,) base_link at plan time
+    dt: float  # s per step
+    latency: float  # s, from ``start`` (or the call) to the chosen sequence, inference included
+    timings: dict[str, float]  # s: sample, encode, rollout, cost
+    cost_names: tuple[str, ...] = COST_NAMES
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.commands.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.commands.shape[1])
+
+    @property
+    def chosen_commands(self) -> np.ndarray:
+        """(H, 2) the sequence to execute."""
+        return self.commands[self.chosen].numpy().astype(np.float64)
+
+
+def choose(total: torch.Tensor) -> int:
+    """Eq. 3: the index of the least total cost (non-finite costs never win unless all are)."""
+    t = torch.where(torch.isfinite(total), total, torch.full_like(total, float("inf")))
+    return int(torch.argmin(t))
+
+
+def plan_step(
+    model: Any,
+    *,
+    image: torch.Tensor | None,
+    state: torch.Tensor | np.ndarray,
+    goal: torch.Tensor | np.ndarray | Sequence[float],
+    sampler: RandomShooting | MPPI,
+    weights: CostWeights = CostWeights(),
+    start: float | None = None,
+    clock=time.perf_counter,
+) -> PlanOutput:
+    """Sample, roll out all K in one batch, cost, choose, update the sampler.
+
+    ``image``: the model input (``model.prepare_image``), ``state`` (S,) or
+    (1, S) s_t (:func:`planner.labels.make_state`), ``goal`` (3,) in base_link
+    now. ``start``: a ``clock()`` reading taken when the observation was
+    received, so the latency includes the caller's preprocessing.
+    """
+    t0 = clock()
+    start = t0 if start is None else start
+    state_t = torch.as_tensor(np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state,
+                              dtype=torch.float32).reshape(1, -1)
+    goal_t = torch.as_tensor(np.asarray(goal, dtype=np.float32) if not torch.is_tensor(goal) else goal,
+                             dtype=torch.float32).reshape(3)
+    with torch.inference_mode():
+        actions = sampler.sample()
+        t1 = clock()
+        encoding = model.encode(image, state_t)
+        t2 = clock()
+        pred = model.rollout(encoding, actions)
+        t3 = clock()
+        rpy = pred.rpy()
+        costs = trajectory_costs(positions=pred.positions, orientations=rpy, bumpiness=pred.bump, goal=goal_t,
+                                 weights=weights)
+        total = costs.sum(dim=1)
+        chosen = choose(total)
+        sampler.update(actions, total, chosen)
+        t4 = clock()
+    return PlanOutput(
+        commands=actions, positions=pred.positions, rpy=rpy, bump=pred.bump, costs=costs, total=total,
+        chosen=chosen, goal=goal_t, dt=float(getattr(sampler.config, "dt", 0.3)), latency=t4 - start,
+        timings={"sample": t1 - t0, "encode": t2 - t1, "rollout": t3 - t2, "cost": t4 - t3},
+    )
+
+
+# --- timing -----------------------------------------------------------------------
+
+
+def time_plan_step(model: Any, *, ks: Sequence[int], horizon: int = 10, repeats: int = 5,
+                   sampler: str = "mppi", image: torch.Tensor | None = None) -> list[dict]:
+    """Median and min seconds of :func:`plan_step` (after a warm-up) for each K."""
+    rows = []
+    c = getattr(model, "config", None)
+    if image is None and getattr(model, "needs_image", True):
+        image = torch.randn(1, 4, c.image_height, c.image_width, generator=torch.Generator().manual_seed(0))
+    state = np.zeros(8, np.float32)
+    state[0] = 1.0
+    goal = np.array([15.0, 2.0, 0.0])
+    for k in ks:
+        smp = make_sampler(sampler, SamplerConfig(num_samples=int(k), horizon=horizon))
+        plan_step(model, image=image, state=state, goal=goal, sampler=smp)  # warm-up (and MPPI's first draw)
+        outs = [plan_step(model, image=image, state=state, goal=goal, sampler=smp) for _ in range(repeats)]
+        lat = [o.latency for o in outs]
+        parts = {key: statistics.median(o.timings[key] for o in outs) for key in outs[0].timings}
+        rows.append({"K": int(k), "median_ms": statistics.median(lat) * 1e3, "min_ms": min(lat) * 1e3,
+                     **{f"{key}_ms": v * 1e3 for key, v in parts.items()}})
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m planner.planning",
+                                description="time one whole planning step (sample, encode, rollout, cost, argmin)")
+    p.add_argument("--model", nargs="+", default=["crop_lstm"],
+                   help="model files, registry names (random weights) or 'bicycle'")
+    p.add_argument("--ks", type=int, nargs="+", default=[256, 1024, 4096])
+    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from planner.bicycle import KinematicBicycle
+    from planner.models import MODELS, build_model, load_model
+
+    print(f"{torch.get_num_threads()} threads, H={args.horizon}, sampler {args.sampler}")
+    print(f"{'model':28s} {'K':>6s} {'median ms':>10s} {'min ms':>8s} {'sample':>7s} {'encode':>7s} "
+          f"{'rollout':>8s} {'cost':>6s}")
+    for spec in args.model:
+        if spec == "bicycle":
+            model = KinematicBicycle()
+        elif spec in MODELS:
+            from planner.bench_plan import default_camera
+
+            torch.manual_seed(0)
+            model = build_model(spec, camera=default_camera())
+        else:
+            model = load_model(spec)
+        model.eval()
+        for r in time_plan_step(model, ks=args.ks, horizon=args.horizon, repeats=args.repeats, sampler=args.sampler):
+            print(f"{spec[-28:]:28s} {r['K']:6d} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['sample_ms']:7.1f} "
+                  f"{r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} {r['cost_ms']:6.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,555 @@
+"""``cropnav eval nav``: closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3).
+
+::
+
+    cropnav eval nav --planner crop_lstm badgr_modified oracle bicycle \\
+        --distance 15 25 45 --trials 10 5 1 --world-seed 1000 --appearance default \\
+        --samples 1024 --out docs/results/nav.md
+
+Each trial is the real agent (:class:`robot_agent.agent.Agent`, navigate
+mode, no bus) on a :class:`~robot_agent.sim.SimDriver` in lockstep, in world
+``world_seed + i`` for trial ``i`` (every planner drives the same worlds,
+from the same start, with the same sensor noise). The goal is
+``course.point_along(distance)`` sent in the robot frame at the start, as in
+the paper. The planner's latency is applied as a delay: a plan computed from
+the observation at t takes effect at t + latency (until then the previous
+commands drive; :class:`DelayedDriver`); the measured wall time for models,
+a fixed ``--oracle-latency`` for the oracle (whose seconds of simulated
+rollouts are not a property of any robot).
+
+A trial ends: ``arrived`` when the true position is within 1 m of the goal
+(success); ``stuck``/``collision``/``flipped``/``off_map`` (the simulator's
+terminations); ``timeout`` after distance / 0.5 m/s + 20 s (the agent's
+``navigate_time_limit``); ``arrived_odometry_only`` if the agent stopped
+on VIO arrival while the truth was farther than 1 m (a failure).
+
+Reported per planner: successes per distance (Table 2), mean bumpiness
+experienced (the mean over the run of the variance of the true z
+acceleration in consecutive 1 s windows, (m/s^2)^2) and the distance driven
+until termination (Table 3), the termination reasons, plan latency; and
+every trial. The markdown goes to ``--out``, the rows to the same name
+.json.
+"""
+
+from __future__ import annotations
+
+# torch/torchvision before any MuJoCo renderer draws (importing them afterwards crashes the process)
+import planner.models  # noqa: F401  isort: skip
+
+import argparse
+import collections
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["DelayedDriver", "DelayedPlanner", "TrialResult", "run_trial", "bumpiness_experienced",
+           "summarize", "main"]
+
+PLANNERS = ("crop_lstm", "badgr_modified", "oracle", "bicycle")
+EPS = 1e-9
+
+
+# --- latency as a delay -----------------------------------------------------------------
+
+
+class DelayedDriver:
+    """A driver whose commands take effect no earlier than ``hold_until``.
+
+    The agent sends a command every tick; while the planner is "still
+    computing" (driver time < hold_until) the command in effect stays, and
+    the latest command sent meanwhile takes over at hold_until, in the
+    middle of a tick if need be. Everything else is the wrapped driver's.
+    """
+
+    def __init__(self, inner: Any):
+        self.inner = inner
+        self.hold_until = -math.inf
+        self._pending = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    @property
+    def time(self) -> float:
+        return self.inner.time
+
+    def send(self, command) -> None:
+        if self.inner.time < self.hold_until - EPS:
+            self._pending = command
+        else:
+            self._pending = None
+            self.inner.send(command)
+
+    def advance(self, seconds: float, **kw) -> list:
+        inner = self.inner
+        end = inner.time + float(seconds)
+        out: list = []
+        if self._pending is not None:
+            first = min(self.hold_until, end) - inner.time
+            if first > EPS:
+                out += inner.advance(first, **kw)
+            if inner.time >= self.hold_until - 1e-6:
+                inner.send(self._pending)
+                self._pending = None
+        rest = end - inner.time
+        if rest > EPS:
+            out += inner.advance(rest, **kw)
+        return out
+
+    def reset(self, **kw) -> None:
+        self.hold_until, self._pending = -math.inf, None
+        self.inner.reset(**kw)
+
+
+class DelayedPlanner:
+    """Wraps a planner: after each plan, the driver holds the old commands for its latency."""
+
+    def __init__(self, planner: Any, driver: DelayedDriver, *, fixed_latency: float | None = None):
+        self.planner = planner
+        self.driver = driver
+        self.fixed_latency = fixed_latency
+        self.name = planner.name
+        self.period = planner.period
+        self.applied: list[float] = []
+
+    def reset(self) -> None:
+        reset = getattr(self.planner, "reset", None)
+        if callable(reset):
+            reset()
+
+    def plan(self, observation):
+        result = self.planner.plan(observation)
+        latency = self.fixed_latency if self.fixed_latency is not None else float(self.planner.last_latency)
+        self.driver.hold_until = observation.stamp + latency
+        self.applied.append(latency)
+        return result
+
+
+# --- one trial ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrialResult:
+    planner: str
+    distance: float  # m, goal along the course
+    world_seed: int
+    trial: int
+    outcome: str
+    success: bool
+    reason: str
+    seconds: float  # simulated, in navigate
+    distance_driven: float  # m, true odometer
+    progress: float  # m along the course centreline at the end
+    final_goal_distance: float  # m, true
+    bumpiness: float  # (m/s^2)^2, mean of 1 s window variances of the true z acceleration
+    plans: int
+    latency_median_ms: float  # measured wall time of a plan
+    latency_applied_ms: float  # the delay applied (median)
+    wall_seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def bumpiness_experienced(trace: dict[str, np.ndarray], t0: float, t1: float, window: float = 1.0) -> float:
+    """Mean over consecutive ``window``-second windows in (t0, t1] of the variance of acc_z."""
+    t, a = trace["t"], trace["acc_z"]
+    sel = (t > t0 + EPS) & (t <= t1 + EPS)
+    t, a = t[sel], a[sel]
+    if len(a) < 2:
+        return float("nan")
+    n = int((t1 - t0) // window)
+    if n < 1:
+        return float(np.var(a))
+    vs = []
+    for i in range(n):
+        m = (t > t0 + i * window + EPS) & (t <= t0 + (i + 1) * window + EPS)
+        if m.sum() > 1:
+            vs.append(float(np.var(a[m])))
+    return float(np.mean(vs)) if vs else float(np.var(a))
+
+
+def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, trial: int, time_limit: float,
+              fixed_latency: float | None = None, arrival_radius: float = 1.0,
+              record_dir: Path | None = None) -> TrialResult:
+    """One point-goal trial from the start of the sim's current world (reset here)."""
+    from .agent import Agent, AgentConfig
+    from .modes import Mode
+
+    wall0 = time.perf_counter()
+    seed = int(sim.world_seed)
+    sim.reset(seed=seed)  # the same world, episode 0: the start pose and the same sensor noise for every planner
+    drv = DelayedDriver(sim)
+    delayed = DelayedPlanner(planner, drv, fixed_latency=fixed_latency)
+    # The agent's own (VIO) arrival radius is half the success radius, so that the true 1 m decides
+    # (VIO drifts a few cm over 15 m; at 1 m exactly a trial would end at 1.03 m true, a failure).
+    cfg = AgentConfig(world_seed=seed, arrival_radius=0.5 * arrival_radius, navigate_time_limit=time_limit,
+                      max_goal_distance=max(50.0, distance + 10.0), record_dir=record_dir)
+    agent = Agent(drv, config=cfg, planner=delayed)
+    if record_dir is not None:
+        record_dir.mkdir(parents=True, exist_ok=True)
+        agent.start_recording(f"{planner_name}_{distance:g}m_seed{seed}")
+    try:
+        agent.step()  # standing still: a camera frame and a pose arrive
+        gx, gy = sim.course.point_along(float(distance))[:2]
+        # the paper gives the goal in the robot frame at the start; the start pose is odom's origin
+        reply = agent.set_goal((float(gx), float(gy), 0.0), frame_id="base_link")
+        if not reply.ok:
+            raise RuntimeError(f"goal refused: {reply.message}")
+        reply = agent.set_mode("navigate")
+        if not reply.ok:
+            raise RuntimeError(f"navigate refused: {reply.message}")
+        gt0 = sim.ground_truth()
+        t0 = sim.time
+        outcome, reason = None, ""
+        d = float(math.hypot(gt0.position[0] - gx, gt0.position[1] - gy))
+        while agent.mode is Mode.NAVIGATE:
+            agent.step()
+            gt = sim.ground_truth()
+            d = float(math.hypot(gt.position[0] - gx, gt.position[1] - gy))
+            if d <= arrival_radius:
+                outcome, reason = "arrived", f"arrived: {d:.2f} m from the goal (true position)"
+                break
+        if outcome is None:
+            nav = agent.navigation
+            if nav is None:
+                outcome, reason = "cancelled", "navigate ended without a result"
+            elif nav.outcome == "arrived":
+                outcome, reason = "arrived_odometry_only", f"{nav.reason}, but the true position is {d:.2f} m away"
+            else:
+                outcome, reason = nav.outcome, nav.reason
+        if agent.mode is Mode.NAVIGATE:
+            agent.set_mode("idle")
+        gt = sim.ground_truth()
+        t1 = sim.time
+        lat = list(getattr(planner, "latencies", []))
+        return TrialResult(
+            planner=planner_name, distance=float(distance), world_seed=seed, trial=trial, outcome=outcome,
+            success=outcome == "arrived", reason=reason, seconds=round(t1 - t0, 3),
+            distance_driven=round(float(gt.odometer - gt0.odometer), 3), progress=round(float(gt.s), 3),
+            final_goal_distance=round(float(math.hypot(gt.position[0] - gx, gt.position[1] - gy)), 3),
+            bumpiness=round(bumpiness_experienced(sim.ground_truth_trace(), t0, t1), 5),
+            plans=len(delayed.applied),
+            latency_median_ms=round(statistics.median(lat) * 1e3, 2) if lat else float("nan"),
+            latency_applied_ms=round(statistics.median(delayed.applied) * 1e3, 2) if delayed.applied else float("nan"),
+            wall_seconds=round(time.perf_counter() - wall0, 2),
+        )
+    finally:
+        agent.close()
+
+
+# --- workers ----------------------------------------------------------------------------------
+
+_CACHE: dict[str, Any] = {}
+
+
+def _setup(opts: dict) -> None:
+    import torch
+
+    if opts["threads"]:
+        torch.set_num_threads(int(opts["threads"]))
+
+
+def _planner_for(name: str, opts: dict, sim: Any):
+    import dataclasses as dc
+
+    from planner.cost import CostWeights
+
+    from .navigation import NavigationConfig, NavigationPlanner, load_dynamics_model
+    from .oracle import OraclePlanner
+
+    cfg = NavigationConfig(sampler=opts["sampler"], weights=CostWeights.parse(opts["cost_weights"]),
+                           seed=int(opts["sampler_seed"]))
+    if name == "oracle":
+        cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["oracle_samples"]))
+        key = ("oracle", id(sim))
+        if key not in _CACHE:
+            _CACHE[key] = OraclePlanner(sim, config=cfg)
+        return _CACHE[key]
+    cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["samples"]))
+    key = ("model", name)
+    if key not in _CACHE:
+        spec = opts["weights"].get(name, name)
+        model = load_dynamics_model(spec, weights_dir=opts["weights_dir"],
+                                    wheelbase=float(sim.car_params.wheelbase))
+        planner = _CACHE[key] = NavigationPlanner(model, config=cfg, name=name)
+        _warm_up(planner)
+    return _CACHE[key]
+
+
+def _warm_up(planner: Any) -> None:
+    """Two plans on a blank input, so the first trial's latency is not torch's start-up."""
+    import torch
+
+    from planner.planning import plan_step
+    from planner.sampler import make_sampler
+
+    model = planner.model
+    image = None
+    if getattr(model, "needs_image", True):
+        c = model.config
+        image = torch.zeros(1, 4, c.image_height, c.image_width)
+    for _ in range(2):
+        plan_step(model, image=image, state=np.zeros(8, np.float32), goal=[10.0, 0.0, 0.0],
+                  sampler=make_sampler(planner.config.sampler, planner.config.samples))
+
+
+def _sim_for(seed: int, opts: dict):
+    from .sim import Appearance, SimDriver
+
+    sim = _CACHE.get("sim")
+    if sim is None:
+        appearance = Appearance.two_months_later() if opts["appearance"] == "two_months_later" else Appearance()
+        sim = _CACHE["sim"] = SimDriver(world_seed=seed, appearance=appearance, render=True)
+    elif sim.world_seed != seed:
+        sim.reset(seed=seed)
+    return sim
+
+
+def _close_cache() -> None:
+    sim = _CACHE.pop("sim", None)
+    _CACHE.clear()
+    if sim is not None:
+        sim.close()
+
+
+def run_seed(task: tuple[int, list[tuple[str, float, int]], dict], progress=None) -> list[dict]:
+    """Every (planner, distance, trial index) of one world seed, in one process."""
+    seed, jobs, opts = task
+    _setup(opts)
+    sim = _sim_for(seed, opts)
+    rows = []
+    for name, distance, trial in jobs:
+        planner = _planner_for(name, opts, sim)
+        if hasattr(planner, "latencies"):
+            planner.latencies.clear()
+        limit = distance / opts["timeout_speed"] + opts["timeout_margin"]
+        record = Path(opts["record_dir"]) / f"{name}_{distance:g}m_seed{seed}" if opts["record_dir"] else None
+        r = run_trial(sim, planner, planner_name=name, distance=distance, trial=trial, time_limit=limit,
+                      fixed_latency=opts["oracle_latency"] if name == "oracle" else opts["latency"],
+                      record_dir=record)
+        rows.append(r.to_dict())
+        if progress is not None:
+            progress(r)
+    return rows
+
+
+# --- the report --------------------------------------------------------------------------------
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence[float], *, header: str = "") -> str:
+    by = collections.defaultdict(list)
+    for r in rows:
+        by[(r["planner"], float(r["distance"]))].append(r)
+    out = [header] if header else []
+    out += ["## Success rate (Table 2 analogue)", "",
+            "| planner | " + " | ".join(f"{d:g} m" for d in distances) + " |",
+            "|---|" + "---|" * len(distances)]
+    for p in planners:
+        cells = []
+        for d in distances:
+            rs = by.get((p, float(d)), [])
+            cells.append(f"{sum(r['success'] for r in rs)}/{len(rs)}" if rs else "-")
+        out.append(f"| {p} | " + " | ".join(cells) + " |")
+    out += ["", "## Bumpiness and distance driven (Table 3 analogue, all trials)", "",
+            "| planner | trials | bumpiness (m/s²)² ↓ | distance driven (m) ↑ | time (s) | plan latency median (ms) "
+            "| delay applied (ms) |",
+            "|---|---|---|---|---|---|---|"]
+    for p in planners:
+        rs = [r for r in rows if r["planner"] == p]
+        if not rs:
+            continue
+        bump = [r["bumpiness"] for r in rs if math.isfinite(r["bumpiness"])]
+        lat = [r["latency_median_ms"] for r in rs if math.isfinite(r["latency_median_ms"])]
+        app = [r["latency_applied_ms"] for r in rs if math.isfinite(r["latency_applied_ms"])]
+        out.append(f"| {p} | {len(rs)} | {_fmt(float(np.mean(bump)) if bump else float('nan'))} | "
+                   f"{_fmt(float(np.mean([r['distance_driven'] for r in rs])), 2)} | "
+                   f"{_fmt(float(np.mean([r['seconds'] for r in rs])), 1)} | "
+                   f"{_fmt(float(np.median(lat)) if lat else float('nan'), 0)} | "
+                   f"{_fmt(float(np.median(app)) if app else float('nan'), 0)} |")
+    outcomes = sorted({r["outcome"] for r in rows}, key=lambda o: (o != "arrived", o))
+    out += ["", "## Termination reasons", "", "| planner | " + " | ".join(outcomes) + " |",
+            "|---|" + "---|" * len(outcomes)]
+    for p in planners:
+        rs = [r for r in rows if r["planner"] == p]
+        if rs:
+            c = collections.Counter(r["outcome"] for r in rs)
+            out.append(f"| {p} | " + " | ".join(str(c.get(o, 0)) for o in outcomes) + " |")
+    out += ["", "## Trials", "",
+            "| planner | goal (m) | world | outcome | time (s) | driven (m) | along course (m) | left (m) "
+            "| bumpiness | plans | latency (ms) | wall (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (list(planners).index(r["planner"]) if r["planner"] in planners else 99,
+                                         r["distance"], r["world_seed"])):
+        out.append(f"| {r['planner']} | {r['distance']:g} | {r['world_seed']} | {r['outcome']} | {r['seconds']:.1f} | "
+                   f"{r['distance_driven']:.2f} | {r['progress']:.1f} | {r['final_goal_distance']:.2f} | "
+                   f"{_fmt(r['bumpiness'])} | {r['plans']} | {_fmt(r['latency_median_ms'], 0)} | "
+                   f"{r['wall_seconds']:.0f} |")
+    return "\n".join(out) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cropnav eval nav",
+                                description="closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3)")
+    p.add_argument("--planner", nargs="+", default=list(PLANNERS),
+                   help="crop_lstm, badgr_modified (planner/weights/NAME.pt, or NAME=PATH), oracle, bicycle, "
+                        "or any model file")
+    p.add_argument("--distance", type=float, nargs="+", default=[15.0, 25.0, 45.0], help="goal distances along the course, m")
+    p.add_argument("--trials", type=int, nargs="+", default=[10, 5, 1],
+                   help="trials per distance (one number for all, or one per distance; default 10 5 1)")
+    p.add_argument("--world-seed", type=int, default=1000, help="trial i runs in world SEED + i (default 1000: not a training world)")
+    p.add_argument("--appearance", default="default", choices=("default", "two_months_later"))
+    p.add_argument("--samples", type=int, default=1024, help="K for the model planners (default 1024)")
+    p.add_argument("--oracle-samples", type=int, default=32, help="K for the oracle (default 32: each is 3 s of physics)")
+    p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
+    p.add_argument("--sampler-seed", type=int, default=0)
+    p.add_argument("--cost-weights", default="", metavar="goal=1,bumpy=1,ori=0.5,z=1")
+    p.add_argument("--latency", type=float, default=None,
+                   help="fixed delay for the model planners, s (default: each plan's measured wall time)")
+    p.add_argument("--oracle-latency", type=float, default=0.1, help="delay applied to the oracle's plans, s (default 0.1)")
+    p.add_argument("--timeout-speed", type=float, default=0.5, help="time limit = distance / this + margin (m/s)")
+    p.add_argument("--timeout-margin", type=float, default=20.0, help="s")
+    p.add_argument("--weights-dir", default=None, help="where shipped names resolve (default planner/weights)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads per process (default 2)")
+    p.add_argument("--jobs", type=int, default=1, help="processes, one world seed at a time each (default 1)")
+    p.add_argument("--record-dir", default=None, help="record every trial (MCAP, plans included) under this folder")
+    p.add_argument("--out", default="docs/results/nav.md", help="markdown report (rows go to the same name .json)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="run nothing: combine the rows of earlier runs' .json files into one report")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.merge:
+        return _merge(args)
+    from tqdm import tqdm
+
+    if len(args.trials) == 1:
+        trials = args.trials * len(args.distance)
+    elif len(args.trials) == len(args.distance):
+        trials = args.trials
+    else:
+        print("cropnav eval nav: --trials takes one number or one per --distance", file=sys.stderr)
+        return 2
+    weights: dict[str, str] = {}
+    planners: list[str] = []
+    for spec in args.planner:
+        name, sep, path = spec.partition("=")
+        if sep:
+            weights[name] = path
+        planners.append(name)
+    from .navigation import weights_path
+
+    for name in planners:
+        if name in ("oracle", "bicycle"):
+            continue
+        path = weights_path(weights.get(name, name), args.weights_dir)
+        if not path.exists():
+            print(f"cropnav eval nav: no model file for {name!r} ({path}); train it or pass {name}=PATH",
+                  file=sys.stderr)
+            return 2
+    opts = {"threads": args.threads, "sampler": args.sampler, "cost_weights": args.cost_weights,
+            "sampler_seed": args.sampler_seed, "samples": args.samples, "oracle_samples": args.oracle_samples,
+            "weights": weights, "weights_dir": args.weights_dir, "appearance": args.appearance,
+            "timeout_speed": args.timeout_speed, "timeout_margin": args.timeout_margin,
+            "latency": args.latency, "oracle_latency": args.oracle_latency, "record_dir": args.record_dir}
+    per_seed: dict[int, list] = collections.defaultdict(list)
+    for d, n in zip(args.distance, trials):
+        for i in range(n):
+            for name in planners:
+                per_seed[args.world_seed + i].append((name, float(d), i))
+    tasks = [(seed, jobs, opts) for seed, jobs in sorted(per_seed.items())]
+    total = sum(len(j) for _, j, _ in tasks)
+    rows: list[dict] = []
+    wall0 = time.perf_counter()
+    bar = tqdm(total=total, unit="trial", disable=args.no_progress, file=sys.stderr)
+
+    def show(r: TrialResult) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"{r.planner} {r.distance:g} m seed {r.world_seed}: {r.outcome}")
+
+    try:
+        if args.jobs <= 1:
+            for task in tasks:
+                rows += run_seed(task, progress=show)
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(args.jobs) as pool:
+                for part in pool.imap_unordered(run_seed, tasks):
+                    rows += part
+                    for r in part:
+                        show(TrialResult(**r))
+    finally:
+        bar.close()
+        _close_cache()
+    wall = time.perf_counter() - wall0
+    import torch
+
+    head = "\n".join([
+        "# Closed-loop point-goal navigation (`cropnav eval nav`)", "",
+        f"- command: `cropnav eval nav {' '.join(argv if argv is not None else sys.argv[1:])}`",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; "
+        f"wall {wall:.0f} s on {os.cpu_count()} CPU(s) ({platform.processor() or platform.machine()}), "
+        f"torch {torch.__version__}, {args.threads} thread(s) x {args.jobs} job(s)",
+        f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
+        f"appearance {args.appearance}; goal = course.point_along(distance), given in the start robot frame",
+        f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
+        f"cost weights {args.cost_weights or 'default (goal 1, bumpy 1, ori 0.5, z 1)'}",
+        f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
+        f"(oracle {args.oracle_latency:g} s); time limit distance / {args.timeout_speed:g} m/s + "
+        f"{args.timeout_margin:g} s; success = true position within 1 m of the goal", "",
+    ])
+    report = summarize(rows, planners, args.distance, header=head)
+    print(report)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(report)
+        out.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1, default=str))
+        print(f"wrote {out} and {out.with_suffix('.json')}", file=sys.stderr)
+    return 0
+
+
+def _merge(args: argparse.Namespace) -> int:
+    rows: list[dict] = []
+    heads = []
+    for path in args.merge:
+        d = json.loads(Path(path).read_text())
+        rows += d["rows"]
+        heads.append(f"- {path}: " + ", ".join(f"{k}={v}" for k, v in d.get("args", {}).items()
+                                                if k in ("planner", "distance", "trials", "world_seed", "samples",
+                                                         "oracle_samples", "threads", "jobs", "appearance")))
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    order = [p for p in PLANNERS if p in planners] + [p for p in planners if p not in PLANNERS]
+    distances = sorted({float(r["distance"]) for r in rows})
+    head = "\n".join(["# Closed-loop point-goal navigation (`cropnav eval nav`, merged runs)", "", *heads, ""])
+    report = summarize(rows, order, distances, header=head)
+    print(report)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(report)
+        out.with_suffix(".json").write_text(json.dumps({"rows": rows, "merged": args.merge}, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
