@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,24 +29,9 @@ from pathlib import Path
 
 from robot_agent.wire import DEFAULT_ENDPOINT, TOPICS, Bus, stamp_seconds
 
+from .headless import CHROMIUM_ARGS, free_port
+
 __all__ = ["main", "percentile"]
-
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def percentile(values: list[float], q: float) -> float:
     if not values:
@@ -92,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from playwright.sync_api import sync_playwright
 
-    endpoint = args.endpoint or (f"tcp/127.0.0.1:{_free_port()}" if args.agent == "synthetic" else DEFAULT_ENDPOINT)
+    endpoint = args.endpoint or (f"tcp/127.0.0.1:{free_port()}" if args.agent == "synthetic" else DEFAULT_ENDPOINT)
     procs: list[subprocess.Popen] = []
     env = dict(os.environ)
     logdir = Path(tempfile.mkdtemp(prefix="cropnav-bench-"))
@@ -105,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             time.sleep(1.0)
-        port = _free_port()
+        port = free_port()
         cmd = [sys.executable, "-m", "dashboard.server", "--connect", endpoint, "--port", str(port), "--host", "127.0.0.1"]
         cmd += ["--no-scene"] if args.no_scene else ["--viser-port", "0"]
         procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "dashboard.err", "w")))  # noqa: SIM115

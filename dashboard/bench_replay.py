@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.geometry import CameraModel
+from dashboard.headless import CHROMIUM, CHROMIUM_ARGS
 from robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
 from robot_agent.wire import (
     TOPICS,
@@ -293,11 +294,9 @@ def _browser_bench(path: Path, seeks: int) -> None:
     thread.start()
     while not server.started:
         time.sleep(0.05)
-    chromium = os.environ.get("CROPNAV_CHROMIUM", "/usr/bin/chromium")
     try:
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=chromium, args=["--headless", "--no-sandbox", "--disable-gpu",
-                                                                          "--disable-background-networking", "--no-first-run"])
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(f"http://127.0.0.1:{port}/")
             page.wait_for_function("window.__replay && window.__replay.ready", timeout=30000)

@@ -9,28 +9,14 @@ through SwiftShader for the 3D scene). Nothing is downloaded.
 from __future__ import annotations
 
 import argparse
-import socket
 import threading
 import time
 from pathlib import Path
 
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
+from .headless import CHROMIUM_ARGS, WEBGL_ARGS, free_port
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+# the screenshots include the 3D scene
+CHROMIUM_ARGS = CHROMIUM_ARGS + WEBGL_ARGS
 
 
 def _hover(page) -> None:
@@ -64,13 +50,13 @@ def _sim_shots(args, out: Path) -> None:
 
     from .server import create_app
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     rec = tempfile.mkdtemp(prefix="cropnav-shots-sim-")
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
     proc = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--listen", endpoint, "--record-dir", rec, "--log-level", "WARNING"], env=env)
     app = create_app(connect=endpoint, viser_port=0)
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -126,12 +112,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.sim:
         _sim_shots(args, out)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     import tempfile
 
     agent = SyntheticAgent(endpoint, num_samples=args.samples, start_pose=(0.0, 0.4, 0.15), episode_dir=tempfile.mkdtemp(prefix="cropnav-shots-")).start()
     app = create_app(connect=endpoint, viser_port=0)
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

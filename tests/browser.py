@@ -14,18 +14,7 @@ from contextlib import contextmanager
 
 import pytest
 
-CHROMIUM = os.environ.get("CROPNAV_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-# WebGL for viser's 3D view without a GPU (only where a test needs the 3D scene drawn)
-WEBGL_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+from dashboard.headless import CHROMIUM, CHROMIUM_ARGS, WEBGL_ARGS
 
 
 def require_chromium() -> None:
