@@ -59,3 +59,20 @@ def offline_page(browser, *, viewport=(1400, 900)):
     page.on("console", lambda m: page.console_errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text else None)
     page.on("pageerror", lambda e: page.console_errors.append(str(e)))
     return page
+
+
+def eventually(check, *, timeout: float = 10.0, interval: float = 0.05):
+    """Run ``check`` (which asserts) until it passes or ``timeout`` s pass,
+    then re-raise its last failure. What the canvas shows settles one paint
+    after the state it reflects; on a loaded machine a paint can take long,
+    so pixel checks poll rather than sleep a fixed time."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return check()
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(interval)

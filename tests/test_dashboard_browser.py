@@ -13,7 +13,7 @@ from dashboard.overlay import cost_colors
 from dashboard.synthetic import ground_depth
 from robot_agent.wire import plan_view
 
-from browser import chromium, offline_page, require_chromium
+from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import wait_for
 
@@ -49,6 +49,10 @@ def env(stack):
     agent.clear()
 
 
+def _close(got: np.ndarray, expected: np.ndarray, tol: float) -> None:
+    assert np.abs(got - expected).max() < tol, (got, expected)
+
+
 def canvas_point(page, u: float, v: float) -> tuple[float, float]:
     """Viewport coordinates of image pixel (u, v) on the camera canvas."""
     box = page.locator("#camera").bounding_box()
@@ -64,15 +68,17 @@ def test_the_page_shows_frames_that_change(env):
     page = open_page()
     seq0 = page.evaluate("__dash.seq")
     shot0 = page.evaluate("document.getElementById('camera').toDataURL()")
-    page.wait_for_function(f"__dash.seq >= {seq0 + 4}", timeout=3000)  # 10 Hz: 4 frames in well under 3 s
+    page.wait_for_function(f"__dash.seq >= {seq0 + 4}", timeout=10000)  # 10 Hz: 4 frames take 0.4 s; the margin is for a loaded machine
     shot1 = page.evaluate("document.getElementById('camera').toDataURL()")
     assert shot0 != shot1
+    # a loaded browser may skip frames (the newest wins), but it keeps painting, in order
+    page.wait_for_function("__paints.length >= 5", timeout=10000)
     paints = page.evaluate("__paints")
-    assert len(paints) >= 5 and [p["seq"] for p in paints] == sorted(p["seq"] for p in paints)
+    assert len({p["seq"] for p in paints}) >= 3 and [p["seq"] for p in paints] == sorted(p["seq"] for p in paints)
     assert page.locator("#no-frame").is_hidden()
     # the HUD shows the agent's mode, and the agent is live
-    page.wait_for_function("document.getElementById('hud-mode').textContent === 'idle'", timeout=3000)
-    page.wait_for_function("document.getElementById('agent-health').textContent === 'agent: live'", timeout=3000)
+    page.wait_for_function("document.getElementById('hud-mode').textContent === 'idle'", timeout=10000)
+    page.wait_for_function("document.getElementById('agent-health').textContent === 'agent: live'", timeout=10000)
 
 
 def test_the_overlay_is_drawn_where_the_plan_says(env):
@@ -84,11 +90,14 @@ def test_the_overlay_is_drawn_where_the_plan_says(env):
     uv, ok = cam.project_base(view.positions[k])
     inside = [i for i in range(len(uv)) if ok[i] and 5 < uv[i, 0] < 330 and 5 < uv[i, 1] < 182]
     assert len(inside) >= 3
-    page.wait_for_timeout(300)  # a few paints with the plan
     magenta = np.array([255, 0, 170])
-    for i in inside[1:-1]:
-        got = pixel(page, *uv[i])
-        assert np.abs(got - magenta).max() < 40, (i, uv[i], got)
+
+    def chosen_is_magenta():
+        for i in inside[1:-1]:
+            got = pixel(page, *uv[i])
+            assert np.abs(got - magenta).max() < 40, (i, uv[i], got)
+
+    eventually(chosen_is_magenta)
     # a sample far from the chosen one has its cost's colour on the viridis bar
     far = max(range(len(view.total_cost)), key=lambda j: abs(j - k))
     uvf, okf = cam.project_base(view.positions[far])
@@ -96,8 +105,7 @@ def test_the_overlay_is_drawn_where_the_plan_says(env):
     expected = cost_colors(np.array([(np.floor(t * 32).clip(0, 31) + 0.5) / 32]), 0.0, 1.0)[0].astype(int)
     ends = [i for i in range(len(uvf)) if okf[i] and 5 < uvf[i, 0] < 330 and 5 < uvf[i, 1] < 182]
     assert ends
-    got = pixel(page, *uvf[ends[len(ends) // 2]])
-    assert np.abs(got - expected).max() < 45, (got, expected)
+    eventually(lambda: _close(pixel(page, *uvf[ends[len(ends) // 2]]), expected, 45))
     # and where no trajectory is (the sky), there is no overlay colour
     assert np.abs(pixel(page, 20, 30) - magenta).max() > 80
 
@@ -109,7 +117,7 @@ def test_hovering_a_trajectory_shows_its_sub_costs(env):
     uv, _ = agent.camera.project_base(view.positions[view.chosen])
     page.mouse.move(*canvas_point(page, *uv[len(uv) // 2]))
     tip = page.locator("#tooltip")
-    tip.wait_for(state="visible", timeout=2000)
+    tip.wait_for(state="visible", timeout=10000)
     text = tip.inner_text()
     assert f"#{view.chosen} (chosen)" in text
     for name in view.cost_names:
@@ -127,10 +135,10 @@ def test_a_click_on_the_image_sets_the_goal_the_agent_receives(env):
     got = np.array([goal.point.x, goal.point.y, goal.point.z])
     assert goal.header.frame_id == "odom"
     assert np.linalg.norm(got - expected) < 0.05, (got, expected)
-    page.locator("#notices li.ok").first.wait_for(timeout=3000)
+    page.locator("#notices li.ok").first.wait_for(timeout=10000)
     assert "goal set" in page.locator("#notices li.ok").first.inner_text()
     # the goal marker follows: the frame header carries its pixel once the status has it
-    page.wait_for_function("__dash.header && __dash.header.goal_px !== null", timeout=3000)
+    page.wait_for_function("__dash.header && __dash.header.goal_px !== null", timeout=10000)
     gpx = page.evaluate("__dash.header.goal_px")
     assert abs(gpx[0] - u) < 2 and abs(gpx[1] - v) < 2
 
@@ -139,7 +147,7 @@ def test_a_click_on_the_sky_is_refused_with_a_reason_and_sends_nothing(env):
     agent, open_page, _ = env
     page = open_page()
     page.mouse.click(*canvas_point(page, 100, 10))
-    page.locator("#notices li.error").first.wait_for(timeout=3000)
+    page.locator("#notices li.error").first.wait_for(timeout=10000)
     assert "no depth" in page.locator("#notices li.error").first.inner_text()
     time.sleep(0.2)
     assert agent.requests("srv/goal") == []
@@ -150,11 +158,11 @@ def test_a_bad_typed_goal_shows_the_servers_message_and_changes_nothing(env):
     page = open_page()
     page.fill("#goal-x", "1e9")
     page.click("#goal-send")
-    page.locator("#notices li.error").first.wait_for(timeout=3000)
+    page.locator("#notices li.error").first.wait_for(timeout=10000)
     assert "less than or equal to 10000" in page.locator("#notices li.error").first.inner_text()
     page.fill("#goal-x", "300")
     page.click("#goal-send")
-    page.wait_for_function("document.querySelectorAll('#notices li.error').length >= 2", timeout=3000)
+    page.wait_for_function("document.querySelectorAll('#notices li.error').length >= 2", timeout=10000)
     assert "limit is 50 m" in page.locator("#notices li.error").first.inner_text()  # the agent's refusal
     assert agent.goal is None
     page.fill("#goal-x", "4")
@@ -199,13 +207,13 @@ def test_estop_button_and_space_bar(env):
     page = open_page()
     page.click("#estop")
     agent.wait_request("srv/estop", 1)
-    page.wait_for_function("document.getElementById('hud-mode').textContent === 'E-STOPPED'", timeout=3000)
+    page.wait_for_function("document.getElementById('hud-mode').textContent === 'E-STOPPED'", timeout=10000)
     page.locator("body").click(position={"x": 5, "y": 5})
     page.keyboard.press(" ")
     agent.wait_request("srv/estop", 2)
     page.click("#release-estop")
     agent.wait_request("srv/release", 1)
-    page.wait_for_function("document.getElementById('hud-mode').textContent === 'idle'", timeout=3000)
+    page.wait_for_function("document.getElementById('hud-mode').textContent === 'idle'", timeout=10000)
 
 
 def test_one_browser_drives_the_others_watch(env):
@@ -213,20 +221,20 @@ def test_one_browser_drives_the_others_watch(env):
     driver, watcher = open_page(), open_page()
     driver.click("#take")
     agent.wait_request("srv/set_mode", 1)
-    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('watching')", timeout=3000)
+    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('watching')", timeout=10000)
     watcher.locator("#camera").click(modifiers=["Alt"])
     watcher.keyboard.down("w")
-    watcher.locator("#notices li.error").first.wait_for(timeout=3000)
+    watcher.locator("#notices li.error").first.wait_for(timeout=10000)
     assert "another browser holds control" in watcher.locator("#notices li.error").first.inner_text()
     watcher.keyboard.up("w")
     watcher.click("#take")
-    watcher.wait_for_function("document.querySelectorAll('#notices li.error').length >= 2", timeout=3000)
+    watcher.wait_for_function("document.querySelectorAll('#notices li.error').length >= 2", timeout=10000)
     assert "held by another browser" in watcher.locator("#notices li.error").first.inner_text()
     assert [t for t in agent.teleops() if t.drive.speed > 0] == []
     assert len(agent.requests("srv/set_mode")) == 1
     # the holder closes its page: control is free, and the watcher can take it
     driver.context.close()
-    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('nobody')", timeout=5000)
+    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('nobody')", timeout=10000)
     watcher.click("#take")
     agent.wait_request("srv/set_mode", 2)
     assert agent.controller == watcher.evaluate("__dash.client")
@@ -236,11 +244,11 @@ def test_depth_toggle_shows_the_depth_image(env):
     agent, open_page, _ = env
     page = open_page()
     page.check("#depth-toggle")
-    page.wait_for_function("__dash.header.kind === 'depth'", timeout=3000)
+    page.wait_for_function("__dash.header.kind === 'depth'", timeout=10000)
     seq = page.evaluate("__dash.seq")
-    page.wait_for_function(f"__dash.seq > {seq} && __dash.header.kind === 'depth'", timeout=3000)
+    page.wait_for_function(f"__dash.seq > {seq} && __dash.header.kind === 'depth'", timeout=10000)
     page.uncheck("#depth-toggle")
-    page.wait_for_function("__dash.header.kind === 'color'", timeout=3000)
+    page.wait_for_function("__dash.header.kind === 'color'", timeout=10000)
 
 
 def test_collection_panel_and_plots(env):
@@ -248,15 +256,15 @@ def test_collection_panel_and_plots(env):
     page = open_page()
     page.click("#collect-start")
     assert wait_for(lambda: agent.mode == "collect" and agent.recording, 3)
-    page.wait_for_function("document.getElementById('c-rec').textContent.includes('recording')", timeout=3000)
-    page.wait_for_function("parseInt(document.getElementById('c-frames').textContent) > 0", timeout=4000)
+    page.wait_for_function("document.getElementById('c-rec').textContent.includes('recording')", timeout=10000)
+    page.wait_for_function("parseInt(document.getElementById('c-frames').textContent) > 0", timeout=10000)
     page.click("#collect-stop")
     assert wait_for(lambda: agent.mode == "idle" and not agent.recording, 3)
-    page.wait_for_function("document.getElementById('c-episodes').textContent !== '—'", timeout=3000)
+    page.wait_for_function("document.getElementById('c-episodes').textContent !== '—'", timeout=10000)
     page.fill("#reset-seed", "42")
     page.click("#reset")
     agent.wait_request("srv/reset")
     assert agent.world_seed == 42
     # every plot has points
     for name in ("zacc", "bumpiness", "speed", "cost", "latency"):
-        page.wait_for_function(f"__dash.series['{name}'].length > 0", timeout=4000)
+        page.wait_for_function(f"__dash.series['{name}'].length > 0", timeout=10000)

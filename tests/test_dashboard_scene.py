@@ -38,7 +38,7 @@ def test_the_scene_follows_the_live_state(stack):
     agent, base, app = stack
     scene = app.state.scene
     assert scene is not None and scene.port > 0
-    assert wait_for(lambda: {"camera", "plan", "depth", "status"} <= set(scene._seen), 5), scene._seen.keys()
+    assert wait_for(lambda: {"camera", "plan", "depth", "status"} <= set(scene._seen), 20), scene._seen.keys()
     assert scene.robot.position == pytest.approx((1.0, 2.0, 0.0), abs=1e-6)  # the fake agent's pose
     assert httpx.get(base + "/api/config").json()["viser_port"] == scene.port
     page = httpx.get(f"http://127.0.0.1:{scene.port}/", timeout=5)

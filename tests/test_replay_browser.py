@@ -15,7 +15,7 @@ from dashboard.logs import LogSession
 from dashboard.replay import create_replay_app
 from robot_agent.wire import plan_view
 
-from browser import chromium, offline_page, require_chromium
+from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import free_port
 from wire_helpers import wait_for
 
@@ -116,10 +116,13 @@ def test_seek_shows_the_frame_the_log_holds_at_that_time(page, stack, t, index):
     uv, ok = log_camera().project_base(view.positions[view.chosen])
     off_path = [i for i in range(len(uv)) if ok[i] and abs(view.positions[view.chosen][i, 1]) > 0.12 and 5 < uv[i, 0] < 330 and 100 < uv[i, 1] < 182]
     assert off_path, "the chosen arc should leave the straight driven path"
-    page.wait_for_timeout(150)
-    for i in off_path[:3]:
-        got = pixel(page, *uv[i])
-        assert np.abs(got - MAGENTA).max() < 45, (t, i, uv[i], got)
+
+    def chosen_is_magenta():
+        for i in off_path[:3]:
+            got = pixel(page, *uv[i])
+            assert np.abs(got - MAGENTA).max() < 45, (t, i, uv[i], got)
+
+    eventually(chosen_is_magenta)
     assert page.evaluate("document.getElementById('hud-mode').textContent") == "navigate"
     assert abs(page.evaluate("__dash.header.speed") - SPEED) < 1e-6
 
@@ -130,16 +133,24 @@ def test_the_actual_future_path_is_drawn(page):
     assert runs
     cam = log_camera()
     # the driven path is straight ahead (odometry): project its points 1.5 m and 2.5 m ahead
-    for d in (1.5, 2.5):
-        uv, ok = cam.project_base(np.array([[d, 0.0, 0.0]]))
-        assert ok[0]
-        got = pixel(page, *uv[0])
-        assert np.abs(got - np.array([0, 255, 255])).max() < 60, (d, uv[0], got)
+    cyan = np.array([0, 255, 255])
+
+    def path_is_cyan():
+        for d in (1.5, 2.5):
+            uv, ok = cam.project_base(np.array([[d, 0.0, 0.0]]))
+            assert ok[0]
+            got = pixel(page, *uv[0])
+            assert np.abs(got - cyan).max() < 60, (d, uv[0], got)
+
+    eventually(path_is_cyan)
     # turned off, the cyan line is gone
     page.locator("#rp-truth").uncheck()
-    page.wait_for_timeout(200)
     uv, _ = cam.project_base(np.array([[2.0, 0.0, 0.0]]))
-    assert np.abs(pixel(page, *uv[0]) - np.array([0, 255, 255])).max() > 80
+
+    def path_is_gone():
+        assert np.abs(pixel(page, *uv[0]) - cyan).max() > 80
+
+    eventually(path_is_gone)
     page.locator("#rp-truth").check()
     info = page.locator("#rp-truth-info").inner_text()
     assert "actual path" in info and "chosen plan vs driven" in info
@@ -158,12 +169,15 @@ def test_predict_here_draws_trajectories_and_their_error(page, stack):
     assert p["K"] == 8 and p["sources"][:2] == ["logged", "typed"]
     assert all(p["polylines"][k] for k in range(p["K"]))
     assert "mean error" in page.locator("#rp-predict-info").inner_text()
-    page.wait_for_timeout(200)
     # the best trajectory is drawn thick in its error colour (all equal here: green)
     run = p["polylines"][p["best"]][0]
     u, v = run[len(run) // 2]
-    got = pixel(page, u, v)
-    assert np.abs(got - np.array([60, 220, 60])).max() < 50, (u, v, got)
+
+    def best_is_green():
+        got = pixel(page, u, v)
+        assert np.abs(got - np.array([60, 220, 60])).max() < 50, (u, v, got)
+
+    eventually(best_is_green)
     # its error is against the driven path: 0.04 m per step to the left of straight ahead
     assert 0.05 < p["ade"][p["best"]] < 0.4
     page.locator("#rp-truth").check()
@@ -172,9 +186,9 @@ def test_predict_here_draws_trajectories_and_their_error(page, stack):
 def test_step_and_play(page):
     seek(page, T0 + 1.0)
     page.click("#rp-next")
-    page.wait_for_function("__replay.extras.index === 11", timeout=3000)
+    page.wait_for_function("__replay.extras.index === 11", timeout=10000)
     page.keyboard.press("ArrowLeft")
-    page.wait_for_function("__replay.extras.index === 10", timeout=3000)
+    page.wait_for_function("__replay.extras.index === 10", timeout=10000)
     page.select_option("#rp-speed", "max")
     n0 = page.evaluate("__replay.frames")
     page.click("#rp-play")
