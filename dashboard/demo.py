@@ -1,7 +1,8 @@
 """`cropnav demo`: the simulated agent and the dashboard, with one command.
 
 Starts the agent as a child process (``python -m robot_agent.agent_main``,
-the MuJoCo simulator, listening on tcp/127.0.0.1:7447; or, with ``--agent
+the MuJoCo simulator, listening on tcp/127.0.0.1:7447, navigating with the
+shipped Crop-LSTM unless ``--agent-args`` names another ``--model``; or, with ``--agent
 synthetic``, the lightweight :mod:`dashboard.synthetic` stand-in), then serves
 the dashboard in this process and prints its URL. Ctrl-C stops both.
 """
@@ -24,11 +25,16 @@ from .server import build_parser, serve
 __all__ = ["main", "agent_command"]
 
 
+DEMO_MODEL = "crop_lstm"  # the shipped weights, so that the demo navigates out of the box
+
+
 def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
     if kind == "sim":
         cmd = [sys.executable, "-m", "robot_agent.agent_main"]
         if endpoint != DEFAULT_ENDPOINT:
             cmd += ["--listen", endpoint]
+        if not any(a == "--model" or a.startswith("--model=") for a in extra):
+            cmd += ["--model", DEMO_MODEL]
         return cmd + extra
     if kind == "synthetic":
         return [sys.executable, "-m", "dashboard.synthetic", "--listen", endpoint, "--episode-dir", tempfile.mkdtemp(prefix="cropnav-demo-")] + extra

@@ -32,9 +32,11 @@ def test_servers_bind_loopback_by_default():
 
 
 def test_demo_starts_the_agent_command():
-    assert agent_command("sim", "tcp/127.0.0.1:7447", [])[1:] == ["-m", "robot_agent.agent_main"]
+    assert agent_command("sim", "tcp/127.0.0.1:7447", [])[1:] == ["-m", "robot_agent.agent_main", "--model", "crop_lstm"]
     cmd = agent_command("sim", "tcp/127.0.0.1:9999", ["--world-seed", "3"])
-    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--listen", "tcp/127.0.0.1:9999", "--world-seed", "3"]
+    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--listen", "tcp/127.0.0.1:9999", "--model", "crop_lstm", "--world-seed", "3"]
+    cmd = agent_command("sim", "tcp/127.0.0.1:7447", ["--model", "oracle"])  # the user's model wins
+    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--model", "oracle"]
     assert "dashboard.synthetic" in agent_command("synthetic", "tcp/127.0.0.1:9999", [])
 
 

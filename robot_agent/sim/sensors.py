@@ -230,8 +230,14 @@ class CameraRenderer:
 
 
 def _free_gl(con, gl) -> None:
+    # At interpreter exit the EGL display can be gone before this finalizer runs;
+    # then there is nothing left to free (the process's GL state dies with it).
     try:
         gl.make_current()
         con.free()
-    finally:
+    except Exception:
+        pass
+    try:
         gl.free()
+    except Exception:
+        pass
