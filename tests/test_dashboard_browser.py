@@ -34,8 +34,10 @@ def env(stack):
     app.state.control.set(None)
     pages = []
 
-    def open_page():
+    def open_page(init_script: str | None = None):
         page = offline_page(browser)
+        if init_script:
+            page.add_init_script(init_script)
         page.goto(base + "/")
         page.wait_for_function("window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000)
         pages.append(page)
@@ -268,3 +270,43 @@ def test_collection_panel_and_plots(env):
     # every plot has points
     for name in ("zacc", "bumpiness", "speed", "cost", "latency"):
         page.wait_for_function(f"__dash.series['{name}'].length > 0", timeout=10000)
+
+
+# A gamepad as the Gamepad API shows one: the test moves its sticks and buttons.
+FAKE_GAMEPAD = """
+window.__pad = { id: "Test Pad (STANDARD GAMEPAD)", index: 0, connected: true, mapping: "standard",
+                 axes: [0, 0, 0, 0], buttons: Array.from({ length: 16 }, () => ({ pressed: false, value: 0 })) };
+navigator.getGamepads = () => [window.__pad];
+"""
+
+
+def test_gamepad_drives_its_centre_stops_and_b_is_estop(env):
+    agent, open_page, _ = env
+    page = open_page(FAKE_GAMEPAD)
+    page.wait_for_function("document.getElementById('gamepad').textContent.includes('Test Pad')", timeout=10000)
+    page.evaluate("__pad.axes[1] = -0.8; __pad.axes[2] = 0.5")  # left stick forward, right stick right
+    assert wait_for(lambda: any(t.drive.speed > 0 and t.drive.steering_angle < 0 for t in agent.teleops()), 5), agent.teleops()
+    (mode,) = agent.requests("srv/set_mode")
+    assert mode.mode == "teleop"
+    page.evaluate("__pad.axes[1] = 0.05; __pad.axes[2] = 0")  # back to the centre (inside the dead zone)
+    assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0 and agent.teleops()[-1].drive.steering_angle == 0.0, 3)
+    assert agent.requests("srv/estop") == []
+    page.evaluate("__pad.buttons[1].pressed = true")
+    agent.wait_request("srv/estop", 1)
+    page.wait_for_function("document.getElementById('hud-mode').textContent === 'E-STOPPED'", timeout=10000)
+    page.evaluate("__pad.connected = false")
+    page.wait_for_function("document.getElementById('gamepad').textContent === 'gamepad disconnected'", timeout=10000)
+
+
+def test_the_on_screen_stick_drives_and_its_release_stops(env):
+    agent, open_page, _ = env
+    page = open_page()
+    page.locator("#pad").scroll_into_view_if_needed()
+    box = page.locator("#pad").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    page.mouse.move(cx, cy - 0.4 * box["height"], steps=4)  # up = forward
+    assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 5), agent.teleops()
+    page.mouse.up()
+    assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0, 3)
