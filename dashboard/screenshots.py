@@ -38,7 +38,7 @@ def _hover(page) -> None:
 
 
 def _sim_shots(args, out: Path) -> None:
-    """The real agent on the simulator, driving random commands (it has no planner here)."""
+    """The real agent on the simulator, navigating with the shipped Crop-LSTM: real plans on the page."""
     import os
     import subprocess
     import sys
@@ -54,7 +54,8 @@ def _sim_shots(args, out: Path) -> None:
     rec = tempfile.mkdtemp(prefix="cropnav-shots-sim-")
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
-    proc = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--listen", endpoint, "--record-dir", rec, "--log-level", "WARNING"], env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--listen", endpoint, "--record-dir", rec,
+                             "--model", "crop_lstm", "--samples", str(args.samples), "--log-level", "WARNING"], env=env)
     app = create_app(connect=endpoint, viser_port=0)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -70,22 +71,27 @@ def _sim_shots(args, out: Path) -> None:
             except Exception:  # noqa: BLE001
                 pass
             time.sleep(0.5)
-        httpx.post(base + "/api/collection", json={"start": True}, headers={"X-Client-Id": "screenshots"}, timeout=10).raise_for_status()
-        time.sleep(6.0)
+        H = {"X-Client-Id": "screenshots"}
+        httpx.post(base + "/api/goal", json={"x": 12.0, "y": 0.0}, headers=H, timeout=10).raise_for_status()
+        httpx.post(base + "/api/mode", json={"mode": "navigate"}, headers=H, timeout=10).raise_for_status()
+        time.sleep(3.0)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1500, "height": 1000})
             page.goto(base + "/")
-            page.wait_for_function("window.__dash && __dash.frames > 3", timeout=20000)
-            page.wait_for_timeout(6000)
+            page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan", timeout=20000)
+            page.wait_for_timeout(4000)
             for frame in page.frames:
                 if frame is not page.main_frame:
                     frame.add_style_tag(content="[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }")
+            _hover(page)
             page.screenshot(path=str(out / "sim-dashboard.png"))
             box = page.locator("#scene-panel").bounding_box()
             page.screenshot(path=str(out / "sim-scene-3d.png"), clip=box)
+            box = page.locator("#live").bounding_box()
+            page.screenshot(path=str(out / "sim-live-overlay.png"), clip=box)
             browser.close()
-        httpx.post(base + "/api/collection", json={"start": False}, headers={"X-Client-Id": "screenshots"}, timeout=10)
+        httpx.post(base + "/api/mode", json={"mode": "idle"}, headers=H, timeout=10)
     finally:
         server.should_exit = True
         thread.join(10)
@@ -105,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="docs/screenshots", help="folder for the PNGs (default docs/screenshots)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--samples", type=int, default=64, help="plan samples K (default 64)")
-    p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) in collect mode: sim-*.png")
+    p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) navigating with the shipped Crop-LSTM: sim-*.png")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -390,12 +390,14 @@ class Agent:
             return Reply.error(f"cannot record: {exc}")
         return Reply(True, f"recording to {path}")
 
-    def stop_recording(self) -> Reply:
+    def stop_recording(self, *, ended_by: str = "operator") -> Reply:
+        """Close the operator's recording; ``ended_by`` goes into its metadata
+        (the closed-loop evaluation writes each trial's outcome there)."""
         if self.modes.mode is Mode.COLLECT:
             return Reply.error("collect mode records its own episodes: leave collect mode to stop")
         if self.recorder is None:
             return Reply.error("not recording")
-        summary = self._end_episode("operator")
+        summary = self._end_episode(ended_by)
         return Reply(True, f"recorded {summary.file} ({summary.duration_s:.1f} s)" if summary else "stopped")
 
     def attach_planner(self, planner: Planner | None) -> None:

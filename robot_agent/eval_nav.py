@@ -199,7 +199,6 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
     agent = Agent(drv, config=cfg, planner=delayed)
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
-        agent.start_recording(f"{planner_name}_{distance:g}m_seed{seed}")
     try:
         agent.step()  # standing still: a camera frame and a pose arrive
         gx, gy = sim.course.point_along(float(distance))[:2]
@@ -210,6 +209,8 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
         reply = agent.set_mode("navigate")
         if not reply.ok:
             raise RuntimeError(f"navigate refused: {reply.message}")
+        if record_dir is not None:  # from the first plan on; the log's mode is navigate
+            agent.start_recording(f"{planner_name}_{distance:g}m_seed{seed}")
         gt0 = sim.ground_truth()
         t0 = sim.time
         outcome, reason = None, ""
@@ -231,6 +232,8 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
                 outcome, reason = nav.outcome, nav.reason
         if agent.mode is Mode.NAVIGATE:
             agent.set_mode("idle")
+        if agent.recorder is not None:
+            agent.stop_recording(ended_by=outcome)  # the replay's log list shows how each trial ended
         gt = sim.ground_truth()
         t1 = sim.time
         lat = list(getattr(planner, "latencies", []))

@@ -331,7 +331,7 @@
     const c = cb.getContext("2d");
     const W = cb.width, H = cb.height;
     c.clearRect(0, 0, W, H);
-    const x0 = 66, x1 = W - 44, y0 = 4, h = 14;
+    const x0 = 66, x1 = W - 60, y0 = 4, h = 14; // room on the right for K=4096
     for (let x = x0; x < x1; x++) {
       const v = viridis((x - x0) / (x1 - x0));
       c.fillStyle = `rgb(${v[0]},${v[1]},${v[2]})`;
@@ -753,6 +753,12 @@
     plotsPending = true;
     setTimeout(() => { plotsPending = false; drawPlots(); }, 200);
   }
+  // A canvas drawn at its CSS size, so that text and lines are not stretched.
+  function fitCanvas(cv) {
+    const w = Math.round(cv.clientWidth), h = Math.round(cv.clientHeight);
+    if (w > 0 && h > 0 && (cv.width !== w || cv.height !== h)) { cv.width = w; cv.height = h; }
+  }
+
   function drawPlots() {
     let tMax = -Infinity;
     for (const s of Object.values(state.series)) if (s.length) tMax = Math.max(tMax, s[s.length - 1][0]);
@@ -760,6 +766,7 @@
     for (const [name, s] of Object.entries(state.series)) {
       const cv = $("plot-" + name);
       if (!cv) continue;
+      fitCanvas(cv);
       const c = cv.getContext("2d");
       const W = cv.width, H = cv.height, L = 36, B = 12;
       c.clearRect(0, 0, W, H);
@@ -817,7 +824,7 @@
   state.canvasPixel = (x, y) => Array.from(ctx.getImageData(Math.round(x), Math.round(y), 1, 1).data);
 
   // the handlers replay.js drives
-  window.__cropnav = { onJson, onFrame, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene };
+  window.__cropnav = { onJson, onFrame, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene, fitCanvas };
 
   updateControl();
   drawColorbar();

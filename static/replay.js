@@ -235,7 +235,9 @@
   $("rp-truth").addEventListener("change", () => C.requestDraw(false));
 
   function drawBump() {
-    const cv = $("rp-bump"), c = cv.getContext("2d");
+    const cv = $("rp-bump");
+    C.fitCanvas(cv);
+    const c = cv.getContext("2d");
     const W = cv.width, H = cv.height;
     c.clearRect(0, 0, W, H);
     const tr = R.truth;

@@ -245,7 +245,7 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
     out = tmp_path / "nav.md"
     assert main(["--planner", "bicycle", f"crop_lstm={untrained}", "--distance", "3", "--trials", "1",
                  "--samples", "64", "--threads", "1", "--world-seed", "3", "--timeout-margin", "4",
-                 "--out", str(out), "--no-progress"]) == 0
+                 "--record-dir", str(tmp_path / "rec"), "--out", str(out), "--no-progress"]) == 0
     text = out.read_text()
     assert "Success rate (Table 2 analogue)" in text and "Table 3 analogue" in text and "| bicycle |" in text
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]
@@ -255,6 +255,15 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
         assert r["outcome"] in ("arrived", "stuck", "collision", "flipped", "off_map", "timeout")
         assert r["bumpiness"] >= 0
     assert rows[0]["outcome"] == "arrived" and rows[0]["distance_driven"] > 1.5  # the bicycle manages 3 m straight
+    # each trial is one navigate log, its outcome in the end metadata, its plans inside
+    from robot_agent.wire import LogReader
+
+    for r in rows:
+        (path,) = (tmp_path / "rec" / f"{r['planner']}_3m_seed3").glob("*.mcap")
+        log = LogReader(path)
+        assert log.metadata.mode == "navigate" and log.end_metadata["ended_by"] == r["outcome"]
+        plans = sum(1 for m in log.messages(topics=[t for t in log.topics if t.endswith("/plan")]))
+        assert plans >= r["plans"] - 1
     merged = tmp_path / "merged.md"
     assert main(["--merge", str(out.with_suffix(".json")), "--out", str(merged)]) == 0
     assert "| crop_lstm | 1/1 |" in merged.read_text() or "| crop_lstm | 0/1 |" in merged.read_text()
