@@ -260,6 +260,11 @@ class ShardWriter:
         if len(self._buf) >= self.shard_size:
             self.flush()
 
+    def _write_index(self) -> None:
+        tmp_index = self.root / ".index.json.tmp"
+        tmp_index.write_text(json.dumps(self.index, indent=1))
+        os.replace(tmp_index, self.root / "index.json")
+
     def flush(self) -> None:
         if not self._buf:
             return
@@ -278,15 +283,13 @@ class ShardWriter:
         self.index["count"] += len(self._buf)
         self.index["stats"] = {k: v.result() for k, v in self._stats.items()}
         self._buf = []
-        tmp_index = self.root / ".index.json.tmp"
-        tmp_index.write_text(json.dumps(self.index, indent=1))
-        os.replace(tmp_index, self.root / "index.json")
+        self._write_index()
 
     def close(self) -> dict:
         if not self._closed:
             self.flush()
-            if not self.index["shards"]:  # an empty data set is still a valid one
-                (self.root / "index.json").write_text(json.dumps(self.index, indent=1))
+            # always: metadata set since the last flush, and an empty data set, are kept too
+            self._write_index()
             self._closed = True
         return self.index
 

@@ -426,3 +426,18 @@ def test_planner_does_not_import_the_upper_layers():
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
             assert not any(n.split(".")[0] in ("robot_agent", "dashboard") for n in names), names
+
+
+def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
+    from planner.data import ShardWriter
+    from planner_synthetic import make_camera
+
+    w = ShardWriter(tmp_path / "ds", image_width=8, image_height=4, camera=make_camera(), shard_size=2, horizon=2)
+    for i in range(2):  # exactly one full shard: the buffer is empty at close
+        w.add({"rgb": np.zeros((4, 8, 3), np.uint8), "depth_mm": np.zeros((4, 8), np.uint16), "state": np.zeros(8),
+               "actions": np.zeros((2, 2)), "dp": np.zeros((2, 3)), "dr": np.zeros((2, 3)), "bump": np.zeros(2), "episode": 0})
+    w.index["metadata"] = {"sources": {"0": "the last episode's report"}}
+    w.close()
+    info = json.loads((tmp_path / "ds" / "index.json").read_text())
+    assert info["count"] == 2 and info["metadata"] == {"sources": {"0": "the last episode's report"}}
+    assert len(ShardDataset(tmp_path / "ds")) == 2
