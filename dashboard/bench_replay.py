@@ -32,14 +32,13 @@ from robot_agent.wire import (
     TOPICS,
     EpisodeMetadata,
     Recorder,
+    agent_status_message,
     camera_info_message,
     drive_message,
     imu_message,
-    msg_type,
     odom_message,
     plan_message,
     serialize,
-    stamp,
     tf_static_message,
 )
 
@@ -77,15 +76,9 @@ def _depth(camera: CameraModel) -> np.ndarray:
 
 
 def _status(t: float, x: float, bump: float, *, robot: str = "raicart", goal=(30.0, 0.0, 0.0)):
-    M = msg_type
-    return M("cropnav_msgs/msg/AgentStatus")(
-        header=M("std_msgs/msg/Header")(stamp=stamp(t), frame_id="odom"),
-        robot=robot, mode="navigate", speed=SPEED,
-        pose=M("geometry_msgs/msg/Pose")(position=M("geometry_msgs/msg/Point")(x=x, y=0.0, z=0.0),
-                                         orientation=M("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)),
-        last_command=M("ackermann_msgs/msg/AckermannDrive")(steering_angle=0.0, steering_angle_velocity=0.0, speed=SPEED, acceleration=0.0, jerk=0.0),
-        faults=[], recording=True, episode="", rejected_commands=0, controller="", has_goal=True,
-        goal=M("geometry_msgs/msg/Point")(x=goal[0], y=goal[1], z=goal[2]),
+    return agent_status_message(
+        t=t, robot=robot, mode="navigate", speed=SPEED, position=(x, 0.0, 0.0),
+        command=Command(speed=SPEED, steering=0.0), recording=True, goal=goal,
         bumpiness=float(bump), plan_latency=0.05, world_seed=7, episodes=1,
     )
 

@@ -39,11 +39,10 @@ from robot_agent.wire import (
     EpisodeMetadata,
     Recorder,
     Reply,
+    agent_status_message,
     drive_message,
-    msg_type,
     plan_message,
     reading_messages,
-    stamp,
 )
 
 __all__ = ["SyntheticAgent", "synthetic_camera", "MODES", "ground_depth"]
@@ -512,40 +511,20 @@ class SyntheticAgent:
         return msg
 
     def status_message(self) -> Any:
-        M = msg_type
         with self.lock:
             t = time.time()
             z = np.asarray(getattr(self, "_imu_z", [9.81]))
-            pose = M("geometry_msgs/msg/Pose")(
-                position=M("geometry_msgs/msg/Point")(x=self.x, y=self.y, z=0.0),
-                orientation=M("geometry_msgs/msg/Quaternion")(**dict(zip("xyzw", map(float, self.pose_quat())))),
-            )
             cmd = getattr(self, "applied", Command(speed=0.0, steering=0.0))
-            drive = M("ackermann_msgs/msg/AckermannDrive")(
-                steering_angle=cmd.steering, steering_angle_velocity=0.0, speed=cmd.speed, acceleration=0.0, jerk=0.0
-            )
-            goal = self.goal if self.goal is not None else np.zeros(3)
             faults = []
             if self.mode == "teleop" and time.monotonic() - self._teleop_time > self.deadman_s:
                 faults.append("deadman")
-            return M("cropnav_msgs/msg/AgentStatus")(
-                header=M("std_msgs/msg/Header")(stamp=stamp(t), frame_id="odom"),
-                robot=self.robot,
-                mode=self.mode,
-                speed=float(self._speed),
-                pose=pose,
-                last_command=drive,
-                faults=faults,
-                recording=self.recording,
-                episode=str(self._recorder.path) if self._recorder is not None else "",
-                rejected_commands=self.rejected,
-                controller=self.controller,
-                has_goal=self.goal is not None,
-                goal=M("geometry_msgs/msg/Point")(x=float(goal[0]), y=float(goal[1]), z=float(goal[2])),
-                bumpiness=float(np.var(z)),
-                plan_latency=0.05 if self.mode == "navigate" else 0.0,
-                world_seed=int(self.world_seed),
-                episodes=self.episodes,
+            return agent_status_message(
+                t=t, robot=self.robot, mode=self.mode, speed=float(self._speed),
+                position=(self.x, self.y, 0.0), orientation=self.pose_quat(), command=cmd, faults=faults,
+                recording=self.recording, episode=str(self._recorder.path) if self._recorder is not None else "",
+                rejected_commands=self.rejected, controller=self.controller, goal=self.goal,
+                bumpiness=float(np.var(z)), plan_latency=0.05 if self.mode == "navigate" else 0.0,
+                world_seed=int(self.world_seed), episodes=self.episodes,
             )
 
     def publish_status(self) -> None:

@@ -60,9 +60,9 @@ from .wire import (
     EpisodeMetadata,
     Recorder,
     Reply,
+    agent_status_message,
     drive_message,
     header,
-    msg_type,
     reading_messages,
 )
 
@@ -769,37 +769,24 @@ def _msg_stamp(message: Any) -> float:
 
 def status_message(agent: Agent, t: float) -> Any:
     """The cropnav_msgs/msg/AgentStatus of ``agent`` at stamp ``t``."""
-    M = msg_type
     pose = agent.last_pose
-    p = np.zeros(3) if pose is None else pose.position
-    q = np.array([0.0, 0.0, 0.0, 1.0]) if pose is None else pose.orientation
-    goal = np.zeros(3) if agent.goal is None else agent.goal
     ep = agent._episode
-    return M("cropnav_msgs/msg/AgentStatus")(
-        header=header(t, "odom"),
+    return agent_status_message(
+        t=t,
         robot=agent.config.robot,
         mode=agent.mode.value,
         speed=float(0.0 if pose is None else pose.linear_velocity[0]),
-        pose=M("geometry_msgs/msg/Pose")(
-            position=M("geometry_msgs/msg/Point")(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-            orientation=M("geometry_msgs/msg/Quaternion")(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
-        ),
-        last_command=M("ackermann_msgs/msg/AckermannDrive")(
-            steering_angle=float(agent.applied.steering),
-            steering_angle_velocity=0.0,
-            speed=float(agent.applied.speed),
-            acceleration=0.0,
-            jerk=0.0,
-        ),
+        position=(0.0, 0.0, 0.0) if pose is None else pose.position,
+        orientation=(0.0, 0.0, 0.0, 1.0) if pose is None else pose.orientation,
+        command=agent.applied,
         faults=list(agent.faults),
         recording=agent.recorder is not None,
         episode="" if ep is None else str(ep.path),
-        rejected_commands=int(agent.rejected_commands) & 0xFFFFFFFF,
+        rejected_commands=int(agent.rejected_commands),
         controller=agent.gate.controller,
-        has_goal=agent.goal is not None,
-        goal=M("geometry_msgs/msg/Point")(x=float(goal[0]), y=float(goal[1]), z=float(goal[2])),
+        goal=None if agent.goal is None else agent.goal,
         bumpiness=agent.bumpiness,
         plan_latency=float(agent.plan_latency if agent.mode is Mode.NAVIGATE else 0.0),
-        world_seed=int(agent.world_seed) & 0xFFFFFFFF,
+        world_seed=int(agent.world_seed),
         episodes=len(agent.episodes),
     )

@@ -11,6 +11,7 @@ from ._messages import (
     BASE_FRAME,
     ODOM_FRAME,
     PlanView,
+    agent_status_message,
     camera_info_message,
     camera_model_from_info,
     color_message,

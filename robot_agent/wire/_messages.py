@@ -23,6 +23,7 @@ from ._types import msg_type
 
 __all__ = [
     "BASE_FRAME",
+    "agent_status_message",
     "ODOM_FRAME",
     "PlanView",
     "camera_info_message",
@@ -234,6 +235,51 @@ def drive_message(command: Command, t: float) -> Any:
 def teleop_message(*, seq: int, client: str, speed: float, steering: float, t: float) -> Any:
     return _m("cropnav_msgs/msg/TeleopCommand")(
         header=header(t, BASE_FRAME), seq=int(seq), client=str(client), drive=_drive(Command(speed=speed, steering=steering))
+    )
+
+
+def agent_status_message(
+    *,
+    t: float,
+    robot: str,
+    mode: str,
+    speed: float,
+    position: Sequence[float] = (0.0, 0.0, 0.0),
+    orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+    command: Command = Command(speed=0.0, steering=0.0),
+    faults: Sequence[str] = (),
+    recording: bool = False,
+    episode: str = "",
+    rejected_commands: int = 0,
+    controller: str = "",
+    goal: Sequence[float] | None = None,
+    bumpiness: float = 0.0,
+    plan_latency: float = 0.0,
+    world_seed: int = 0,
+    episodes: int = 0,
+) -> Any:
+    """cropnav_msgs/AgentStatus (2 Hz): the agent's mode, pose (odom), last
+    applied command, faults, recording and navigation state. ``goal`` None
+    means no goal (has_goal false)."""
+    g = (0.0, 0.0, 0.0) if goal is None else goal
+    return _m("cropnav_msgs/msg/AgentStatus")(
+        header=header(t, ODOM_FRAME),
+        robot=str(robot),
+        mode=str(mode),
+        speed=float(speed),
+        pose=_m("geometry_msgs/msg/Pose")(position=_point(position), orientation=_quat(orientation)),
+        last_command=_drive(command),
+        faults=[str(f) for f in faults],
+        recording=bool(recording),
+        episode=str(episode),
+        rejected_commands=int(rejected_commands) & 0xFFFFFFFF,
+        controller=str(controller),
+        has_goal=goal is not None,
+        goal=_point(g),
+        bumpiness=float(bumpiness),
+        plan_latency=float(plan_latency),
+        world_seed=int(world_seed) & 0xFFFFFFFF,
+        episodes=int(episodes),
     )
 
 
