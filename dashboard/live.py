@@ -42,7 +42,7 @@ from robot_agent.wire import (
 
 from .overlay import plan_payload
 
-__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header"]
+__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload"]
 
 log = logging.getLogger(__name__)
 
@@ -491,31 +491,9 @@ class LiveState:
                 c.disk_bytes = (c._others_bytes or 0) + c.episode_bytes
 
     def status_dict(self) -> dict[str, Any]:
-        s = self.status
-        if s is None:
+        if self.status is None:
             return {"type": "status", "connected": False}
-        return {
-            "type": "status",
-            "connected": True,
-            "stamp": stamp_seconds(s.header.stamp),
-            "robot": s.robot,
-            "mode": s.mode,
-            "speed": _r(s.speed),
-            "pose": [_r(s.pose.position.x), _r(s.pose.position.y), _r(s.pose.position.z)],
-            "last_command": {"speed": _r(s.last_command.speed), "steering": _r(s.last_command.steering_angle)},
-            "faults": list(s.faults),
-            "recording": bool(s.recording),
-            "episode": s.episode,
-            "rejected_commands": int(s.rejected_commands),
-            "controller": s.controller,
-            "has_goal": bool(s.has_goal),
-            "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
-            "bumpiness": _r(s.bumpiness),
-            "plan_latency": _r(s.plan_latency),
-            "world_seed": int(s.world_seed),
-            "episodes": int(s.episodes),
-            "collection": self.collection.as_dict(),
-        }
+        return status_payload(self.status, collection=self.collection.as_dict())
 
     def _on_odom(self, msg: Any) -> None:
         p = msg.pose.pose.position
@@ -635,6 +613,32 @@ class LiveState:
                 "path_points": len(self.path),
                 "clients": self.hub.clients(),
             }
+
+
+def status_payload(s: Any, *, collection: dict[str, Any]) -> dict[str, Any]:
+    """The page's status message from a cropnav_msgs/AgentStatus (live, or from a log)."""
+    return {
+        "type": "status",
+        "connected": True,
+        "stamp": stamp_seconds(s.header.stamp),
+        "robot": s.robot,
+        "mode": s.mode,
+        "speed": _r(s.speed),
+        "pose": [_r(s.pose.position.x), _r(s.pose.position.y), _r(s.pose.position.z)],
+        "last_command": {"speed": _r(s.last_command.speed), "steering": _r(s.last_command.steering_angle)},
+        "faults": list(s.faults),
+        "recording": bool(s.recording),
+        "episode": s.episode,
+        "rejected_commands": int(s.rejected_commands),
+        "controller": s.controller,
+        "has_goal": bool(s.has_goal),
+        "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
+        "bumpiness": _r(s.bumpiness),
+        "plan_latency": _r(s.plan_latency),
+        "world_seed": int(s.world_seed),
+        "episodes": int(s.episodes),
+        "collection": collection,
+    }
 
 
 def _r(v: float, digits: int = 4) -> float | None:

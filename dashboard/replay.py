@@ -33,7 +33,6 @@ from typing import Any
 import cv2
 import numpy as np
 from fastapi import FastAPI, HTTPException, Query, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
@@ -41,11 +40,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from planner.geometry import CameraModel
 from robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
 
-from .live import DEPTH_VIEW_MAX, encode_frame
+from .live import DEPTH_VIEW_MAX, encode_frame, status_payload
 from .logs import LogError, LogLibrary, LogSession
 from .overlay import CHOSEN_RGB, cost_colors, plan_payload, project_polyline
 from .requests import valid_client
-from .server import LOOPBACK_HOSTS, STATIC_DIR, _is_loopback, _validation_message
+from .http_guard import allowed_hosts_for, guard, is_loopback
+from .server import STATIC_DIR
 
 __all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
 
@@ -151,31 +151,10 @@ def _r(v: float, d: int = 4) -> float | None:
     return round(v, d) if math.isfinite(v) else None
 
 
-def status_payload(s: Any) -> dict[str, Any]:
-    """The live dashboard's status message, from a logged AgentStatus."""
-    return {
-        "type": "status",
-        "connected": True,
-        "stamp": stamp_seconds(s.header.stamp),
-        "robot": s.robot,
-        "mode": s.mode,
-        "speed": _r(s.speed),
-        "pose": [_r(s.pose.position.x), _r(s.pose.position.y), _r(s.pose.position.z)],
-        "last_command": {"speed": _r(s.last_command.speed), "steering": _r(s.last_command.steering_angle)},
-        "faults": list(s.faults),
-        "recording": bool(s.recording),
-        "episode": s.episode,
-        "rejected_commands": int(s.rejected_commands),
-        "controller": s.controller,
-        "has_goal": bool(s.has_goal),
-        "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
-        "bumpiness": _r(s.bumpiness),
-        "plan_latency": _r(s.plan_latency),
-        "world_seed": int(s.world_seed),
-        "episodes": int(s.episodes),
-        "collection": {"recording": bool(s.recording), "episode": s.episode, "duration": 0.0, "frames": 0, "episodes": int(s.episodes),
-                       "disk_bytes": None, "episode_bytes": None},
-    }
+def _status_payload(s: Any) -> dict[str, Any]:
+    """The live dashboard's status message, from a logged AgentStatus (a log has no collection panel figures)."""
+    return status_payload(s, collection={"recording": bool(s.recording), "episode": s.episode, "duration": 0.0, "frames": 0,
+                                         "episodes": int(s.episodes), "disk_bytes": None, "episode_bytes": None})
 
 
 def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
@@ -262,7 +241,7 @@ class Replay:
             "index": fi,
             "frames": s.count("color"),
             "camera": camera_json(cam),
-            "status": status_payload(status) if status is not None else None,
+            "status": _status_payload(status) if status is not None else None,
             "plan_index": plan_i,
             "plan": plan_json if plan_i != have_plan else None,
         }
@@ -683,26 +662,8 @@ def create_replay_app(
                 r.session.close()
 
     app = FastAPI(title="cropnav replay", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
-    from starlette.middleware.trustedhost import TrustedHostMiddleware
+    guard(app, allowed_hosts=allowed_hosts)
 
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts or list(LOOPBACK_HOSTS))
-
-    @app.middleware("http")
-    async def same_origin_only(request: Request, call_next):
-        if request.method == "POST":
-            origin = request.headers.get("origin")
-            if origin and origin.split("://", 1)[-1] != request.headers.get("host", ""):
-                return JSONResponse({"ok": False, "detail": f"cross-origin request from {origin} refused"}, status_code=403)
-        return await call_next(request)
-
-    @app.exception_handler(RequestValidationError)
-    async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        message, errors = _validation_message(exc)
-        return JSONResponse({"ok": False, "detail": message, "errors": errors}, status_code=422)
-
-    @app.exception_handler(HTTPException)
-    async def on_http(request: Request, exc: HTTPException) -> JSONResponse:
-        return JSONResponse({"ok": False, "detail": exc.detail}, status_code=exc.status_code)
 
     app.state.library = lib
     app.state.models = store
@@ -882,9 +843,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cropnav replay: {target}: no such file or folder")
         return 2
     open_name = target.name if target.is_file() else None
-    if not _is_loopback(args.host):
+    if not is_loopback(args.host):
         print(f"warning: binding {args.host}: anyone who can reach it can read these logs", flush=True)
-    hosts = None if _is_loopback(args.host) else (["*"] if args.host in ("0.0.0.0", "::") else [*LOOPBACK_HOSTS, args.host])
+    hosts = allowed_hosts_for(args.host)
     try:
         app = create_replay_app(target, models=args.model, viser_port=None if args.no_scene else args.viser_port,
                                 allowed_hosts=hosts, open_name=open_name)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import ipaddress
 import json
 import logging
 import math
@@ -29,7 +28,6 @@ from typing import Any
 
 import numpy as np
 from fastapi import FastAPI, Header, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -46,6 +44,7 @@ from robot_agent.wire import (
     teleop_message,
 )
 
+from .http_guard import allowed_hosts_for, guard, is_loopback
 from .live import GoalError, Hub, LiveState
 from .requests import (
     MAX_GOAL_COORD,
@@ -63,7 +62,6 @@ __all__ = ["create_app", "main", "Control", "STATIC_DIR"]
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(os.environ.get("CROPNAV_STATIC", Path(__file__).resolve().parent.parent / "static"))
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 RESET_TIMEOUT_S = 30.0  # building a new simulated world takes seconds
 CONTROL_LEASE_S = 5.0  # a holder with no page open keeps control this long after its last command
 
@@ -113,18 +111,6 @@ def _reply_response(reply: Reply, **extra: Any) -> JSONResponse:
     return JSONResponse({"ok": False, "detail": reply.message or "refused by the agent"}, status_code=409)
 
 
-def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
-    parts, errors = [], []
-    for err in exc.errors():
-        loc = [str(p) for p in err.get("loc", ()) if p not in ("body",)]
-        msg = str(err.get("msg", "invalid"))
-        msg = msg.removeprefix("Value error, ")
-        where = ".".join(loc)
-        parts.append(f"{where}: {msg}" if where else msg)
-        errors.append({"loc": loc, "msg": msg})
-    return "; ".join(parts) or "invalid request", errors
-
-
 def create_app(
     *,
     connect: str | list[str] = DEFAULT_ENDPOINT,
@@ -172,25 +158,7 @@ def create_app(
             await asyncio.to_thread(live.close)
 
     app = FastAPI(title="cropnav dashboard", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
-    from starlette.middleware.trustedhost import TrustedHostMiddleware
-
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts or list(LOOPBACK_HOSTS))
-
-    @app.middleware("http")
-    async def same_origin_only(request: Request, call_next):
-        # Another site open in the operator's browser must not drive the robot:
-        # every POST carries X-Client-Id (a custom header, so a cross-site page
-        # needs a CORS preflight, which this app never grants), and a browser's
-        # Origin, when sent, must be this page's.
-        if request.method == "POST":
-            origin = request.headers.get("origin")
-            if origin and origin.split("://", 1)[-1] != request.headers.get("host", ""):
-                return JSONResponse({"ok": False, "detail": f"cross-origin request from {origin} refused"}, status_code=403)
-            if valid_client(request.headers.get("x-client-id")) is None:
-                return JSONResponse(
-                    {"ok": False, "detail": "missing or malformed X-Client-Id header (4-64 letters, digits, - or _)"}, status_code=400
-                )
-        return await call_next(request)
+    guard(app, allowed_hosts=allowed_hosts, require_client_id=True)
 
     app.state.hub = hub
     app.state.control = control
@@ -198,14 +166,6 @@ def create_app(
     app.state.request_timeout = request_timeout
     app.state.cpu0 = (time.process_time(), time.monotonic())
 
-    @app.exception_handler(RequestValidationError)
-    async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        message, errors = _validation_message(exc)
-        return JSONResponse({"ok": False, "detail": message, "errors": errors}, status_code=422)
-
-    @app.exception_handler(HTTPException)
-    async def on_http(request: Request, exc: HTTPException) -> JSONResponse:
-        return JSONResponse({"ok": False, "detail": exc.detail}, status_code=exc.status_code)
 
     def live_of() -> LiveState:
         live = getattr(app.state, "live", None)
@@ -583,15 +543,6 @@ def _scene_goal(app: FastAPI, p_odom: np.ndarray) -> None:
 # --- command line ------------------------------------------------------------------
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Serve the browser dashboard; it talks to the agent over Zenoh.")
     if connect:
@@ -608,9 +559,9 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
 def serve(args: argparse.Namespace, *, on_ready=None) -> int:
     import uvicorn
 
-    if not _is_loopback(args.host):
+    if not is_loopback(args.host):
         print(f"warning: binding {args.host}: anyone who can reach it can drive the robot", flush=True)
-    hosts = None if _is_loopback(args.host) else (["*"] if args.host in ("0.0.0.0", "::") else [*LOOPBACK_HOSTS, args.host])
+    hosts = allowed_hosts_for(args.host)
     app = create_app(
         connect=args.connect or [DEFAULT_ENDPOINT],
         robot=args.robot,
