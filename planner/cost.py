@@ -33,7 +33,12 @@ COST_NAMES = ("goal", "bumpy", "ori", "z")
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class CostWeights:
-    goal: float = 1.0
+    # The paper gives no weights. J_goal is divided by the goal's distance, so
+    # with goal = 1 a 15 m goal pulls 1/15 per metre while slower driving cuts
+    # the predicted bumpiness of every point: the car crawled at the minimum
+    # speed into the ditch (0/3). goal = 12 was the best of 4, 6, 8, 12 on the
+    # tuning worlds 2000-2011 (docs/NAVIGATION.md), never the test worlds.
+    goal: float = 12.0
     bumpy: float = 1.0
     ori: float = 0.5
     z: float = 1.0

@@ -421,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle-samples", type=int, default=32, help="K for the oracle (default 32: each is 3 s of physics)")
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
     p.add_argument("--sampler-seed", type=int, default=0)
-    p.add_argument("--cost-weights", default="", metavar="goal=1,bumpy=1,ori=0.5,z=1")
+    p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1")
     p.add_argument("--latency", type=float, default=None,
                    help="fixed delay for the model planners, s (default: each plan's measured wall time)")
     p.add_argument("--oracle-latency", type=float, default=0.1, help="delay applied to the oracle's plans, s (default 0.1)")
@@ -515,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
         f"appearance {args.appearance}; goal = course.point_along(distance), given in the start robot frame",
         f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
-        f"cost weights {args.cost_weights or 'default (goal 1, bumpy 1, ori 0.5, z 1)'}",
+        f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
         f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
         f"(oracle {args.oracle_latency:g} s); time limit distance / {args.timeout_speed:g} m/s + "
         f"{args.timeout_margin:g} s; success = true position within 1 m of the goal", "",
