@@ -14,6 +14,7 @@ Zenoh delivers on its own threads; the hub hops onto the asyncio loop with
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import dataclasses
 import json
@@ -40,7 +41,7 @@ from robot_agent.wire import (
     stamp_seconds,
 )
 
-from .overlay import plan_payload
+from .overlay import camera_json, motion_between, motion_json, plan_payload
 
 __all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload"]
 
@@ -50,6 +51,7 @@ SERIES = ("zacc", "bumpiness", "speed", "cost", "latency")
 SERIES_SECONDS = 120.0
 PATH_MAX = 20000
 PATH_STEP = 0.05  # m between path points
+ODOM_HISTORY = 300  # odometry samples kept (10 s at 30 Hz) to find the pose at a plan's time
 DEPTH_VIEW_MAX = 12.0  # m at the end of the depth colour map
 
 
@@ -255,6 +257,9 @@ class LiveState:
         self.status_json: dict[str, Any] | None = None
         self.status_time: float | None = None  # monotonic receive time
         self.frame_time: float | None = None
+        # (stamp, R, p) of recent odometry: the poses at a plan's and a frame's time
+        self._odom_hist: collections.deque = collections.deque(maxlen=ODOM_HISTORY)
+        self.plan_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.odom_position: np.ndarray | None = None
         self.odom_quat: np.ndarray | None = None
         self.odom_speed = 0.0
@@ -312,6 +317,7 @@ class LiveState:
                 "format": str(msg.format),
                 "speed": round(self.odom_speed, 3),
                 "goal_px": self._goal_pixel(),
+                "motion": self._frame_motion(t),
             }
             self.frame_jpeg, self.frame_header = jpeg, header
             self.frame_time = time.monotonic()
@@ -366,6 +372,7 @@ class LiveState:
                 "format": "jpeg",
                 "speed": round(self.odom_speed, 3),
                 "goal_px": self._goal_pixel(),
+                "motion": self._frame_motion(self.depth_stamp),
                 "depth_max": DEPTH_VIEW_MAX,
             }
         return encode_frame(header, jpeg.tobytes())
@@ -408,19 +415,7 @@ class LiveState:
             self._publish_plan(plan)
 
     def camera_json(self) -> dict[str, Any] | None:
-        cam = self.camera
-        if cam is None:
-            return None
-        return {
-            "type": "camera",
-            "width": cam.width,
-            "height": cam.height,
-            "fx": cam.fx,
-            "fy": cam.fy,
-            "cx": cam.cx,
-            "cy": cam.cy,
-            "frame_id": cam.frame_id,
-        }
+        return camera_json(self.camera)
 
     # --- plan, status, odometry, imu --------------------------------------------
 
@@ -435,6 +430,7 @@ class LiveState:
             return
         with self.lock:
             self.plan = view
+            self.plan_pose = self._pose_at(view.stamp)
             self.counts["plan"] += 1
             if 0 <= view.chosen < len(view.total_cost):
                 self.series["cost"].add(view.stamp, float(view.total_cost[view.chosen]))
@@ -507,6 +503,9 @@ class LiveState:
             return
         with self.lock:
             self.odom_position, self.odom_quat, self.odom_stamp = pos, quat, t
+            if self._odom_hist and t < self._odom_hist[-1][0]:
+                self._odom_hist.clear()  # time went back (a new world, a replayed log): start again
+            self._odom_hist.append((t, quat_to_matrix(quat), pos))
             self.odom_speed = float(math.copysign(math.hypot(v.x, v.y), v.x)) if math.isfinite(v.x) else 0.0
             if not self.path or np.linalg.norm(pos - np.asarray(self.path[-1])) >= PATH_STEP:
                 self.path.append(pos.tolist())
@@ -520,6 +519,21 @@ class LiveState:
             self.counts["imu"] += 1
 
     # --- geometry for goals ----------------------------------------------------------
+
+    def _pose_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(R, p) of the odometry sample nearest to t (within 0.2 s); call with the lock held."""
+        h = self._odom_hist
+        if not h:
+            return None
+        i = bisect.bisect_left([e[0] for e in h], t)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(h)), key=lambda j: abs(h[j][0] - t))
+        return (h[best][1], h[best][2]) if abs(h[best][0] - t) <= 0.2 else None
+
+    def _frame_motion(self, t: float) -> list[float] | None:
+        """The base_link motion from the plan's time to a frame at t (lock held)."""
+        if self.plan is None or t is None:
+            return None
+        return motion_json(motion_between(self.plan_pose, self._pose_at(t)))
 
     def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         """base_link in odom: (R 3x3, t 3), from odometry, else the status."""

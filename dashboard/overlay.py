@@ -4,7 +4,14 @@ The page draws the overlay on a <canvas> (so that it knows which trajectory is
 under the cursor); this module turns a Plan into what it draws: every sampled
 trajectory projected into the image with :meth:`CameraModel.project_base`
 (positions are in base_link at plan time, which is the frame the plan gives),
-its total and sub-costs, the chosen index and the goal's pixel. The colour map
+its total and sub-costs, the chosen index and the goal's pixel.
+
+The car moves between a plan and the frames drawn under it (2 Hz plans, 10 Hz
+frames, up to ~0.9 m at 1.5 m/s). Each frame therefore carries the motion of
+base_link from the plan's time to the frame's (:func:`motion_between`, from
+odometry), and the page re-projects the plan's positions with it, so the
+trajectories stay on the ground they were planned over; the plan message
+carries the positions and the camera message the extrinsics for that. The colour map
 (viridis, low cost dark, high cost yellow) is shared with the page (static/app.js
 has the same stops) and the 3D scene.
 """
@@ -19,7 +26,10 @@ import numpy as np
 from planner.geometry import CameraModel
 from robot_agent.wire import PlanView
 
-__all__ = ["VIRIDIS", "CHOSEN_RGB", "GOAL_RGB", "cost_colors", "cost_range", "plan_payload", "project_polyline"]
+__all__ = [
+    "VIRIDIS", "CHOSEN_RGB", "GOAL_RGB", "cost_colors", "cost_range", "plan_payload", "project_polyline",
+    "plan_polylines", "motion_between", "motion_json", "camera_json",
+]
 
 # matplotlib's viridis at 17 evenly spaced stops; static/app.js holds the same.
 VIRIDIS = np.array(
@@ -81,6 +91,59 @@ def project_polyline(camera: CameraModel, points_base: np.ndarray) -> list[list[
     return runs
 
 
+def motion_between(plan_pose, frame_pose, *, min_shift: float = 1e-3, min_turn: float = 1e-3) -> np.ndarray | None:
+    """The 4x4 transform from base_link at the plan's time to base_link at the
+    frame's, from two odometry poses (R 3x3, p 3) in odom; None when either is
+    unknown or the car has not moved (< 1 mm, < 1 mrad): nothing to re-project."""
+    if plan_pose is None or frame_pose is None:
+        return None
+    (R_p, p_p), (R_f, p_f) = (plan_pose[0], plan_pose[1]), (frame_pose[0], frame_pose[1])
+    M = np.eye(4)
+    M[:3, :3] = R_f.T @ R_p
+    M[:3, 3] = R_f.T @ (np.asarray(p_p, float) - np.asarray(p_f, float))
+    turn = math.acos(max(-1.0, min(1.0, (np.trace(M[:3, :3]) - 1.0) / 2.0)))
+    if not np.all(np.isfinite(M)) or (np.linalg.norm(M[:3, 3]) < min_shift and turn < min_turn):
+        return None
+    return M
+
+
+def motion_json(M: np.ndarray | None) -> list[float] | None:
+    """The rows of M's upper 3x4 (what the page applies to plan positions)."""
+    return None if M is None else [round(float(x), 6) for x in M[:3, :].reshape(-1)]
+
+
+def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
+    """The page's camera message: intrinsics, and the extrinsics it projects plan positions with."""
+    if cam is None:
+        return None
+    return {
+        "type": "camera",
+        "width": cam.width,
+        "height": cam.height,
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+        "frame_id": cam.frame_id,
+        "T_camera_base": [round(float(x), 6) for x in np.asarray(cam.T_camera_base)[:3, :].reshape(-1)],
+    }
+
+
+def plan_polylines(positions: np.ndarray, camera: CameraModel, motion: np.ndarray | None = None) -> list:
+    """polylines[k]: runs of [u, v] pixels of trajectory k; ``motion`` (4x4,
+    :func:`motion_between`) first moves the plan-time positions into the frame's base_link."""
+    pos = np.asarray(positions, dtype=np.float64)
+    K = pos.shape[0]
+    flat = pos.reshape(-1, 3)
+    if motion is not None:
+        flat = flat @ motion[:3, :3].T + motion[:3, 3]
+    uv, in_front = camera.project_base(flat)
+    uv = np.round(np.clip(uv, -_MAX_PIXEL, _MAX_PIXEL), 1).reshape(K, -1, 2)
+    in_front = in_front.reshape(K, -1)
+    flat = flat.reshape(K, -1, 3)
+    return [[uv[k].tolist()] if in_front[k].all() else project_polyline(camera, flat[k]) for k in range(K)]
+
+
 def _finite(values: np.ndarray, digits: int = 4) -> list:
     arr = np.asarray(values, dtype=np.float64)
     out = np.round(np.where(np.isfinite(arr), arr, np.nan), digits)
@@ -100,15 +163,7 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
     polylines: list[list[list[list[float]]]] = []
     goal_px = None
     if camera is not None:
-        flat = view.positions.reshape(-1, 3)
-        uv, in_front = camera.project_base(flat)
-        uv = np.round(np.clip(uv, -_MAX_PIXEL, _MAX_PIXEL), 1).reshape(K, -1, 2)
-        in_front = in_front.reshape(K, -1)
-        for k in range(K):
-            if in_front[k].all():
-                polylines.append([uv[k].tolist()])
-            else:
-                polylines.append(project_polyline(camera, view.positions[k]))
+        polylines = plan_polylines(view.positions, camera)
         g_uv, g_ok = camera.project_base(view.goal.reshape(1, 3))
         if bool(g_ok[0]) and np.all(np.isfinite(g_uv)):
             goal_px = np.round(np.clip(g_uv[0], -_MAX_PIXEL, _MAX_PIXEL), 1).tolist()
@@ -131,7 +186,8 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
         "latency": view.latency,
         "bump_max": _finite(bump.max(axis=1) if bump.ndim == 2 and bump.shape[1] else np.zeros(K)),
         "command0": _finite(view.commands[:, 0, :], 3) if view.commands.size else [],
-        "polylines": polylines,
+        "polylines": polylines,  # at plan time; the page re-projects ``positions`` with each frame's motion
+        "positions": _finite(view.positions, 3),  # (K, H, 3) base_link at plan time, null where not finite
         "goal_px": goal_px,
         "goal_base": _finite(view.goal),
     }

@@ -42,7 +42,7 @@ from robot_agent.wire import camera_model_from_info, decode_color, decode_depth,
 
 from .live import DEPTH_VIEW_MAX, encode_frame, status_payload
 from .logs import LogError, LogLibrary, LogSession
-from .overlay import CHOSEN_RGB, cost_colors, plan_payload, project_polyline
+from .overlay import CHOSEN_RGB, camera_json, cost_colors, motion_between, motion_json, plan_payload, plan_polylines, project_polyline
 from .requests import valid_client
 from .http_guard import allowed_hosts_for, guard, is_loopback
 from .server import STATIC_DIR
@@ -157,13 +157,6 @@ def _status_payload(s: Any) -> dict[str, Any]:
                                          "episodes": int(s.episodes), "disk_bytes": None, "episode_bytes": None})
 
 
-def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
-    if cam is None:
-        return None
-    return {"type": "camera", "width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-            "frame_id": cam.frame_id}
-
-
 class Replay:
     """The open log plus what the page needs from it at a time t."""
 
@@ -216,6 +209,14 @@ class Replay:
                 self._plans.clear()
             self._plans[key] = cached
         return i, view, cached
+
+    def plan_motion(self, view: Any, pose: Any) -> np.ndarray | None:
+        """base_link's motion from the plan's time to ``pose`` (odometry at the
+        time shown): the page re-projects the plan with it, as live."""
+        if view is None or pose is None:
+            return None
+        at_plan = self.session.pose_at(view.stamp)
+        return motion_between(None if at_plan is None else at_plan[:2], pose[:2])
 
     def frame(self, t: float, *, seq: int, have_plan: int = -2, depth: bool = False, future: bool = True) -> bytes:
         """The binary frame message for log time t (the latest colour frame at t)."""
@@ -274,6 +275,7 @@ class Replay:
             "format": str(color.format),
             "speed": round(speed, 3),
             "goal_px": goal_px,
+            "motion": motion_json(self.plan_motion(view, pose)),
             "replay": extras,
         }
         if depth:
@@ -466,14 +468,16 @@ class Replay:
         _, view, payload = self.plan_at(t, cam)
         if payload is not None and cam is not None:
             colors = cost_colors(np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"])
-            for k, runs in enumerate(payload["polylines"]):
+            motion = self.plan_motion(view, self.session.pose_at(t))
+            polylines = payload["polylines"] if motion is None else plan_polylines(view.positions, cam, motion)
+            for k, runs in enumerate(polylines):
                 if k == payload["chosen"]:
                     continue
                 for run in runs:
                     if len(run) >= 2:
                         pts = (np.asarray(run) * scale).astype(np.int32)
                         cv2.polylines(img, [pts], False, tuple(int(c) for c in colors[k][::-1]), 1, cv2.LINE_AA)
-            for run in payload["polylines"][payload["chosen"]] if 0 <= payload["chosen"] < len(payload["polylines"]) else []:
+            for run in polylines[payload["chosen"]] if 0 <= payload["chosen"] < len(polylines) else []:
                 if len(run) >= 2:
                     pts = (np.asarray(run) * scale).astype(np.int32)
                     cv2.polylines(img, [pts], False, (0, 0, 0), 6, cv2.LINE_AA)

@@ -243,7 +243,46 @@
     }
   }
 
+  // A plan's positions are in base_link at its time; each frame carries the
+  // car's motion since then (header.motion: the rows of a 3x4 transform, from
+  // odometry), and the trajectories are re-projected with it so that they stay
+  // on the ground they were planned over while the car drives on.
+  function projectRuns(traj, m, cam) {
+    const T = cam.T_camera_base, runs = [];
+    let run = [];
+    const lim = (x) => Math.max(-1e4, Math.min(1e4, x));
+    for (const q of traj) {
+      const ok = q && q[0] !== null && q[1] !== null && q[2] !== null;
+      let z = -1, u = 0, v = 0;
+      if (ok) {
+        const x = m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3];
+        const y = m[4] * q[0] + m[5] * q[1] + m[6] * q[2] + m[7];
+        const w = m[8] * q[0] + m[9] * q[1] + m[10] * q[2] + m[11];
+        const xc = T[0] * x + T[1] * y + T[2] * w + T[3];
+        const yc = T[4] * x + T[5] * y + T[6] * w + T[7];
+        z = T[8] * x + T[9] * y + T[10] * w + T[11];
+        u = lim((cam.fx * xc) / z + cam.cx);
+        v = lim((cam.fy * yc) / z + cam.cy);
+      }
+      if (z > 1e-6) run.push([u, v]);
+      else if (run.length) { runs.push(run); run = []; }
+    }
+    if (run.length) runs.push(run);
+    return runs;
+  }
+  function reproject() {
+    const p = state.plan, cam = state.camera;
+    if (!p || !p.positions || !cam || !cam.T_camera_base) return;
+    if (!p.polylines0) p.polylines0 = p.polylines;
+    const m = state.header ? state.header.motion : null;
+    const key = m ? m.join(",") : "";
+    if (p.motionKey === key) return;
+    p.motionKey = key;
+    p.polylines = m ? p.positions.map((traj) => projectRuns(traj, m, cam)) : p.polylines0;
+  }
+
   function drawPlan() {
+    reproject();
     const p = state.plan;
     if (!p || !p.polylines) return;
     const span = p.hi - p.lo || 1;

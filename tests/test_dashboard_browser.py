@@ -310,3 +310,39 @@ def test_the_on_screen_stick_drives_and_its_release_stops(env):
     assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 5), agent.teleops()
     page.mouse.up()
     assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0, 3)
+
+
+def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):
+    agent, open_page, _ = env
+    page = open_page()
+    plan_hz = agent.plan_hz
+    try:
+        agent.plan_hz = 0.0  # no new plan: the last one must move with the car
+        time.sleep(0.3)
+        view = plan_view(agent.last_plan)
+        page.wait_for_function(f"Math.abs(__dash.plan.stamp - {view.stamp!r}) < 1e-6", timeout=10000)
+        k = view.chosen
+        before = page.evaluate(f"__dash.plan.polylines[{k}]")
+        with agent.lock:  # the car drives 0.8 m straight on
+            agent.x += 0.8 * np.cos(agent.yaw)
+            agent.y += 0.8 * np.sin(agent.yaw)
+        # seen from 0.8 m further on, every planned point is 0.8 m nearer
+        expected, ok = agent.camera.project_base(view.positions[k] - np.array([0.8, 0.0, 0.0]))
+        assert ok[-3:].all() and ok[ok.argmax():].all()  # the first points may now lie behind the camera
+        expected = expected[ok]
+
+        def redrawn_from_the_new_pose():
+            (run,) = page.evaluate(f"__dash.plan.polylines[{k}]")
+            assert len(run) == len(expected), (run, expected)
+            seen = (expected[:, 1] < 188) & (expected[:, 0] > 0) & (expected[:, 0] < 336)  # (mm-rounded positions)
+            assert np.abs(np.array(run)[seen] - expected[seen]).max() < 0.6, (run, expected)
+
+        eventually(redrawn_from_the_new_pose)
+        assert np.abs(np.array(before[0][-1]) - expected[-1]).max() > 5  # it did move on the image
+        inside = [i for i in range(len(expected)) if 5 < expected[i, 0] < 330 and 5 < expected[i, 1] < 182]
+        assert inside
+        eventually(lambda: _close(pixel(page, *expected[inside[len(inside) // 2]]), np.array([255, 0, 170]), 40))
+    finally:
+        agent.plan_hz = plan_hz
+        with agent.lock:
+            agent.x, agent.y, agent.yaw = agent.start_pose

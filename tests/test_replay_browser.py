@@ -111,9 +111,14 @@ def test_seek_shows_the_frame_the_log_holds_at_that_time(page, stack, t, index):
     assert plan["index"] == int((t - T0 - 0.25) // 0.5) and plan["K"] == 8
     # ... drawn where that plan's chosen trajectory projects (magenta); the plans
     # swing left and right, so this differs from one seek to the next
-    view = plan_view(LogSession(stack[4], background=False).state_at(t)["plan"][2])
+    log = LogSession(stack[4], background=False)
+    view = plan_view(log.state_at(t)["plan"][2])
     assert view.chosen == plan["chosen"]
-    uv, ok = log_camera().project_base(view.positions[view.chosen])
+    # seen from where the car is at t (odometry), not where it was at the plan's time
+    (R_p, p_p, _), (R_t, p_t, _) = log.pose_at(view.stamp), log.pose_at(t)
+    at_t = (view.positions[view.chosen] @ R_p.T + p_p - p_t) @ R_t
+    assert np.linalg.norm(p_t - p_p) > 0.01 or t - view.stamp < 0.05  # the car moved since the plan
+    uv, ok = log_camera().project_base(at_t)
     off_path = [i for i in range(len(uv)) if ok[i] and abs(view.positions[view.chosen][i, 1]) > 0.12 and 5 < uv[i, 0] < 330 and 100 < uv[i, 1] < 182]
     assert off_path, "the chosen arc should leave the straight driven path"
 
