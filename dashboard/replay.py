@@ -569,6 +569,7 @@ class SceneView:
         self.camera: CameraModel | None = None
         self.path: list[list[float]] = []
         self.plan = None
+        self.plan_pose = None  # (R, p) in odom at the plan's time: where the scene places its trajectories
         self.status = None
         self.depth_msg = None
         self.frame_jpeg: bytes | None = None
@@ -581,6 +582,9 @@ class SceneView:
     def update(self, t, fi, jpeg, cam, pose, plan, status) -> None:
         s = self.replay.session
         with self.lock:
+            if plan is not self.plan:
+                at_plan = None if plan is None else s.pose_at(plan.stamp)
+                self.plan_pose = None if at_plan is None else at_plan[:2]
             self.camera, self.frame_jpeg, self.plan, self.status = cam, jpeg, plan, status
             self._pose = None if pose is None else (pose[0], pose[1])
             self._depth_index = s.index_at("depth", s.frame_time(fi))

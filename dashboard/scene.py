@@ -202,6 +202,7 @@ class Scene:
             path = np.asarray(live.path, dtype=np.float64) if len(live.path) >= 2 else None
             path_len = len(live.path)
             plan = live.plan
+            plan_pose = getattr(live, "plan_pose", None)
             status = live.status
             depth_msg = live.depth_msg
         if path is not None and self._seen.get("path_len") != path_len:
@@ -228,11 +229,13 @@ class Scene:
                 p_odom = p_base @ R.T + t
                 scene.add_point_cloud("/cloud", p_odom.astype(np.float32), colors=colors, point_size=0.05, point_shape="square")
         if self._changed("plan", plan):
-            # the plan's positions are in base_link when it was made: place them with the pose now
+            # the plan's positions are in base_link when it was made: place them with the
+            # pose at that time (odometry), so they stay on the ground as the car drives on
+            Rp, tp = plan_pose if plan_pose is not None else (R, t)
             pos = np.asarray(plan.positions, dtype=np.float64)
             K, H, _ = pos.shape
             start = np.zeros((K, 1, 3))
-            full = np.concatenate([start, pos], axis=1) @ R.T + t  # (K, H+1, 3)
+            full = np.concatenate([start, pos], axis=1) @ Rp.T + tp  # (K, H+1, 3)
             colors = cost_colors(plan.total_cost)
             others = [k for k in range(K) if k != plan.chosen]
             if others:
