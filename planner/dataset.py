@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from planner.geometry import CameraModel, camera_from_dict, quat_to_matrix
-from planner.labels import EpisodeStreams, LabelConfig, Samples, make_samples
+from planner.labels import EpisodeStreams, LabelConfig, Samples, hold_after_termination, make_samples
 
 __all__ = [
     "DEFAULT_HEIGHT",
@@ -118,6 +118,9 @@ class BuildConfig:
     shard_size: int = 512
     test_episode: str = "last"  # 'last', 'longest', 'none' or an episode id (see docs/DATASET.md)
     val_fraction: float = 0.2  # recorded with the split (planner.data.split_indices)
+    # s: an episode that ended stuck or in a collision goes on this long with the car
+    # held where it stopped (planner.labels.hold_after_termination); 0 = off
+    hold_after_termination: float = 0.0
 
 
 class EpisodeError(Exception):
@@ -572,11 +575,21 @@ def filter_samples(samples: Samples, streams: EpisodeStreams, label: LabelConfig
     return kept, {k: v for k, v in counts.items() if v}
 
 
-def episode_samples(streams: Streams, label: LabelConfig, cfg: BuildConfig) -> tuple[Samples, dict[str, int]]:
-    """Label one episode's streams: make_samples, then :func:`filter_samples`."""
-    raw = make_samples(streams.streams, config=label)
-    frames = len(range(0, len(streams.streams.camera_stamps), max(int(label.stride), 1)))
-    kept, dropped = filter_samples(raw, streams.streams, label, cfg, damaged=bool(streams.damaged))
+TERMINATIONS_HELD = ("stuck", "collision")  # the car stays where it stopped (not off_map, flipped: no ground truth of that)
+
+
+def episode_samples(streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = "") -> tuple[Samples, dict[str, int]]:
+    """Label one episode's streams: make_samples, then :func:`filter_samples`.
+
+    With ``cfg.hold_after_termination`` an intact episode that ended by a
+    termination in :data:`TERMINATIONS_HELD` is continued with the car held
+    (planner.labels.hold_after_termination) before labelling."""
+    es = streams.streams
+    if cfg.hold_after_termination > 0 and ended_by in TERMINATIONS_HELD and not streams.damaged:
+        es = hold_after_termination(es, cfg.hold_after_termination)
+    raw = make_samples(es, config=label)
+    frames = len(range(0, len(es.camera_stamps), max(int(label.stride), 1)))
+    kept, dropped = filter_samples(raw, es, label, cfg, damaged=bool(streams.damaged))
     dropped = {"labeller": frames - len(raw), **dropped}
     return kept, {k: v for k, v in dropped.items() if v}
 
@@ -878,7 +891,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
                 if streams.camera_changes:
                     raise EpisodeError(f"camera_info changes within the episode ({streams.camera_changes} messages differ)")
                 _check_images(streams, cam)
-                samples, dropped = episode_samples(streams, label, cfg)
+                samples, dropped = episode_samples(streams, label, cfg, ended_by=rep.episode_end.get("ended_by", ""))
             except EpisodeError as exc:
                 rep.status, rep.reason = "skipped", str(exc)
             else:
@@ -1026,6 +1039,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--robot", default=None, help="topic prefix (default: from the episode metadata, else raicart)")
     b.add_argument("--test-episode", default="last",
                    help="held-out test episode: last (default, what `cropnav train` assumes), longest, none, or an id")
+    b.add_argument("--hold-after-termination", type=float, default=BuildConfig.hold_after_termination, metavar="S",
+                   help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
+                        "stopped, so that windows run into the termination (default 0: off; see docs/DATASET.md)")
     b.add_argument("--shard-size", type=int, default=BuildConfig.shard_size, help="samples per shard (default 512)")
     b.add_argument("--overwrite", action="store_true", help="replace a data set already in DATA")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1045,10 +1061,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"cropnav dataset: --test-episode must be last, longest, none or an id, not {args.test_episode!r}",
                   file=sys.stderr)
             return 2
+    if not (0.0 <= args.hold_after_termination <= 30.0):  # NaN fails too
+        print(f"cropnav dataset: --hold-after-termination must be 0-30 s, not {args.hold_after_termination}", file=sys.stderr)
+        return 2
     label = LabelConfig(horizon=args.horizon, dt=args.dt, stride=args.stride, action_mode=args.action_mode,
                         max_odom_gap=args.max_odom_gap, max_cmd_age=args.max_cmd_age)
     cfg = BuildConfig(width=args.width, height=args.height, depth_max=args.depth_max, robot=args.robot,
-                      max_imu_gap=args.max_imu_gap, shard_size=args.shard_size, test_episode=args.test_episode)
+                      max_imu_gap=args.max_imu_gap, shard_size=args.shard_size, test_episode=args.test_episode,
+                      hold_after_termination=args.hold_after_termination)
     try:
         index = build(args.logs, args.out, label=label, config=cfg, overwrite=args.overwrite,
                       progress=not args.no_progress)

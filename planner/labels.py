@@ -198,6 +198,56 @@ def _empty(H: int) -> Samples:
                    bump=np.zeros((0, H), f), positions=np.zeros((0, H, 3), f))
 
 
+def hold_after_termination(streams: EpisodeStreams, seconds: float, *, odom_period: float = 1 / 30,
+                           imu_period: float = 0.01, cmd_period: float = 0.1) -> EpisodeStreams:
+    """The streams of an episode that ended in a termination (stuck, collision),
+    continued for ``seconds`` with the car held where it stopped.
+
+    A collection episode ends at its termination and a sample needs the H*dt
+    seconds after its frame, so without this no training window would contain
+    a collision, and none would start in a stalled car: a model would never
+    see "commanded, but not moving". What follows a termination is known
+    without simulating it: the pose stays (zero twist), the last command goes
+    on being sent, and the IMU reads the last second's mean (gravity, no
+    shaking). No camera frame is added: samples still start at real frames.
+    """
+    if seconds <= 0:
+        return streams
+    ots, its, cts = (np.asarray(x, dtype=np.float64) for x in (streams.odom_stamps, streams.imu_stamps, streams.cmd_stamps))
+    if len(ots) == 0 or len(its) == 0 or len(cts) == 0:
+        return streams
+    end = max(ots[-1], its[-1], cts[-1])
+
+    def after(last: float, period: float) -> np.ndarray:
+        return np.arange(last + period, end + seconds + 1e-9, period)
+
+    to, ti, tc = after(ots[-1], odom_period), after(its[-1], imu_period), after(cts[-1], cmd_period)
+    z = np.asarray(streams.imu_accel_z, dtype=np.float64)
+    rest = float(z[its > its[-1] - 1.0].mean())
+
+    def held(values, n):
+        v = np.asarray(values, dtype=np.float64)
+        return np.concatenate([v, np.repeat(v[-1:], n, axis=0)])
+
+    def zeros(values, n):
+        v = np.asarray(values, dtype=np.float64)
+        return np.concatenate([v, np.zeros((n,) + v.shape[1:])])
+
+    return dataclasses.replace(
+        streams,
+        odom_stamps=np.concatenate([ots, to]),
+        odom_positions=held(streams.odom_positions, len(to)),
+        odom_quats=held(streams.odom_quats, len(to)),
+        odom_linear_velocity=None if streams.odom_linear_velocity is None else zeros(streams.odom_linear_velocity, len(to)),
+        odom_angular_velocity=None if streams.odom_angular_velocity is None else zeros(streams.odom_angular_velocity, len(to)),
+        imu_stamps=np.concatenate([its, ti]),
+        imu_accel_z=np.concatenate([z, np.full(len(ti), rest)]),
+        cmd_stamps=np.concatenate([cts, tc]),
+        cmd_speed=held(streams.cmd_speed, len(tc)),
+        cmd_steering=held(streams.cmd_steering, len(tc)),
+    )
+
+
 def make_samples(streams: EpisodeStreams, *, config: LabelConfig | None = None) -> Samples:
     """Label every usable camera frame of an episode (see the module docstring)."""
     cfg = config or LabelConfig()

@@ -441,3 +441,16 @@ def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
     info = json.loads((tmp_path / "ds" / "index.json").read_text())
     assert info["count"] == 2 and info["metadata"] == {"sources": {"0": "the last episode's report"}}
     assert len(ShardDataset(tmp_path / "ds")) == 2
+
+
+@pytest.mark.parametrize("ended_by, damaged, extra", [("stuck", "", True), ("collision", "", True),
+                                                      ("time_limit", "", False), ("stuck", "cut at byte 9", False)])
+def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended_by, damaged, extra):
+    from planner.dataset import BuildConfig, Streams, episode_samples
+
+    es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
+    st = Streams(origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged=damaged)
+    label = LabelConfig()
+    base, _ = episode_samples(st, label, BuildConfig(), ended_by=ended_by)
+    held, _ = episode_samples(st, label, BuildConfig(hold_after_termination=3.0), ended_by=ended_by)
+    assert (len(held) > len(base) + 20) is extra  # 3 s more of 10 Hz frames start windows

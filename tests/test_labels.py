@@ -154,3 +154,27 @@ def test_tilted_pose_labels_are_body_frame():
     s = make_samples(st)
     np.testing.assert_allclose(s.dp, np.broadcast_to([DT, 0, 0], s.dp.shape), atol=1e-5)
     np.testing.assert_allclose(s.state[:, 7], -pitch, atol=1e-6)
+
+
+def test_an_episode_held_after_its_termination_yields_windows_that_run_into_it():
+    from planner.labels import hold_after_termination
+
+    # 1 m/s straight on for 8 s, then the episode ends (stuck against something, say)
+    s = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t,
+                      accel_z_fn=lambda t: G + 0.3 * np.sin(40 * t))
+    cfg = LabelConfig()
+    plain = make_samples(s, config=cfg)
+    assert plain.stamp.max() <= 8.0 - cfg.horizon * cfg.dt + 1e-6  # no window reaches the end
+    held = make_samples(hold_after_termination(s, 3.0), config=cfg)
+    assert held.stamp.max() >= 8.0 - 0.1  # frames up to the end now start windows
+    common = np.isin(held.stamp, plain.stamp)
+    for k in ("dp", "dr", "bump", "actions"):  # windows that did not reach the end are unchanged
+        np.testing.assert_allclose(getattr(held, k)[common], getattr(plain, k), atol=1e-6)
+    # a window from 6.5 s: 1.5 s of driving (5 steps of 0.3 m), then the car stays put
+    i = int(np.argmin(np.abs(held.stamp - 6.5)))
+    np.testing.assert_allclose(held.dp[i, :5, 0], 0.3, atol=1e-3)
+    np.testing.assert_allclose(held.dp[i, 5:], 0.0, atol=1e-6)
+    np.testing.assert_allclose(held.positions[i, -1], [1.5, 0, 0], atol=1e-3)
+    assert (held.actions[i, :, 0] == 1.0).all()  # the last command goes on (the car is commanded, and does not move)
+    assert held.bump[i, -1] < 1e-6 < held.bump[i, 0]  # the shaking stops with the car
+    assert hold_after_termination(s, 0.0) is s
