@@ -119,8 +119,9 @@ class BuildConfig:
     test_episode: str = "last"  # 'last', 'longest', 'none' or an episode id (see docs/DATASET.md)
     val_fraction: float = 0.2  # recorded with the split (planner.data.split_indices)
     # s: an episode that ended stuck or in a collision goes on this long with the car
-    # held where it stopped (planner.labels.hold_after_termination); 0 = off
-    hold_after_termination: float = 0.0
+    # held where it stopped (planner.labels.hold_after_termination), so that windows run
+    # into the termination; 3 s = the horizon (every such window); 0 = off
+    hold_after_termination: float = 3.0
 
 
 class EpisodeError(Exception):
@@ -1041,7 +1042,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="held-out test episode: last (default, what `cropnav train` assumes), longest, none, or an id")
     b.add_argument("--hold-after-termination", type=float, default=BuildConfig.hold_after_termination, metavar="S",
                    help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
-                        "stopped, so that windows run into the termination (default 0: off; see docs/DATASET.md)")
+                        f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
+                        "0: off; see docs/DATASET.md)")
     b.add_argument("--shard-size", type=int, default=BuildConfig.shard_size, help="samples per shard (default 512)")
     b.add_argument("--overwrite", action="store_true", help="replace a data set already in DATA")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")

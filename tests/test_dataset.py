@@ -451,6 +451,7 @@ def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended
     es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
     st = Streams(origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged=damaged)
     label = LabelConfig()
-    base, _ = episode_samples(st, label, BuildConfig(), ended_by=ended_by)
+    base, _ = episode_samples(st, label, BuildConfig(hold_after_termination=0.0), ended_by=ended_by)
+    assert BuildConfig().hold_after_termination == 3.0  # on by default: the shipped weights' data
     held, _ = episode_samples(st, label, BuildConfig(hold_after_termination=3.0), ended_by=ended_by)
     assert (len(held) > len(base) + 20) is extra  # 3 s more of 10 Hz frames start windows

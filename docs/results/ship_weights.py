@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--train-cmd", required=True)
     p.add_argument("--wall", required=True, help="measured wall time of the training command")
     p.add_argument("--notes", default="")
+    p.add_argument("--build", default=BUILD, help="the dataset build command the run's data came from")
     p.add_argument("--dest", default="planner/weights")
     args = p.parse_args(argv)
     run = Path(args.run)
@@ -71,7 +72,7 @@ per-step dP, dR, bumpiness and the integrated poses (SI). Written {datetime.date
 ## Data
 
 - Episodes: `{COLLECT}` (simulator, random commands; 240 episodes, 4687 s; 60 worlds, 4 episodes each).
-- Data set: `{BUILD}` (112x64, H = 10, dt = 0.3 s; {split['train'] + split['val'] + split['test']} samples).
+- Data set: `{args.build}` (112x64, H = 10, dt = 0.3 s; {split['train'] + split['val'] + split['test']} samples).
 - Split (`planner.data.split_indices`, seed {split.get('seed', 0)}): test = episode(s) {split['test_episodes']}
   ({split['test']} samples; world 59, which episodes 236-238 of the training data also drive), the rest in blocks
   of 30 samples 8:2 train/val: {split['train']} train, {split['val']} val. Trained on
