@@ -8,11 +8,16 @@ replay: replay.py).
   cross-site page cannot send without a CORS preflight, which is never granted.
 - Errors are JSON ``{"ok": false, "detail": ...}``; a request that fails
   validation gets a 422 whose detail names each bad field, for the page to show.
+
+:func:`run_server` is how both are served: uvicorn until Ctrl-C, the URL
+announced once it listens.
 """
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
@@ -22,7 +27,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from .requests import valid_client
 
-__all__ = ["LOOPBACK_HOSTS", "guard", "is_loopback", "allowed_hosts_for", "validation_message"]
+__all__ = ["LOOPBACK_HOSTS", "guard", "is_loopback", "allowed_hosts_for", "validation_message", "run_server"]
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 
@@ -79,3 +84,27 @@ def guard(app: FastAPI, *, allowed_hosts: list[str] | None = None, require_clien
     @app.exception_handler(HTTPException)
     async def on_http(request: Request, exc: HTTPException) -> JSONResponse:
         return JSONResponse({"ok": False, "detail": exc.detail}, status_code=exc.status_code)
+
+
+def run_server(app: FastAPI, *, host: str, port: int, log_level: str, on_started: Callable[[str], None],
+               **uvicorn_config: Any) -> int:
+    """Serve ``app`` with uvicorn until it stops or Ctrl-C; ``on_started(url)`` once it
+    listens. Exit status 0, or 1 when it never started (the port was taken, say)."""
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, **uvicorn_config))
+    url = f"http://{'127.0.0.1' if host in ('127.0.0.1', '0.0.0.0') else host}:{port}"
+
+    async def run() -> None:
+        task = asyncio.create_task(server.serve())
+        while not server.started and not task.done():
+            await asyncio.sleep(0.05)
+        if server.started:
+            on_started(url)
+        await task
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        pass
+    return 0 if server.started else 1

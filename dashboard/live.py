@@ -43,7 +43,7 @@ from robot_agent.wire import (
 
 from .overlay import camera_json, motion_between, motion_json, plan_payload
 
-__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload"]
+__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload", "depth_view_jpeg"]
 
 log = logging.getLogger(__name__)
 
@@ -354,13 +354,8 @@ class LiveState:
         depth = self.depth_array()
         if depth is None:
             return None
-        valid = depth > 0
-        scaled = np.clip(depth / DEPTH_VIEW_MAX, 0.0, 1.0)
-        gray = np.where(valid, 255 - scaled * 255, 0).astype(np.uint8)
-        bgr = cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO)
-        bgr[~valid] = (40, 20, 20)
-        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
-        if not ok:
+        jpeg = depth_view_jpeg(depth)
+        if jpeg is None:
             return None
         with self.lock:
             header = {
@@ -375,7 +370,7 @@ class LiveState:
                 "motion": self._frame_motion(self.depth_stamp),
                 "depth_max": DEPTH_VIEW_MAX,
             }
-        return encode_frame(header, jpeg.tobytes())
+        return encode_frame(header, jpeg)
 
     def _on_info(self, msg: Any) -> None:
         with self.lock:
@@ -627,6 +622,17 @@ class LiveState:
                 "path_points": len(self.path),
                 "clients": self.hub.clients(),
             }
+
+
+def depth_view_jpeg(depth: np.ndarray) -> bytes | None:
+    """A depth image (m, 0 = no return) as the page's colour-mapped JPEG: near is bright."""
+    valid = depth > 0
+    scaled = np.clip(depth / DEPTH_VIEW_MAX, 0.0, 1.0)
+    gray = np.where(valid, 255 - scaled * 255, 0).astype(np.uint8)
+    bgr = cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO)
+    bgr[~valid] = (40, 20, 20)
+    ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return jpeg.tobytes() if ok else None
 
 
 def status_payload(s: Any, *, collection: dict[str, Any]) -> dict[str, Any]:

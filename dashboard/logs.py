@@ -42,9 +42,10 @@ from typing import Any
 import numpy as np
 
 from planner.geometry import quat_to_matrix
+from planner.labels import window_variance
 from robot_agent.wire import LogError, LogReader, TOPICS, deserialize, stamp_seconds
 
-__all__ = ["LogInfo", "LogLibrary", "LogSession", "LogError", "ROLES", "window_variance"]
+__all__ = ["LogInfo", "LogLibrary", "LogSession", "LogError", "ROLES"]
 
 log = logging.getLogger(__name__)
 
@@ -69,23 +70,6 @@ def _normalise_type(name: str) -> str:
     # a ROS 1 style 'pkg/Type' from another tool -> 'pkg/msg/Type'
     parts = name.split("/")
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
-
-
-def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float = BUMP_WINDOW) -> tuple[np.ndarray, np.ndarray]:
-    """Population variance of x over (end - window, end] for each end, and the sample counts
-    (planner.labels' bumpiness: variance of z acceleration over the last second)."""
-    if len(x) == 0:
-        return np.zeros(len(ends)), np.zeros(len(ends), int)
-    xc = x - x.mean()
-    c1 = np.concatenate([[0.0], np.cumsum(xc)])
-    c2 = np.concatenate([[0.0], np.cumsum(xc * xc)])
-    hi = np.searchsorted(stamps, ends, side="right")
-    lo = np.searchsorted(stamps, ends - window, side="right")
-    n = hi - lo
-    nn = np.maximum(n, 1)
-    mean = (c1[hi] - c1[lo]) / nn
-    var = (c2[hi] - c2[lo]) / nn - mean * mean
-    return np.maximum(var, 0.0), n
 
 
 # --- the library ----------------------------------------------------------------------
@@ -727,7 +711,7 @@ class LogSession:
         ends = t + dt * np.arange(1, steps + 1)
         if len(st) == 0:
             return ends - t, np.full(steps, np.nan)
-        var, n = window_variance(st, z, ends)
+        var, n = window_variance(st, z, ends, BUMP_WINDOW)
         # a window the log does not cover (end of the log) has no value
         var = np.where((n >= 3) & (ends <= st[-1] + 0.02), var, np.nan)
         return ends - t, var
@@ -799,7 +783,7 @@ class LogSession:
             # actual bumpiness from the IMU at 10 Hz (what the models learn)
             if len(st_a):
                 ends = np.arange(st_a[0] + BUMP_WINDOW, st_a[-1] + 1e-9, 0.1)
-                var, _ = window_variance(st_a, z_a, ends)
+                var, _ = window_variance(st_a, z_a, ends, BUMP_WINDOW)
                 out["bumpiness_imu"] = np.stack([ends, var], axis=1)
             else:
                 out["bumpiness_imu"] = np.zeros((0, 2))

@@ -40,11 +40,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from planner.geometry import CameraModel
 from robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
 
-from .live import DEPTH_VIEW_MAX, encode_frame, status_payload
+from .live import DEPTH_VIEW_MAX, depth_view_jpeg, encode_frame, status_payload
 from .logs import LogError, LogLibrary, LogSession
 from .overlay import CHOSEN_RGB, camera_json, cost_colors, motion_between, motion_json, plan_payload, plan_polylines, project_polyline
 from .requests import valid_client
-from .http_guard import allowed_hosts_for, guard, is_loopback
+from .http_guard import allowed_hosts_for, guard, is_loopback, run_server
 from .server import STATIC_DIR
 
 __all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
@@ -293,14 +293,7 @@ class Replay:
         return encode_frame(_sanitize_header(header), jpeg)
 
     def depth_jpeg(self, di: int) -> bytes | None:
-        depth = decode_depth(self.session.decode("depth", di))
-        valid = depth > 0
-        scaled = np.clip(depth / DEPTH_VIEW_MAX, 0.0, 1.0)
-        gray = np.where(valid, 255 - scaled * 255, 0).astype(np.uint8)
-        bgr = cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO)
-        bgr[~valid] = (40, 20, 20)
-        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
-        return jpeg.tobytes() if ok else None
+        return depth_view_jpeg(decode_depth(self.session.decode("depth", di)))
 
     def future_json(self, t: float, cam: CameraModel | None) -> dict[str, Any]:
         fut = self.session.future_path(t, horizon=FUTURE_SECONDS)
@@ -843,8 +836,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import uvicorn
-
     args = build_parser().parse_args(argv)
     target = Path(args.log)
     if not target.exists():
@@ -860,23 +851,8 @@ def main(argv: list[str] | None = None) -> int:
     except LogError as exc:
         print(f"cropnav replay: {exc}")
         return 2
-    config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level)
-    server = uvicorn.Server(config)
-    url = f"http://{'127.0.0.1' if args.host in ('127.0.0.1', '0.0.0.0') else args.host}:{args.port}"
-
-    async def run() -> None:
-        task = asyncio.create_task(server.serve())
-        while not server.started and not task.done():
-            await asyncio.sleep(0.05)
-        if server.started:
-            print(f"replay: {url}  (logs in {app.state.library.root})", flush=True)
-        await task
-
-    try:
-        asyncio.run(run())
-    except KeyboardInterrupt:
-        pass
-    return 0 if server.started else 1
+    return run_server(app, host=args.host, port=args.port, log_level=args.log_level,
+                      on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True))
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ from robot_agent.wire import (
     teleop_message,
 )
 
-from .http_guard import allowed_hosts_for, guard, is_loopback
+from .http_guard import allowed_hosts_for, guard, is_loopback, run_server
 from .live import GoalError, Hub, LiveState
 from .requests import (
     MAX_GOAL_COORD,
@@ -557,8 +557,6 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
 
 
 def serve(args: argparse.Namespace, *, on_ready=None) -> int:
-    import uvicorn
-
     if not is_loopback(args.host):
         print(f"warning: binding {args.host}: anyone who can reach it can drive the robot", flush=True)
     hosts = allowed_hosts_for(args.host)
@@ -569,25 +567,14 @@ def serve(args: argparse.Namespace, *, on_ready=None) -> int:
         allowed_hosts=hosts,
     )
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level, ws_max_size=1 << 20)
-    server = uvicorn.Server(config)
-    url = f"http://{'127.0.0.1' if args.host in ('127.0.0.1', '0.0.0.0') else args.host}:{args.port}"
 
-    async def run() -> None:
-        task = asyncio.create_task(server.serve())
-        while not server.started and not task.done():
-            await asyncio.sleep(0.05)
-        if server.started:
-            print(f"dashboard: {url}  (agent at {', '.join(args.connect or [DEFAULT_ENDPOINT])})", flush=True)
-            if on_ready is not None:
-                on_ready(url)
-        await task
+    def started(url: str) -> None:
+        print(f"dashboard: {url}  (agent at {', '.join(args.connect or [DEFAULT_ENDPOINT])})", flush=True)
+        if on_ready is not None:
+            on_ready(url)
 
-    try:
-        asyncio.run(run())
-    except KeyboardInterrupt:
-        pass
-    return 0 if server.started else 1
+    return run_server(app, host=args.host, port=args.port, log_level=args.log_level, on_started=started,
+                      ws_max_size=1 << 20)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -61,6 +61,8 @@ __all__ = [
     "make_samples",
     "make_state",
     "interpolate_poses",
+    "window_variance",
+    "hold_after_termination",
 ]
 
 STATE_NAMES = ("vx", "vy", "vz", "wx", "wy", "wz", "roll", "pitch")
@@ -177,8 +179,12 @@ def _zoh_value(stamps: np.ndarray, values: np.ndarray, times: np.ndarray) -> np.
     return values[k]
 
 
-def _window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float):
-    """Population variance of x over (end - window, end] for each end, and the sample counts."""
+def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float) -> tuple[np.ndarray, np.ndarray]:
+    """Population variance of x over (end - window, end] for each end, and the
+    sample counts: the bumpiness label with x = z acceleration and a 1 s window
+    (the dashboard's replay shows the measured bumpiness with this same function)."""
+    if len(x) == 0:
+        return np.zeros(len(ends)), np.zeros(len(ends), int)
     x = x - x.mean()  # centring keeps sum-of-squares cancellation harmless
     c1 = np.concatenate([[0.0], np.cumsum(x)])
     c2 = np.concatenate([[0.0], np.cumsum(x * x)])
@@ -322,7 +328,7 @@ def make_samples(streams: EpisodeStreams, *, config: LabelConfig | None = None) 
         bump = np.zeros((len(t), H))
     else:
         bend = t[:, None] + dt * np.arange(1, H + 1)[None, :]
-        bump, count = _window_variance(its, np.asarray(streams.imu_accel_z, np.float64), bend.reshape(-1), cfg.bump_window)
+        bump, count = window_variance(its, np.asarray(streams.imu_accel_z, np.float64), bend.reshape(-1), cfg.bump_window)
         bump = bump.reshape(bend.shape)
         count = count.reshape(bend.shape)
         # A window counts as covered to within one IMU period at either end of the log.
