@@ -93,6 +93,7 @@ class Termination(str, enum.Enum):
     COLLISION = "collision"
     FLIPPED = "flipped"
     OFF_MAP = "off_map"
+    OFF_PATH = "off_path"  # off the straw blanket (the paper's failure; the simulator's TerminationParams.off_path)
 
 
 class Driver(abc.ABC):

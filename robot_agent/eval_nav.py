@@ -153,6 +153,7 @@ class TrialResult:
     progress: float  # m along the course centreline at the end
     final_goal_distance: float  # m, true
     bumpiness: float  # (m/s^2)^2, mean of 1 s window variances of the true z acceleration
+    straw_share: float  # share of the driving time (true speed > 0.05 m/s) with the car's centre on the straw
     plans: int
     latency_median_ms: float  # measured wall time of a plan
     latency_applied_ms: float  # the delay applied (median)
@@ -178,6 +179,47 @@ def bumpiness_experienced(trace: dict[str, np.ndarray], t0: float, t1: float, wi
         if m.sum() > 1:
             vs.append(float(np.var(a[m])))
     return float(np.mean(vs)) if vs else float(np.var(a))
+
+
+def straw_share(trace: dict[str, np.ndarray], course: Any, t0: float, t1: float, *, wheelbase: float = 0.5,
+                min_speed: float = 0.05) -> float:
+    """Share of the moving time in (t0, t1] with the car's centre (mid-wheelbase) on the straw blanket."""
+    t = trace["t"]
+    sel = (t > t0 + EPS) & (t <= t1 + EPS) & (np.abs(trace["speed"]) > min_speed)
+    if not sel.any():
+        return float("nan")
+    x = trace["x"][sel] + 0.5 * wheelbase * np.cos(trace["yaw"][sel])
+    y = trace["y"][sel] + 0.5 * wheelbase * np.sin(trace["yaw"][sel])
+    return float(np.mean(course.beyond_straw(x, y) <= 0.0))
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95 % by default)."""
+    if trials <= 0:
+        return (float("nan"), float("nan"))
+    p = successes / trials
+    den = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / den
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def paired_outcomes(rows: Sequence[dict], a: str, b: str) -> tuple[int, int, int]:
+    """(trials paired, A succeeded where B failed, B succeeded where A failed) on the same distance and world."""
+    ra = {(float(r["distance"]), int(r["world_seed"])): bool(r["success"]) for r in rows if r["planner"] == a}
+    rb = {(float(r["distance"]), int(r["world_seed"])): bool(r["success"]) for r in rows if r["planner"] == b}
+    keys = ra.keys() & rb.keys()
+    return (len(keys), sum(ra[k] and not rb[k] for k in keys), sum(rb[k] and not ra[k] for k in keys))
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Two-sided exact sign (McNemar) test p-value on the discordant pairs."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
 
 
 def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, trial: int, time_limit: float,
@@ -243,6 +285,8 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
             distance_driven=round(float(gt.odometer - gt0.odometer), 3), progress=round(float(gt.s), 3),
             final_goal_distance=round(float(math.hypot(gt.position[0] - gx, gt.position[1] - gy)), 3),
             bumpiness=round(bumpiness_experienced(sim.ground_truth_trace(), t0, t1), 5),
+            straw_share=round(straw_share(sim.ground_truth_trace(), sim.course, t0, t1,
+                                          wheelbase=float(sim.car_params.wheelbase)), 4),
             plans=len(delayed.applied),
             latency_median_ms=round(statistics.median(lat) * 1e3, 2) if lat else float("nan"),
             latency_applied_ms=round(statistics.median(delayed.applied) * 1e3, 2) if delayed.applied else float("nan"),
@@ -309,12 +353,15 @@ def _warm_up(planner: Any) -> None:
 
 
 def _sim_for(seed: int, opts: dict):
-    from .sim import Appearance, SimDriver
+    from .sim import Appearance, SimDriver, TerminationParams
+    from .sim.course import FAMILIES
 
     sim = _CACHE.get("sim")
     if sim is None:
         appearance = Appearance.two_months_later() if opts["appearance"] == "two_months_later" else Appearance()
-        sim = _CACHE["sim"] = SimDriver(world_seed=seed, appearance=appearance, render=True)
+        terms = TerminationParams.paper() if opts["protocol"] == "paper" else TerminationParams()
+        sim = _CACHE["sim"] = SimDriver(world_seed=seed, appearance=appearance, render=True,
+                                        course_params=FAMILIES[opts["course"]], termination_params=terms)
     elif sim.world_seed != seed:
         sim.reset(seed=seed)
     return sim
@@ -355,36 +402,67 @@ def _fmt(x: float, digits: int = 3) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
 
 
+def _rate(rs: Sequence[dict]) -> str:
+    if not rs:
+        return "-"
+    k, n = sum(bool(r["success"]) for r in rs), len(rs)
+    lo, hi = wilson_interval(k, n)
+    return f"{k}/{n} ({100 * k / n:.0f} %, {100 * lo:.0f}-{100 * hi:.0f})"
+
+
 def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence[float], *, header: str = "") -> str:
     by = collections.defaultdict(list)
     for r in rows:
         by[(r["planner"], float(r["distance"]))].append(r)
     out = [header] if header else []
     out += ["## Success rate (Table 2 analogue)", "",
-            "| planner | " + " | ".join(f"{d:g} m" for d in distances) + " |",
-            "|---|" + "---|" * len(distances)]
+            "successes/trials (rate, Wilson 95 % interval)", "",
+            "| planner | " + " | ".join(f"{d:g} m" for d in distances) + " | all |",
+            "|---|" + "---|" * (len(distances) + 1)]
     for p in planners:
-        cells = []
-        for d in distances:
-            rs = by.get((p, float(d)), [])
-            cells.append(f"{sum(r['success'] for r in rs)}/{len(rs)}" if rs else "-")
+        cells = [_rate(by.get((p, float(d)), [])) for d in distances]
+        cells.append(_rate([r for r in rows if r["planner"] == p]))
         out.append(f"| {p} | " + " | ".join(cells) + " |")
+    pairs = [(a, b) for i, a in enumerate(planners) for b in planners[i + 1:]]
+    if pairs:
+        out += ["", "## Paired comparisons (same distance and world)", "",
+                "| A | B | paired trials | A succeeded, B failed | B succeeded, A failed | sign test p |",
+                "|---|---|---|---|---|---|"]
+        for a, b in pairs:
+            n, wa, wb = paired_outcomes(rows, a, b)
+            if n:
+                out.append(f"| {a} | {b} | {n} | {wa} | {wb} | {sign_test_p(wa, wb):.3f} |")
     out += ["", "## Bumpiness and distance driven (Table 3 analogue, all trials)", "",
-            "| planner | trials | bumpiness (m/s²)² ↓ | distance driven (m) ↑ | time (s) | plan latency median (ms) "
-            "| delay applied (ms) |",
-            "|---|---|---|---|---|---|---|"]
+            "| planner | trials | bumpiness (m/s²)² ↓ | distance driven (m) ↑ | time on the straw ↑ | time (s) "
+            "| plan latency median (ms) | delay applied (ms) |",
+            "|---|---|---|---|---|---|---|---|"]
     for p in planners:
         rs = [r for r in rows if r["planner"] == p]
         if not rs:
             continue
-        bump = [r["bumpiness"] for r in rs if math.isfinite(r["bumpiness"])]
-        lat = [r["latency_median_ms"] for r in rs if math.isfinite(r["latency_median_ms"])]
-        app = [r["latency_applied_ms"] for r in rs if math.isfinite(r["latency_applied_ms"])]
-        out.append(f"| {p} | {len(rs)} | {_fmt(float(np.mean(bump)) if bump else float('nan'))} | "
-                   f"{_fmt(float(np.mean([r['distance_driven'] for r in rs])), 2)} | "
-                   f"{_fmt(float(np.mean([r['seconds'] for r in rs])), 1)} | "
-                   f"{_fmt(float(np.median(lat)) if lat else float('nan'), 0)} | "
-                   f"{_fmt(float(np.median(app)) if app else float('nan'), 0)} |")
+
+        def mean(key: str) -> float:
+            v = [float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))]
+            return float(np.mean(v)) if v else float("nan")
+
+        def median(key: str) -> float:
+            v = [float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))]
+            return float(np.median(v)) if v else float("nan")
+
+        def ci(key: str) -> str:
+            v = np.array([float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))])
+            if len(v) < 2:
+                return ""
+            half = 1.96 * float(v.std(ddof=1)) / math.sqrt(len(v))
+            return f" ± {half:.{2 if key != 'bumpiness' else 3}f}"
+
+        share = mean("straw_share")
+        out.append(f"| {p} | {len(rs)} | {_fmt(mean('bumpiness'))}{ci('bumpiness')} | "
+                   f"{_fmt(mean('distance_driven'), 2)}{ci('distance_driven')} | "
+                   f"{'n/a' if not math.isfinite(share) else f'{100 * share:.0f} %'} | "
+                   f"{_fmt(mean('seconds'), 1)} | {_fmt(median('latency_median_ms'), 0)} | "
+                   f"{_fmt(median('latency_applied_ms'), 0)} |")
+    out += ["", "(± : 95 % interval of the mean, 1.96 standard errors over trials)"]
     outcomes = sorted({r["outcome"] for r in rows}, key=lambda o: (o != "arrived", o))
     out += ["", "## Termination reasons", "", "| planner | " + " | ".join(outcomes) + " |",
             "|---|" + "---|" * len(outcomes)]
@@ -393,15 +471,23 @@ def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence
         if rs:
             c = collections.Counter(r["outcome"] for r in rs)
             out.append(f"| {p} | " + " | ".join(str(c.get(o, 0)) for o in outcomes) + " |")
+    out += ["", "## Throughput", "", "| planner | trials | wall per trial (s, median) | trials per hour (one process) |",
+            "|---|---|---|---|"]
+    for p in planners:
+        w = [float(r["wall_seconds"]) for r in rows if r["planner"] == p]
+        if w:
+            out.append(f"| {p} | {len(w)} | {np.median(w):.0f} | {3600.0 / max(np.mean(w), 1e-9):.0f} |")
     out += ["", "## Trials", "",
             "| planner | goal (m) | world | outcome | time (s) | driven (m) | along course (m) | left (m) "
-            "| bumpiness | plans | latency (ms) | wall (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| bumpiness | on straw | plans | latency (ms) | wall (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (list(planners).index(r["planner"]) if r["planner"] in planners else 99,
                                          r["distance"], r["world_seed"])):
+        share = r.get("straw_share", float("nan"))
+        share = "n/a" if share is None or not math.isfinite(float(share)) else f"{100 * float(share):.0f} %"
         out.append(f"| {r['planner']} | {r['distance']:g} | {r['world_seed']} | {r['outcome']} | {r['seconds']:.1f} | "
                    f"{r['distance_driven']:.2f} | {r['progress']:.1f} | {r['final_goal_distance']:.2f} | "
-                   f"{_fmt(r['bumpiness'])} | {r['plans']} | {_fmt(r['latency_median_ms'], 0)} | "
+                   f"{_fmt(r['bumpiness'])} | {share} | {r['plans']} | {_fmt(r['latency_median_ms'], 0)} | "
                    f"{r['wall_seconds']:.0f} |")
     return "\n".join(out) + "\n"
 
@@ -413,12 +499,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="crop_lstm, badgr_modified (planner/weights/NAME.pt, or NAME=PATH), oracle, bicycle, "
                         "or any model file")
     p.add_argument("--distance", type=float, nargs="+", default=[15.0, 25.0, 45.0], help="goal distances along the course, m")
-    p.add_argument("--trials", type=int, nargs="+", default=[10, 5, 1],
-                   help="trials per distance (one number for all, or one per distance; default 10 5 1)")
+    p.add_argument("--trials", type=int, nargs="+", default=[30, 30, 15],
+                   help="trials per distance (one number for all, or one per distance; default 30 30 15)")
     p.add_argument("--world-seed", type=int, default=1000, help="trial i runs in world SEED + i (default 1000: not a training world)")
     p.add_argument("--appearance", default="default", choices=("default", "two_months_later"))
+    p.add_argument("--course", default="test", choices=("test", "train"),
+                   help="course family: test (the v2 benchmark's: sharp bends, edge trees, obstacles; default) "
+                        "or train (the collection family)")
+    p.add_argument("--protocol", default="paper", choices=("paper", "legacy"),
+                   help="paper: leaving the straw blanket ends a trial (off_path; default); legacy: only stuck, "
+                        "collision, flipped and off_map do")
     p.add_argument("--samples", type=int, default=1024, help="K for the model planners (default 1024)")
-    p.add_argument("--oracle-samples", type=int, default=32, help="K for the oracle (default 32: each is 3 s of physics)")
+    p.add_argument("--oracle-samples", type=int, default=256,
+                   help="K for the oracle (default 256: each is 3 s of physics, ~9 s a plan on 2 cores)")
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
     p.add_argument("--sampler-seed", type=int, default=0)
     p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1")
@@ -431,7 +524,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="torch threads per process (default 2)")
     p.add_argument("--jobs", type=int, default=1, help="processes, one world seed at a time each (default 1)")
     p.add_argument("--record-dir", default=None, help="record every trial (MCAP, plans included) under this folder")
-    p.add_argument("--out", default="docs/results/nav.md", help="markdown report (rows go to the same name .json)")
+    p.add_argument("--out", default=None,
+                   help="markdown report; rows go to the same name .json, and to .rows.jsonl as each trial ends "
+                        "(default: a fresh runs/eval_nav/<UTC time>/nav.md)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the trials already in --out's .rows.jsonl and run only the missing ones")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                    help="run nothing: combine the rows of earlier runs' .json files into one report")
@@ -468,25 +565,52 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"cropnav eval nav: no model file for {name!r} ({path}); train it or pass {name}=PATH",
                   file=sys.stderr)
             return 2
+    if args.out is None:
+        if args.resume:
+            print("cropnav eval nav: --resume needs the --out of the run to resume", file=sys.stderr)
+            return 2
+        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+        args.out = str(Path("runs") / "eval_nav" / stamp / "nav.md")
+    out_path = Path(args.out) if args.out else None
+    done: list[dict] = []
+    journal = out_path.with_suffix(".rows.jsonl") if out_path else None
+    if journal is not None:
+        journal.parent.mkdir(parents=True, exist_ok=True)
+        if args.resume and journal.exists():
+            for line in journal.read_text().splitlines():
+                try:
+                    done.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue  # a line cut short by a kill
+        elif journal.exists():
+            journal.unlink()
+    finished = {(r["planner"], float(r["distance"]), int(r["world_seed"])) for r in done}
     opts = {"threads": args.threads, "sampler": args.sampler, "cost_weights": args.cost_weights,
             "sampler_seed": args.sampler_seed, "samples": args.samples, "oracle_samples": args.oracle_samples,
             "weights": weights, "weights_dir": args.weights_dir, "appearance": args.appearance,
             "timeout_speed": args.timeout_speed, "timeout_margin": args.timeout_margin,
-            "latency": args.latency, "oracle_latency": args.oracle_latency, "record_dir": args.record_dir}
+            "latency": args.latency, "oracle_latency": args.oracle_latency, "record_dir": args.record_dir,
+            "course": args.course, "protocol": args.protocol}
     per_seed: dict[int, list] = collections.defaultdict(list)
     for d, n in zip(args.distance, trials):
         for i in range(n):
             for name in planners:
-                per_seed[args.world_seed + i].append((name, float(d), i))
+                if (name, float(d), args.world_seed + i) not in finished:
+                    per_seed[args.world_seed + i].append((name, float(d), i))
     tasks = [(seed, jobs, opts) for seed, jobs in sorted(per_seed.items())]
     total = sum(len(j) for _, j, _ in tasks)
-    rows: list[dict] = []
+    rows: list[dict] = [r for r in done if r["planner"] in planners]
+    if rows:
+        print(f"cropnav eval nav: resuming {out_path}: {len(rows)} trials done, {total} to run", file=sys.stderr)
     wall0 = time.perf_counter()
     bar = tqdm(total=total, unit="trial", disable=args.no_progress, file=sys.stderr)
 
     def show(r: TrialResult) -> None:
         bar.update(1)
         bar.set_postfix_str(f"{r.planner} {r.distance:g} m seed {r.world_seed}: {r.outcome}")
+        if journal is not None:  # nothing lost when a long run is stopped: --resume takes it from here
+            with journal.open("a") as f:
+                f.write(json.dumps(r.to_dict(), default=str) + "\n")
 
     try:
         if args.jobs <= 1:
@@ -513,7 +637,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"wall {wall:.0f} s on {os.cpu_count()} CPU(s) ({platform.processor() or platform.machine()}), "
         f"torch {torch.__version__}, {args.threads} thread(s) x {args.jobs} job(s)",
         f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
-        f"appearance {args.appearance}; goal = course.point_along(distance), given in the start robot frame",
+        f"course family {args.course}, appearance {args.appearance}, protocol {args.protocol} "
+        f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
+        f"goal = course.point_along(distance), given in the start robot frame",
         f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
         f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
         f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
@@ -522,12 +648,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ])
     report = summarize(rows, planners, args.distance, header=head)
     print(report)
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(report)
-        out.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1, default=str))
-        print(f"wrote {out} and {out.with_suffix('.json')}", file=sys.stderr)
+    if out_path is not None:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_text(report)
+        out_path.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1,
+                                                            default=str))
+        print(f"wrote {out_path} and {out_path.with_suffix('.json')}", file=sys.stderr)
     return 0
 
 
@@ -539,7 +665,8 @@ def _merge(args: argparse.Namespace) -> int:
         rows += d["rows"]
         heads.append(f"- {path}: " + ", ".join(f"{k}={v}" for k, v in d.get("args", {}).items()
                                                 if k in ("planner", "distance", "trials", "world_seed", "samples",
-                                                         "oracle_samples", "threads", "jobs", "appearance")))
+                                                         "oracle_samples", "threads", "jobs", "appearance",
+                                                         "course", "protocol")))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
     order = [p for p in PLANNERS if p in planners] + [p for p in planners if p not in PLANNERS]
     distances = sorted({float(r["distance"]) for r in rows})

@@ -252,7 +252,7 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
     assert [r["planner"] for r in rows] == ["bicycle", "crop_lstm"]
     for r in rows:
         assert r["world_seed"] == 3 and r["plans"] >= 2 and r["latency_applied_ms"] > 0
-        assert r["outcome"] in ("arrived", "stuck", "collision", "flipped", "off_map", "timeout")
+        assert r["outcome"] in ("arrived", "stuck", "collision", "flipped", "off_map", "off_path", "timeout")
         assert r["bumpiness"] >= 0
     assert rows[0]["outcome"] == "arrived" and rows[0]["distance_driven"] > 1.5  # the bicycle manages 3 m straight
     # each trial is one navigate log, its outcome in the end metadata, its plans inside

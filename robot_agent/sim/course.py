@@ -29,6 +29,8 @@ __all__ = [
     "Appearance",
     "Course",
     "CourseParams",
+    "FAMILIES",
+    "Obstacle",
     "TERRAIN_PHYSICS",
     "TERRAIN_TYPES",
     "TerrainPhysics",
@@ -92,6 +94,7 @@ class CourseParams:
     outer_slope: float = 0.8  # ditch back up to the field
     margin: float = 9.0  # map half-width beyond the centreline
     curviness: float = 0.35  # rad, amplitude of the heading wiggle
+    wavelength: tuple[float, float] = (22.0, 60.0)  # m, range of the wiggle's three wavelengths
     straight_start: float = 6.0  # straight path after the start
     tree_spacing: float = 4.5  # mean spacing of the tree rows beyond the ditches
     edge_tree_spacing: float = 22.0  # mean spacing of trees right at the road edge
@@ -99,11 +102,29 @@ class CourseParams:
     rock_density: float = 0.5  # rocks per metre of course
     trees: bool = True
     extra_trees: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius)
+    # solid objects on or beside the straw (boxes, boulders, logs; colours no
+    # training world has): mean spacing along the path, 0 = none
+    obstacle_spacing: float = 0.0
+    obstacle_on_straw: float = 0.5  # share that reaches into the straw (the rest lie beside it)
     # (x, y, z, radius, (r, g, b)): bright visual-only spheres, for tests
     markers: tuple[tuple[float, float, float, float, tuple[float, float, float]], ...] = ()
     res: float = 0.05  # physics height-field spacing
     texel: float = 0.025  # ground texture resolution
     tile: float = 4.0  # render tile size
+
+
+    @classmethod
+    def test_family(cls, **overrides) -> CourseParams:
+        """The v2 benchmark's test courses (``cropnav eval nav --course test``):
+        bends that take the straight line to a 25-45 m goal off the straw
+        (twice the heading wiggle, 14-30 m wavelengths), a tree at the road
+        edge every ~14 m per side, and a solid obstacle every ~12 m on or
+        beside the straw, of shapes and colours no training world contains.
+        Training worlds stay :class:`CourseParams` () (``--course train``)."""
+        base = dict(curviness=0.6, wavelength=(14.0, 30.0), straight_start=4.0, edge_tree_spacing=8.0,
+                    obstacle_spacing=12.0)
+        base.update(overrides)
+        return cls(**base)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +155,11 @@ class Appearance:
         return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
 
+# Course families by name: where collection and training happen, and where the
+# navigation benchmark tests (docs/NAVIGATION.md, "The v2 benchmark").
+FAMILIES: dict[str, CourseParams] = {"train": CourseParams(), "test": CourseParams.test_family()}
+
+
 @dataclasses.dataclass(frozen=True)
 class Tree:
     x: float
@@ -142,6 +168,40 @@ class Tree:
     height: float  # trunk
     crown_radius: float
     crown_z: float  # crown centre height
+
+
+@dataclasses.dataclass(frozen=True)
+class Obstacle:
+    """A solid object: ``box`` (half sizes x, y, z), ``boulder`` (a sphere
+    sunk to its centre: size[0] = radius) or ``log`` (a cylinder lying on the
+    ground: size[0] = radius, size[1] = half length), at (x, y) on the ground,
+    turned by ``yaw``. Touching one is a collision, like a trunk."""
+
+    kind: str
+    x: float
+    y: float
+    z: float  # ground height under the centre
+    yaw: float
+    size: tuple[float, float, float]
+    rgb: tuple[float, float, float]
+
+    def footprint(self) -> np.ndarray:
+        """Corners (4, 2) of its footprint rectangle (a boulder: the square around its circle)."""
+        if self.kind == "boulder":
+            hx = hy = self.size[0]
+        elif self.kind == "log":
+            hx, hy = self.size[1], self.size[0]
+        else:
+            hx, hy = self.size[0], self.size[1]
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        loc = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        return np.array([self.x, self.y]) + loc @ np.array([[c, s], [-s, c]])
+
+
+# Saturated colours that no training world contains (its ground, trunks and
+# crowns are browns, greens and greys).
+_OBSTACLE_COLOURS = ((0.10, 0.35, 0.85), (0.95, 0.45, 0.05), (0.85, 0.85, 0.90), (0.60, 0.15, 0.65),
+                     (0.95, 0.85, 0.10))
 
 
 @dataclasses.dataclass(eq=False)
@@ -161,6 +221,8 @@ class Course:
     trees: tuple[Tree, ...]
     layers: dict[str, np.ndarray]  # for the texture: root/rock heights, lateral layout
     nearest: np.ndarray  # (ny, nx) int32: index of the nearest centreline sample
+    path_half: np.ndarray  # (N,) half width of the straw blanket along s (before its ragged edge)
+    obstacles: tuple[Obstacle, ...] = ()
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -201,6 +263,13 @@ class Course:
         py = y - self.centerline[k, 1]
         c, sn = np.cos(self.heading[k]), np.sin(self.heading[k])
         return self.s[k] + px * c + py * sn, -px * sn + py * c
+
+    def beyond_straw(self, x, y) -> np.ndarray:
+        """How far (m) points lie outside the straw blanket: |d| minus the
+        blanket's half width at their s (negative on the straw). The ragged
+        edge (+-3.5 cm) is ignored: this is the blanket's nominal edge."""
+        s, d = self.frenet(x, y)
+        return np.abs(d) - np.interp(s, self.s, self.path_half)
 
     # -- terrain queries -----------------------------------------------------
     def _cell(self, x, y) -> tuple[np.ndarray, np.ndarray]:
@@ -342,7 +411,7 @@ def _generate(seed: int, p: CourseParams) -> Course:
     s = np.arange(-p.behind, p.length + 12.0 + 1e-9, ds)
     wiggle = np.zeros_like(s)
     for _ in range(3):
-        lam = rng.uniform(22.0, 60.0)
+        lam = rng.uniform(*p.wavelength)
         wiggle += rng.uniform(0.4, 1.0) * np.sin(2 * np.pi * s / lam + rng.uniform(0, 2 * np.pi))
     wiggle *= p.curviness / max(np.abs(wiggle).max(), 1e-9)
     ramp = _smoothstep((s - p.straight_start) / 10.0)
@@ -541,6 +610,9 @@ def _generate(seed: int, p: CourseParams) -> Course:
     m = np.abs(gy) <= 0.3
     h -= float(h[np.ix_(m, k)].mean())
 
+    obstacles = _obstacles(seed, p, cx, cy, heading, s, path_half, trees, h, float(xmin), float(ymin), res) \
+        if p.obstacle_spacing > 0 else ()
+
     layers = {
         "area": area,
         "root_h": root_h,
@@ -562,7 +634,49 @@ def _generate(seed: int, p: CourseParams) -> Course:
         trees=tuple(trees),
         layers=layers,
         nearest=nearest,
+        path_half=path_half.astype(np.float64),
+        obstacles=obstacles,
     )
+
+
+def _obstacles(seed: int, p: CourseParams, cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, s: np.ndarray,
+               path_half: np.ndarray, trees: list[Tree], h: np.ndarray, xmin: float, ymin: float,
+               res: float) -> tuple[Obstacle, ...]:
+    """Obstacles from their own random stream (a course without them is the same bit for bit)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0B57AC1E]))
+    ny, nx = h.shape
+    out: list[Obstacle] = []
+    si = rng.uniform(5.0, 5.0 + p.obstacle_spacing)
+    while si < p.length + 5:
+        k = int(np.clip(np.searchsorted(s, si), 0, len(s) - 1))
+        kind = ("box", "boulder", "log")[int(rng.integers(0, 3))]
+        th = float(heading[k])
+        if kind == "box":
+            size = (float(rng.uniform(0.15, 0.3)), float(rng.uniform(0.15, 0.3)), float(rng.uniform(0.15, 0.3)))
+            yaw = th + float(rng.uniform(-0.4, 0.4))
+            half_w = size[1]
+        elif kind == "boulder":
+            size = (float(rng.uniform(0.2, 0.35)), 0.0, 0.0)
+            yaw = 0.0
+            half_w = size[0]
+        else:
+            size = (float(rng.uniform(0.1, 0.16)), float(rng.uniform(0.5, 1.0)), 0.0)
+            yaw = th + float(rng.uniform(-0.35, 0.35))
+            half_w = size[0] + abs(math.sin(yaw - th)) * size[1]
+        # the inner edge reaches 0.1-0.35 m into the straw, or lies 0-0.3 m beside it
+        inner = -rng.uniform(0.1, 0.35) if rng.random() < p.obstacle_on_straw else rng.uniform(0.0, 0.3)
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        d = side * (path_half[k] + inner + half_w)
+        x, y = cx[k] - d * math.sin(th), cy[k] + d * math.cos(th)
+        rgb = _OBSTACLE_COLOURS[int(rng.integers(0, len(_OBSTACLE_COLOURS)))]
+        si += p.obstacle_spacing * rng.uniform(0.6, 1.4)
+        if any(math.hypot(t.x - x, t.y - y) < t.radius + half_w + 0.8 for t in trees):
+            continue  # not jammed against a trunk (a trunk at the edge is the hazard there already)
+        j = int(np.clip(round((x - xmin) / res), 0, nx - 1))
+        i = int(np.clip(round((y - ymin) / res), 0, ny - 1))
+        out.append(Obstacle(kind=kind, x=float(x), y=float(y), z=float(h[i, j]), yaw=float(yaw), size=size,
+                            rgb=tuple(float(c) for c in rgb)))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------------

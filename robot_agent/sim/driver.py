@@ -55,11 +55,31 @@ _VISC = np.array([TERRAIN_PHYSICS[k].viscous for k in range(len(TERRAIN_TYPES))]
 
 @dataclasses.dataclass(frozen=True)
 class TerminationParams:
+    """When a run can no longer go on by itself (``SimDriver.termination()``).
+
+    ``off_path`` is the paper's "gets off the straw blanket": the car's centre
+    (the ground point halfway between the axles) lies more than
+    ``off_path_margin`` beyond the blanket's edge -- with the default 0.25 m
+    (the car's half width over the tyres) no wheel is on the straw any more --
+    for longer than ``off_path_grace`` seconds without coming back. Off in
+    collection (random commands leave the straw by design), on in
+    ``cropnav eval nav --protocol paper``. docs/NAVIGATION.md gives the figures
+    it was chosen from.
+    """
+
     stuck_window: float = 2.0  # s
     stuck_min_command: float = 0.25  # m/s: |commanded speed| at least this, all the window
     stuck_max_motion: float = 0.20  # m moved over the window at most
     flip_tilt: float = math.radians(70.0)  # base z axis this far from vertical
     map_margin: float = 0.5  # m inside the map's edge
+    off_path: bool = False
+    off_path_margin: float = 0.25  # m beyond the straw edge (car centre)
+    off_path_grace: float = 0.5  # s continuously beyond it
+
+    @classmethod
+    def paper(cls, **overrides) -> TerminationParams:
+        """The paper's protocol: off the straw blanket ends a run too."""
+        return cls(off_path=True, **overrides)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -223,6 +243,7 @@ class SimDriver(Driver):
         self._codes_win = np.zeros(4, np.int64)
         self._stuck_hist: list[tuple[float, float, float]] = []
         self._termination = None
+        self._off_since: float | None = None
         self._odometer = 0.0
         self._last_xy = self._pose()[0][:2].copy()
         if _restart_vio and hasattr(self, "_vio"):  # the VIO restarts at the new pose
@@ -413,9 +434,10 @@ class SimDriver(Driver):
         d = self.data
         nc = d.ncon
         t0, t1 = self.world.tree_geoms
-        if nc and t1 > t0:
+        o0, o1 = self.world.obstacle_geoms
+        if nc and (t1 > t0 or o1 > o0):
             g = d.contact.geom[:nc]
-            if np.any((g >= t0) & (g < t1)):
+            if np.any(((g >= t0) & (g < t1)) | ((g >= o0) & (g < o1))):
                 self._termination = Termination.COLLISION
                 return
         if R[2, 2] < math.cos(tp.flip_tilt):
@@ -424,6 +446,16 @@ class SimDriver(Driver):
         if not self.course.inside(pos[0], pos[1], tp.map_margin) or pos[2] < self._zmin - 1.0:
             self._termination = Termination.OFF_MAP
             return
+        if tp.off_path:
+            mid = pos + R[:, 0] * (0.5 * self.car_params.wheelbase)
+            if float(self.course.beyond_straw(mid[0], mid[1])) > tp.off_path_margin:
+                if self._off_since is None:
+                    self._off_since = stamp
+                if stamp - self._off_since >= tp.off_path_grace - 1e-9:
+                    self._termination = Termination.OFF_PATH
+                    return
+            else:
+                self._off_since = None
         if self._n % CAMERA_EVERY == 0:  # 10 Hz stuck bookkeeping
             h = self._stuck_hist
             h.append((pos[0], pos[1], abs(self._cmd.speed)))
@@ -487,6 +519,7 @@ class SimDriver(Driver):
             "codes_win": self._codes_win.copy(),
             "stuck": list(self._stuck_hist),
             "term": self._termination,
+            "off_since": self._off_since,
             "odo": self._odometer,
             "last_xy": self._last_xy.copy(),
             "imu": self._imu.get_state(),
@@ -514,6 +547,7 @@ class SimDriver(Driver):
         self._codes_win = py["codes_win"]
         self._stuck_hist = py["stuck"]
         self._termination = py["term"]
+        self._off_since = py.get("off_since")
         self._odometer = py["odo"]
         self._last_xy = py["last_xy"]
         self._imu.set_state(py["imu"])

@@ -34,6 +34,7 @@ class PhysicsWorld:
     chassis: int  # body id
     wheels: np.ndarray  # (4,) body ids of the wheels (fl, fr, rl, rr)
     tree_geoms: tuple[int, int]  # [first, last) geom ids of the trunks
+    obstacle_geoms: tuple[int, int]  # [first, last) geom ids of the obstacles (right after the trunks)
     car_geoms: tuple[int, int]  # [first, last) geom ids of the car
     terrain_geom: int
     accel_adr: int
@@ -70,7 +71,7 @@ def build_physics(course: Course, car: carmod.CarParams) -> PhysicsWorld:
             f'<geom name="tree{i}" type="cylinder" size="{t.radius:.4f} {0.5 * t.height + 0.2:.4f}"'
             f' pos="{t.x:.4f} {t.y:.4f} {z - 0.2 + 0.5 * t.height + 0.2:.4f}" contype="1" conaffinity="0" friction="0.6"/>'
         )
-    tree_xml = "\n".join(trees) if trees else ""
+    tree_xml = "\n".join(trees + [_obstacle_geom(o, i, physics=True) for i, o in enumerate(course.obstacles)])
     xml = f"""<mujoco model="cropnav_physics">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{TIMESTEP:.10f}" integrator="implicitfast"/>
@@ -91,11 +92,13 @@ def build_physics(course: Course, car: carmod.CarParams) -> PhysicsWorld:
     chassis = name(B, "chassis")
     car_geom_ids = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0]
     tg = (name(G, "tree0"), name(G, "tree0") + len(course.trees)) if course.trees else (0, 0)
+    og = (name(G, "obstacle0"), name(G, "obstacle0") + len(course.obstacles)) if course.obstacles else (0, 0)
     return PhysicsWorld(
         model=m,
         chassis=chassis,
         wheels=np.array([name(B, f"{w}_wheel") for w in carmod.WHEELS]),
         tree_geoms=tg,
+        obstacle_geoms=og,
         car_geoms=(min(car_geom_ids), max(car_geom_ids) + 1),
         terrain_geom=name(G, "terrain"),
         accel_adr=int(m.sensor_adr[name(S, "accel")]),
@@ -103,6 +106,34 @@ def build_physics(course: Course, car: carmod.CarParams) -> PhysicsWorld:
         drive_act=np.array([name(A, f"{w}_drive") for w in carmod.WHEELS]),
         steer_act=np.array([name(A, f"{w}_steer") for w in ("fl", "fr")]),
     )
+
+
+def _obstacle_geom(o, i: int, *, physics: bool) -> str:
+    """One obstacle as an MJCF geom: solid in the physics model (touching it
+    is a collision), coloured and matte in the render model."""
+    c, s = math.cos(0.5 * o.yaw), math.sin(0.5 * o.yaw)
+    if o.kind == "box":
+        shape = f'type="box" size="{o.size[0]:.4f} {o.size[1]:.4f} {o.size[2]:.4f}" pos="{o.x:.4f} {o.y:.4f} {o.z + o.size[2] - 0.02:.4f}"'
+        quat = f'quat="{c:.6f} 0 0 {s:.6f}"'
+    elif o.kind == "boulder":
+        shape = f'type="sphere" size="{o.size[0]:.4f}" pos="{o.x:.4f} {o.y:.4f} {o.z:.4f}"'
+        quat = ""
+    else:  # a log: the cylinder's axis along the yawed x axis, resting on the ground
+        shape = (f'type="cylinder" size="{o.size[0]:.4f} {o.size[1]:.4f}" '
+                 f'pos="{o.x:.4f} {o.y:.4f} {o.z + o.size[0] - 0.02:.4f}"')
+        # yaw about z, then lay the cylinder's z axis along x: R = Rz(yaw) Ry(pi/2)
+        q = _quat_mul((c, 0.0, 0.0, s), (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0))
+        quat = f'quat="{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}"'
+    if physics:
+        return f'<geom name="obstacle{i}" {shape} {quat} contype="1" conaffinity="0" friction="0.6"/>'
+    return f'<geom name="obstacle{i}" {shape} {quat} rgba="{_rgb(o.rgb)} 1" contype="0" conaffinity="0"/>'
+
+
+def _quat_mul(a, b) -> tuple[float, float, float, float]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
 def _rgb(v) -> str:
@@ -154,6 +185,7 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
                 f' pos="{t.x + dx:.3f} {t.y + dy:.3f} {z + t.crown_z + dz:.3f}" material="{cm}" contype="0" conaffinity="0"/>'
             )
         tree_geom_names.append(names)
+    geoms += [_obstacle_geom(o, i, physics=False) for i, o in enumerate(course.obstacles)]
     for i, (x, y, z, r, col) in enumerate(p.markers):
         assets.append(f'<material name="marker{i}" rgba="{_rgb(col)} 1" emission="1" specular="0"/>')
         geoms.append(f'<geom name="marker{i}" type="sphere" size="{r}" pos="{x} {y} {z}" material="marker{i}" contype="0" conaffinity="0"/>')
