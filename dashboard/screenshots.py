@@ -3,7 +3,8 @@
 Starts the synthetic agent (``dashboard.synthetic``) and the dashboard with
 its 3D scene on free loopback ports, drives to a goal so that there is a path
 and a plan, and photographs each view in Debian's headless Chromium (WebGL
-through SwiftShader for the 3D scene). Nothing is downloaded.
+through SwiftShader for the 3D scene), on a desktop window and on a phone
+(390x844) and a tablet (820x1180) with touch. Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -17,6 +18,60 @@ from .headless import CHROMIUM_ARGS, WEBGL_ARGS, free_port
 
 # the screenshots include the 3D scene
 CHROMIUM_ARGS = CHROMIUM_ARGS + WEBGL_ARGS
+
+
+PHONE = (390, 844)
+TABLET = (820, 1180)
+HIDE_VISER_NOTICE = "[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }"
+
+
+def _hide_viser_notice(page) -> None:
+    for frame in page.frames:  # viser's "software WebGL" notice: true here, noise in a picture
+        if frame is not page.main_frame:
+            frame.add_style_tag(content=HIDE_VISER_NOTICE)
+
+
+def _mobile_shots(browser, base: str, out: Path) -> None:
+    """The page on a phone and a tablet (touch, mobile viewport): phone.png (the
+    top, a tapped goal waiting for its confirm), phone-teleop.png (a finger on
+    the stick, the E-STOP beside it), tablet.png."""
+    for name, (w, h) in (("phone", PHONE), ("tablet", TABLET)):
+        context = browser.new_context(viewport={"width": w, "height": h}, has_touch=True, is_mobile=True, device_scale_factor=2 if name == "phone" else 1)
+        page = context.new_page()
+        page.goto(base + "/")
+        page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan && __dash.status", timeout=15000)
+        page.wait_for_timeout(2500)  # the HUD's frame rate settles, plots fill
+        _hide_viser_notice(page)
+        width = page.evaluate("document.documentElement.scrollWidth")
+        if width > w:
+            print(f"warning: the page is {width} px wide on a {w} px {name}")
+        if name == "phone":
+            box = page.locator("#camera").bounding_box()
+            page.touchscreen.tap(box["x"] + box["width"] * 0.62, box["y"] + box["height"] * 0.72)  # the ground ahead
+            page.locator("#goal-confirm").wait_for(state="visible", timeout=5000)
+            page.wait_for_timeout(300)
+            page.screenshot(path=str(out / "phone.png"))
+            page.locator("#goal-confirm-no").tap()
+            page.locator("#take").tap()
+            page.wait_for_function("__dash.control.holder === __dash.client", timeout=5000)
+            page.wait_for_timeout(300)
+            page.evaluate("window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom - innerHeight + 16)")  # the stick at the bottom, the HUD above
+            page.wait_for_timeout(300)
+            # a finger on the stick, forward and a little left (Playwright has only tap: the DevTools protocol's touches)
+            box = page.locator("#pad").bounding_box()
+            cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+            cdp = context.new_cdp_session(page)
+            for kind, (x, y) in (("touchStart", (cx, cy)), ("touchMove", (cx - 0.12 * box["width"], cy - 0.2 * box["height"])),
+                                 ("touchMove", (cx - 0.2 * box["width"], cy - 0.33 * box["height"]))):
+                cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [{"x": x, "y": y, "id": 1}]})
+                page.wait_for_timeout(100)
+            page.wait_for_timeout(1500)  # the car turns; the HUD shows its speed
+            page.screenshot(path=str(out / "phone-teleop.png"))
+            cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+            page.wait_for_timeout(300)
+        else:
+            page.screenshot(path=str(out / "tablet.png"))
+        context.close()
 
 
 def _hover(page) -> None:
@@ -81,9 +136,7 @@ def _sim_shots(args, out: Path) -> None:
             page.goto(base + "/")
             page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan", timeout=20000)
             page.wait_for_timeout(4000)
-            for frame in page.frames:
-                if frame is not page.main_frame:
-                    frame.add_style_tag(content="[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }")
+            _hide_viser_notice(page)
             _hover(page)
             page.screenshot(path=str(out / "sim-dashboard.png"))
             box = page.locator("#scene-panel").bounding_box()
@@ -112,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--samples", type=int, default=64, help="plan samples K (default 64)")
     p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) navigating with the shipped Crop-LSTM: sim-*.png")
+    p.add_argument("--only", choices=("desktop", "mobile"), help="only the desktop window's shots, or only the phone's and the tablet's (phone*.png, tablet.png)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -144,9 +198,12 @@ def main(argv: list[str] | None = None) -> int:
             http.post("/api/goal", json={"x": 30.0, "y": -0.5}, headers=H).raise_for_status()
             http.post("/api/mode", json={"mode": "navigate"}, headers=H).raise_for_status()
             page.wait_for_timeout(4000)  # a path behind the robot
-            for frame in page.frames:  # viser's "software WebGL" notice: true here, noise in a picture
-                if frame is not page.main_frame:
-                    frame.add_style_tag(content="[class*=Notifications-root], [class*=mantine-Notification] { display: none !important; }")
+            if args.only == "mobile":
+                page.close()
+                _mobile_shots(browser, base, out)
+                browser.close()
+                return _done(agent, app, http, H, out)
+            _hide_viser_notice(page)
             _hover(page)
 
             def shot(selector: str, name: str) -> None:
@@ -163,16 +220,23 @@ def main(argv: list[str] | None = None) -> int:
             page.wait_for_function("__dash.header.kind === 'depth'", timeout=5000)
             page.wait_for_timeout(300)
             shot("#camera-wrap", "depth.png")
+            page.close()
+            if args.only != "desktop":
+                _mobile_shots(browser, base, out)
             browser.close()
-        live = app.state.live
-        print(f"agent published {agent.frames_published} frames, the dashboard got {live.seq}; agent mode {agent.mode}; requests {[n for n, _ in agent.received.requests]}")
-        http.post("/api/recording", json={"start": False}, headers=H)
-        http.post("/api/mode", json={"mode": "idle"}, headers=H)
-        print("\n".join(str(p) for p in sorted(out.glob("*.png"))))
+        return _done(agent, app, http, H, out)
     finally:
         server.should_exit = True
         thread.join(10)
         agent.close()
+
+
+def _done(agent, app, http, H, out: Path) -> int:
+    live = app.state.live
+    print(f"agent published {agent.frames_published} frames, the dashboard got {live.seq}; agent mode {agent.mode}; requests {[n for n, _ in agent.received.requests]}")
+    http.post("/api/recording", json={"start": False}, headers=H)
+    http.post("/api/mode", json={"mode": "idle"}, headers=H)
+    print("\n".join(str(p) for p in sorted(out.glob("*.png"))))
     return 0
 
 

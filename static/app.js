@@ -146,7 +146,7 @@
       state.header = header;
       state.seq = header.seq;
       state.frames++;
-      fpsTimes.push(performance.now());
+      noteFrame(header);
       requestDraw(true);
     }).catch(() => { decoding--; });
   }
@@ -195,7 +195,35 @@
   const canvas = $("camera");
   const ctx = canvas.getContext("2d");
   let drawPending = false, pendingIsFrame = false;
-  const fpsTimes = [];
+
+  // The HUD's frame rate is the camera's: frames counted over a window of their
+  // own stamps, (n - 1) / (last stamp - first stamp). Frames that reach the
+  // page late and together (a busy page, a stalled network) then cannot read
+  // faster than the camera ran; counting arrivals per wall-clock second did
+  // (a 10 Hz camera read 23-27 Hz after a stall).
+  const FPS_WINDOW = 2.0; // s of camera time
+  const fpsFrames = []; // {stamp (s, the camera's), t (ms, when it arrived)}
+  function noteFrame(h) {
+    const stamp = Number(h.stamp);
+    if (!isFinite(stamp)) return;
+    const last = fpsFrames[fpsFrames.length - 1];
+    // another stream (depth) or a seek back (replay): start again
+    if (last && (h.kind !== last.kind || stamp <= last.stamp)) fpsFrames.length = 0;
+    fpsFrames.push({ stamp, t: performance.now(), kind: h.kind });
+  }
+  function frameRate(now) {
+    while (fpsFrames.length && fpsFrames[0].t < now - 1000 * (FPS_WINDOW + 1)) fpsFrames.shift();
+    while (fpsFrames.length > 2 && fpsFrames[0].stamp < fpsFrames[fpsFrames.length - 1].stamp - FPS_WINDOW) fpsFrames.shift();
+    const n = fpsFrames.length;
+    if (n < 2) return 0;
+    const span = fpsFrames[n - 1].stamp - fpsFrames[0].stamp;
+    if (!(span > 0)) return 0;
+    if (span < 0.5 && now - fpsFrames[0].t < 1000) return null; // too few frames yet: one late stamp would swing it
+    // no frame for a while (more than 2.5 intervals, at least 1 s): stalled
+    if (now - fpsFrames[n - 1].t > Math.max(1000, 2500 * span / (n - 1))) return 0;
+    return (n - 1) / span;
+  }
+  state.frameRate = () => frameRate(performance.now());
 
   function imageSize() {
     if (state.camera) return [state.camera.width, state.camera.height];
@@ -232,6 +260,7 @@
     ctx.drawImage(state.bitmap, 0, 0, canvas.width, canvas.height);
     drawPlan();
     drawGoal();
+    drawPendingGoal();
     for (const f of state.drawHooks) f(ctx, SCALE);
   }
 
@@ -365,6 +394,21 @@
     ctx.fillText("goal", x + 16, y - 14);
   }
 
+  function drawPendingGoal() {
+    const g = state.pendingGoal;
+    if (!g) return;
+    const x = (g.u + 0.5) * SCALE, y = (g.v + 0.5) * SCALE;
+    ctx.setLineDash([6, 5]);
+    for (const [w, c] of [[6, "#000"], [3, "#fff"]]) {
+      ctx.lineWidth = w;
+      ctx.strokeStyle = c;
+      ctx.beginPath(); ctx.arc(x, y, 16, 0, 2 * Math.PI); ctx.stroke();
+    }
+    ctx.setLineDash([]);
+    ctx.fillStyle = GOAL;
+    ctx.beginPath(); ctx.arc(x, y, 4, 0, 2 * Math.PI); ctx.fill();
+  }
+
   function drawColorbar() {
     const cb = $("colorbar");
     const c = cb.getContext("2d");
@@ -453,7 +497,14 @@
     else if (state.plan) { el.innerHTML = `Plan: ${esc(state.plan.model)}, K=${state.plan.K}, H=${state.plan.H}, latency ${fmt(state.plan.latency, 3)} s. Hover a trajectory for its costs; shift-click to pin it.`; el.classList.add("muted"); }
   }
 
+  let touchedAt = -1e9; // a tap's compatibility mouse events show no hover tooltip (it would hide what was tapped)
+  canvas.addEventListener("pointerdown", (ev) => {
+    if (ev.pointerType !== "touch" && ev.pointerType !== "pen") return;
+    touchedAt = performance.now();
+    $("tooltip").hidden = true;
+  });
   canvas.addEventListener("mousemove", (ev) => {
+    if (performance.now() - touchedAt < 1500) return;
     const [u, v] = eventToImage(ev);
     const k = nearestTrajectory(u, v, 6);
     const tip = $("tooltip");
@@ -470,6 +521,39 @@
     } else tip.hidden = true;
   });
   canvas.addEventListener("mouseleave", () => { $("tooltip").hidden = true; state.hover = -1; requestDraw(false); });
+  // A mouse click sets the goal at once. A tap (touch or pen) only proposes
+  // one: a marker and "Set goal / Cancel" over the image, so that a finger
+  // that meant to scroll or to look never sends the robot anywhere.
+  let canvasPointer = "mouse";
+  canvas.addEventListener("pointerdown", (ev) => { canvasPointer = ev.pointerType || "mouse"; });
+  let goalTimer = 0;
+  function proposeGoal(u, v) {
+    state.pendingGoal = { u, v };
+    $("goal-confirm-text").textContent = `Goal at (${Math.round(u)}, ${Math.round(v)})?`;
+    $("goal-confirm").hidden = false;
+    clearTimeout(goalTimer);
+    goalTimer = setTimeout(cancelGoal, 15000);
+    requestDraw(false);
+  }
+  function cancelGoal() {
+    clearTimeout(goalTimer);
+    state.pendingGoal = null;
+    $("goal-confirm").hidden = true;
+    requestDraw(false);
+  }
+  async function sendPixelGoal(u, v) {
+    const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
+    if (r.ok) {
+      const g = r.body.goal;
+      notify("ok", `goal at (${fmt(g.x)}, ${fmt(g.y)}) odom from pixel (${Math.round(u)}, ${Math.round(v)}), depth ${fmt(r.body.source.depth)} m: ${r.body.message}`);
+    }
+  }
+  $("goal-confirm-yes").addEventListener("click", () => {
+    const g = state.pendingGoal;
+    cancelGoal();
+    if (g) sendPixelGoal(g.u, g.v);
+  });
+  $("goal-confirm-no").addEventListener("click", cancelGoal);
   canvas.addEventListener("click", async (ev) => {
     const [u, v] = eventToImage(ev);
     if (ev.shiftKey || ev.altKey) {
@@ -480,11 +564,10 @@
     }
     if (REPLAY) { if (state.onReplayClick) state.onReplayClick(u, v, ev); return; }
     if (!$("click-goal").checked) return;
-    const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
-    if (r.ok) {
-      const g = r.body.goal;
-      notify("ok", `goal at (${fmt(g.x)}, ${fmt(g.y)}) odom from pixel (${Math.round(u)}, ${Math.round(v)}), depth ${fmt(r.body.source.depth)} m: ${r.body.message}`);
-    }
+    const type = ev.pointerType || canvasPointer;
+    if (type === "touch" || type === "pen") { proposeGoal(u, v); return; }
+    cancelGoal();
+    sendPixelGoal(u, v);
   });
 
   $("depth-toggle").addEventListener("change", (ev) => {
@@ -542,9 +625,8 @@
     else setPill("agent-health", "ok", "agent: live");
   }
   setInterval(() => {
-    const now = performance.now();
-    while (fpsTimes.length && fpsTimes[0] < now - 2000) fpsTimes.shift();
-    $("hud-fps").textContent = `${(fpsTimes.length / 2).toFixed(1)} Hz #${state.seq}${state.depth ? " depth" : ""}`;
+    const hz = frameRate(performance.now());
+    $("hud-fps").textContent = `${hz === null ? "—" : hz.toFixed(1)} Hz #${state.seq}${state.depth ? " depth" : ""}`;
     if (state.header) $("hud-speed").textContent = `${fmt(state.header.speed)} m/s`;
   }, 250);
 
@@ -556,11 +638,39 @@
     });
   }
   async function estop() {
+    dropDriveInputs(); // a held key or finger must be pressed again to drive after an e-stop
     const r = await api("/api/estop", {}, { quiet: true });
     if (r.ok) notify("ok", `E-STOP: ${r.body.message}`);
     else notify("error", `E-STOP NOT CONFIRMED: ${r.body.detail || r.status}`);
   }
-  $("estop").addEventListener("click", estop);
+  // at the touch (pointerdown), not when the finger lifts; the click that
+  // follows is the same press. A keyboard click (Enter) still e-stops.
+  let estopDown = -1e9;
+  $("estop").addEventListener("pointerdown", (ev) => {
+    if (ev.button > 0) return;
+    estopDown = performance.now();
+    estop();
+  });
+  $("estop").addEventListener("click", () => { if (performance.now() - estopDown > 1500) estop(); });
+  // A pinch zoom moves and shrinks the visual viewport inside the layout one,
+  // which position: fixed keeps to: the floating E-STOP then follows the visual
+  // viewport's bottom-right corner at its own size, so that it stays on screen.
+  const vv = window.visualViewport;
+  function pinEstop() {
+    const b = $("estop");
+    b.style.transform = "";
+    if (!vv || getComputedStyle(b).position !== "fixed") return;
+    const s = vv.scale || 1;
+    if (Math.abs(s - 1) < 1e-3 && Math.abs(vv.offsetLeft) < 0.5 && Math.abs(vv.offsetTop) < 0.5) return;
+    const d = document.documentElement, cs = getComputedStyle(b);
+    const r = parseFloat(cs.right) || 0, bt = parseFloat(cs.bottom) || 0;
+    const tx = vv.offsetLeft + vv.width - r / s - (d.clientWidth - r);
+    const ty = vv.offsetTop + vv.height - bt / s - (d.clientHeight - bt);
+    b.style.transformOrigin = "100% 100%";
+    b.style.transform = `translate(${tx}px, ${ty}px) scale(${1 / s})`;
+  }
+  if (vv) { vv.addEventListener("resize", pinEstop); vv.addEventListener("scroll", pinEstop); }
+  window.addEventListener("resize", pinEstop);
   $("release-estop").addEventListener("click", async () => {
     const r = await api("/api/release", {});
     if (r.ok) notify("ok", r.body.message);
@@ -577,7 +687,7 @@
 
   // --- teleop -----------------------------------------------------------------------
   const keys = new Set();
-  const pad = { active: false, x: 0, y: 0 };
+  const pad = { active: false, x: 0, y: 0, pointer: null }; // pointer: the id of the one finger (or mouse) that drives
   let gp = { throttle: 0, steer: 0, id: null, estopWas: false };
   let seq = Math.floor(Date.now() / 1000) % 100000 * 1000; // increases across page reloads
   let zerosLeft = 0, wasActive = false, takePending = false, lastRefusal = 0;
@@ -715,12 +825,49 @@
     pad.y = Math.abs(y) < 0.08 ? 0 : y;
     drawPad();
   }
-  padCanvas.addEventListener("pointerdown", (ev) => { pad.active = true; padCanvas.setPointerCapture(ev.pointerId); padMove(ev); teleopTick(); });
-  padCanvas.addEventListener("pointermove", (ev) => { if (pad.active) padMove(ev); });
-  const padUp = () => { if (!pad.active) return; pad.active = false; pad.x = pad.y = 0; drawPad(); sendTeleop(0, 0); zerosLeft = 3; };
-  padCanvas.addEventListener("pointerup", padUp);
-  padCanvas.addEventListener("pointercancel", padUp);
+  // Pointer events, so a finger, a pen and the mouse drive alike. Only the
+  // first pointer down on the stick drives it: a second finger (on the stick or
+  // anywhere else: a scroll, the E-STOP) changes nothing, and only the driving
+  // finger's lift (or cancel, or lost capture) stops, at once, like a key's release.
+  padCanvas.addEventListener("pointerdown", (ev) => {
+    if (pad.active || ev.button > 0) return;
+    ev.preventDefault();
+    pad.active = true;
+    pad.pointer = ev.pointerId;
+    try { padCanvas.setPointerCapture(ev.pointerId); } catch (e) { /* released already */ }
+    padMove(ev);
+    teleopTick();
+  });
+  padCanvas.addEventListener("pointermove", (ev) => { if (pad.active && ev.pointerId === pad.pointer) padMove(ev); });
+  function padRelease() {
+    if (!pad.active) return false;
+    pad.active = false;
+    pad.pointer = null;
+    pad.x = pad.y = 0;
+    drawPad();
+    return true;
+  }
+  const padUp = (ev) => {
+    if (!pad.active || ev.pointerId !== pad.pointer) return;
+    padRelease();
+    sendTeleop(0, 0);
+    zerosLeft = 3;
+    wasActive = false;
+  };
+  for (const type of ["pointerup", "pointercancel", "lostpointercapture"]) padCanvas.addEventListener(type, padUp);
+  padCanvas.addEventListener("contextmenu", (ev) => ev.preventDefault()); // a long press is driving, not a menu
   drawPad();
+
+  // every drive input at rest at once (e-stop; the page hidden, e.g. the phone locked)
+  function dropDriveInputs() {
+    const had = keys.size > 0 || pad.active;
+    keys.clear();
+    padRelease();
+    return had;
+  }
+  document.addEventListener("visibilitychange", () => {
+    if (document.hidden && dropDriveInputs()) { sendTeleop(0, 0); zerosLeft = 3; wasActive = false; }
+  });
 
   // gamepad (polled; browsers expose it after a button press)
   function pollGamepad() {
