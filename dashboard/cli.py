@@ -35,6 +35,8 @@ BENCHES: dict[str, tuple[str, str]] = {
     "bus": ("robot_agent.wire.bench", "latency and loss of live sensor traffic; recorder write rate"),
     "sim": ("robot_agent.sim.bench", "simulator real-time factor and time per rendered frame"),
     "terrain": ("robot_agent.sim.terrain_check", "z-acceleration variance per terrain type"),
+    "offpath": ("robot_agent.sim.path_check", "how far careful, sloppy and straight-line drives stray off the straw"),
+    "oracle": ("robot_agent.oracle", "seconds per oracle plan (batched MuJoCo rollouts) for K = 32, 256, 1024"),
     "plan": ("planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
     "dashboard": ("dashboard.bench", "frame publication to browser paint latency"),
     "replay": ("dashboard.bench_replay", "opening and seeking a 10-minute log"),

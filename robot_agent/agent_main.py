@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, metavar="PATH|NAME",
                    help="navigate with this dynamics model: a model file, a shipped name (crop_lstm, badgr_modified: "
                         "planner/weights/NAME.pt), bicycle (terrain-blind) or oracle (the simulator itself)")
-    p.add_argument("--samples", type=int, default=None, help="navigate: sampled sequences K (default 1024; oracle 32)")
+    p.add_argument("--samples", type=int, default=None, help="navigate: sampled sequences K (default 1024; oracle 256)")
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="navigate: sampler (default mppi)")
     p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1",
                    help="navigate: Eq. 4 weights (unnamed ones keep their defaults)")

@@ -423,7 +423,13 @@ def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence
         cells = [_rate(by.get((p, float(d)), [])) for d in distances]
         cells.append(_rate([r for r in rows if r["planner"] == p]))
         out.append(f"| {p} | " + " | ".join(cells) + " |")
-    pairs = [(a, b) for i, a in enumerate(planners) for b in planners[i + 1:]]
+    def split(name: str) -> tuple[str, str]:
+        base, _, look = name.partition(", ")
+        return base, look
+
+    # planners under the same appearance, and each planner against itself under another one
+    pairs = [(a, b) for i, a in enumerate(planners) for b in planners[i + 1:]
+             if split(a)[1] == split(b)[1] or split(a)[0] == split(b)[0]]
     if pairs:
         out += ["", "## Paired comparisons (same distance and world)", "",
                 "| A | B | paired trials | A succeeded, B failed | B succeeded, A failed | sign test p |",
@@ -531,7 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the trials already in --out's .rows.jsonl and run only the missing ones")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
-                   help="run nothing: combine the rows of earlier runs' .json files into one report")
+                   help="run nothing: combine the rows of earlier runs' .json files (or the .rows.jsonl journal "
+                        "of a run not finished, default appearance) into one report")
     return p
 
 
@@ -661,8 +668,16 @@ def _merge(args: argparse.Namespace) -> int:
     rows: list[dict] = []
     heads = []
     for path in args.merge:
-        d = json.loads(Path(path).read_text())
-        rows += d["rows"]
+        if str(path).endswith(".rows.jsonl"):  # a run still going (or stopped): its journal, args from the command
+            text = Path(path).read_text().splitlines()
+            d = {"rows": [json.loads(line) for line in text if line.strip().endswith("}")], "args": {}}
+        else:
+            d = json.loads(Path(path).read_text())
+        appearance = d.get("args", {}).get("appearance", "default")
+        for r in d["rows"]:  # the same planner under another appearance is another row of the tables
+            if appearance != "default" and "," not in r["planner"]:
+                r = dict(r, planner=f"{r['planner']}, {appearance.replace('_', ' ')}")
+            rows.append(r)
         heads.append(f"- {path}: " + ", ".join(f"{k}={v}" for k, v in d.get("args", {}).items()
                                                 if k in ("planner", "distance", "trials", "world_seed", "samples",
                                                          "oracle_samples", "threads", "jobs", "appearance",

@@ -132,13 +132,14 @@ class SimRollout:
 class OraclePlanner(NavigationPlanner):
     """The NavigationPlanner with the simulator as its model (K = ``ORACLE_SAMPLES`` by default)."""
 
-    def __init__(self, driver: Any, *, config: NavigationConfig | None = None, termination_bump: float = 5.0):
+    def __init__(self, driver: Any, *, config: NavigationConfig | None = None, termination_bump: float = 5.0,
+                 nthread: int = 2):
         if config is None:
             config = NavigationConfig()
             config.samples = dataclasses.replace(config.samples, num_samples=ORACLE_SAMPLES)
         self.driver = driver
-        super().__init__(SimRollout(driver, dt=config.samples.dt, termination_bump=termination_bump),
-                         config=config, name="oracle")
+        super().__init__(SimRollout(driver, dt=config.samples.dt, termination_bump=termination_bump,
+                                    nthread=nthread), config=config, name="oracle")
 
     def robot_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         gt = self.driver.ground_truth()
@@ -147,3 +148,56 @@ class OraclePlanner(NavigationPlanner):
     def model_input(self, obs: Observation):
         self.model.set_history(obs.imu)
         return None, np.zeros(8, np.float32)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``cropnav bench oracle``: wall time of one oracle plan per K, on a test-family world."""
+    import argparse
+    import statistics
+    import sys
+
+    from planner.sampler import SamplerConfig
+
+    from .driver import Command, VioPose
+    from .sim import SimDriver, TerminationParams
+    from .sim.course import FAMILIES
+
+    p = argparse.ArgumentParser(prog="cropnav bench oracle", description=main.__doc__.split(":")[1].strip(),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--ks", type=int, nargs="+", default=[32, 256, 1024])
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--nthread", type=int, default=2, help="MuJoCo rollout threads")
+    p.add_argument("--world-seed", type=int, default=4000)
+    args = p.parse_args(argv)
+    bad = [k for k in args.ks if k < 1] + ([args.repeats] if args.repeats < 1 else [])
+    if bad:
+        print(f"cropnav bench oracle: K and --repeats must be at least 1, got {bad[0]}", file=sys.stderr)
+        return 2
+    drv = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES["test"],
+                    termination_params=TerminationParams.paper())
+    try:
+        drv.send(Command(speed=1.0, steering=0.0))
+        readings = drv.advance(1.0, camera=False)
+        pose = [r for r in readings if isinstance(r, VioPose)][-1]
+        imu = tuple(r for r in readings if hasattr(r, "linear_acceleration"))
+        goal = np.array([*drv.course.point_along(25.0), 0.0])
+        print(f"oracle plan, H = 10 x 0.3 s of physics per sample, {args.nthread} rollout thread(s), world {args.world_seed}")
+        for k in args.ks:
+            cfg = NavigationConfig(samples=dataclasses.replace(NavigationConfig().samples, num_samples=k))
+            oracle = OraclePlanner(drv, config=cfg, nthread=args.nthread)
+            times = []
+            for _ in range(args.repeats):
+                obs = Observation(stamp=drv.time, frame=None, pose=pose, imu=imu, goal=goal,
+                                  last_command=drv.command, limits=drv.limits, camera=drv.camera)
+                t = time.perf_counter()
+                oracle.plan(obs)
+                times.append(time.perf_counter() - t)
+            print(f"K = {k:5d}: {statistics.median(times):7.2f} s per plan (median of {len(times)}), "
+                  f"{statistics.median(times) / k * 1e3:.1f} ms per sample")
+    finally:
+        drv.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -266,7 +266,7 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
         assert plans >= r["plans"] - 1
     merged = tmp_path / "merged.md"
     assert main(["--merge", str(out.with_suffix(".json")), "--out", str(merged)]) == 0
-    assert "| crop_lstm | 1/1 |" in merged.read_text() or "| crop_lstm | 0/1 |" in merged.read_text()
+    assert "| crop_lstm | 1/1 (100 %, 21-100) |" in merged.read_text() or "| crop_lstm | 0/1 (0 %, 0-79) |" in merged.read_text()
     assert main(["--planner", "crop_lstm=/nonexistent.pt", "--out", ""]) == 2  # a missing model file is an error
 
 

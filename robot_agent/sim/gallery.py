@@ -17,7 +17,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from robot_agent.sim.course import Appearance, ground_texture
+from robot_agent.sim.course import FAMILIES, Appearance, ground_texture
 from robot_agent.sim.driver import SimDriver
 from robot_agent.sim.scenarios import place_on_course
 
@@ -43,8 +43,9 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return out
 
 
-def course_map(drv: SimDriver, scale: float = 0.1) -> np.ndarray:
-    """The ground texture from above (north up), start and goals marked."""
+def course_map(drv: SimDriver, scale: float = 0.1, *, chords: bool = False) -> np.ndarray:
+    """The ground texture from above (north up), start and goals marked, obstacles
+    in their colours; ``chords``: the straight lines from the start to the 25/45 m goals."""
     c = drv.course
     tex = ground_texture(c, drv.appearance)
     k = c.params.texel / scale
@@ -52,19 +53,58 @@ def course_map(drv: SimDriver, scale: float = 0.1) -> np.ndarray:
     for t in c.trees:
         x, y = (t.x - c.x0) / scale, (t.y - c.y0) / scale
         cv2.circle(img, (int(x), int(y)), max(4, int(t.radius / scale)), (40, 25, 10), -1)
+    for o in c.obstacles:
+        pts = ((o.footprint() - (c.x0, c.y0)) / scale).astype(np.int32)
+        cv2.fillPoly(img, [pts], tuple(int(255 * v) for v in o.rgb))
     for dist, col in ((0.0, (255, 255, 255)), (15.0, (255, 60, 60)), (25.0, (255, 160, 0)), (45.0, (255, 255, 0))):
         x, y = (c.point_along(dist) - (c.x0, c.y0)) / scale
         cv2.circle(img, (int(x), int(y)), 6, col, 2)
+        if chords and dist > 20:  # the straight line a terrain-blind planner drives
+            x0, y0 = (np.zeros(2) - (c.x0, c.y0)) / scale
+            cv2.line(img, (int(x0), int(y0)), (int(x), int(y)), col, 1, cv2.LINE_AA)
     return np.flipud(img).copy()
+
+
+def test_family_sheet(seeds=(4000, 4001, 4002), scale: float = 0.08) -> np.ndarray:
+    """Three courses of the v2 benchmark's test family: each one's map (obstacles
+    in their colours, the straight lines to the 25 m and 45 m goals) over two
+    camera frames (before its first two obstacles)."""
+    panels = []
+    for seed in seeds:
+        drv = SimDriver(world_seed=seed, course_params=FAMILIES["test"])
+        try:
+            c = drv.course
+            m = course_map(drv, scale=scale, chords=True)
+            frames = []
+            for o in c.obstacles[:2]:
+                s, _ = c.frenet(o.x, o.y)
+                place_on_course(drv, float(s) - 3.5, 0.0)
+                frames.append(_label(drv.render_view()[0], f"{o.kind} at {float(s):.0f} m"))
+            while len(frames) < 2:
+                frames.append(np.zeros((188, 336, 3), np.uint8))
+            w = 672
+            m = cv2.resize(m, (w, int(m.shape[0] * w / m.shape[1])), interpolation=cv2.INTER_AREA)
+            m = _label(m, f"world {seed}: straight lines to the 25 m and 45 m goals")
+            panels.append(np.vstack([m, np.hstack(frames)]))
+        finally:
+            drv.close()
+    gap = np.full((6, panels[0].shape[1], 3), 255, np.uint8)
+    return np.vstack([x for p in panels for x in (p, gap)][:-1])
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m robot_agent.sim.gallery", description=__doc__.split("\n")[0])
     ap.add_argument("--world-seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--test-family", action="store_true",
+                    help="write only test_family.png: three courses of the v2 benchmark's test family")
     args = ap.parse_args(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.test_family:
+        cv2.imwrite(str(out / "test_family.png"), _bgr(test_family_sheet()))
+        print(out / "test_family.png")
+        return 0
     drv = SimDriver(world_seed=args.world_seed)
     c = drv.course
     shots: dict[str, np.ndarray] = {}
