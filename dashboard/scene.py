@@ -32,6 +32,7 @@ ROBOT_SIZE = (0.77, 0.50, 0.30)  # m; the 1/5-scale car's body
 CLOUD_STRIDE = 4  # every 4th pixel in u and v
 UPDATE_HZ = 4.0
 FOLLOW_OFFSET = np.array([-3.5, 0.0, 2.3])  # m, in base_link: behind and above
+SCENE_FOLDER = "Scene: help, follow robot"  # the folder holding the scene's own controls
 
 
 def _wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -97,12 +98,19 @@ class Scene:
         s.scene.add_frame("/odom", axes_length=0.6, axes_radius=0.015)
         self.robot = s.scene.add_frame("/robot", axes_length=0.5, axes_radius=0.02)
         s.scene.add_box("/robot/body", color=(60, 120, 200), dimensions=ROBOT_SIZE, position=(0.0, 0.0, ROBOT_SIZE[2] / 2 + 0.08), opacity=0.85)
-        s.gui.add_markdown(
-            "**cropnav**: robot, path, depth cloud, sampled trajectories coloured by total cost "
-            "(magenta: chosen), goal (red).\n\n**Shift-click** the ground to set a goal."
-        )
-        self.follow = s.gui.add_checkbox("Follow robot", initial_value=True)
-        s.gui.main_panel.minimize()  # the page has the controls; keep the view clear
+        # The page has the controls; keep the view clear. Where the scene is
+        # wider than 576 px viser floats its control panel and minimize()
+        # collapses it (also for viewers that connect later: it is replayed).
+        # Narrower (a phone) viser shows a bottom sheet instead, which ignores
+        # minimize() and always opens expanded: there only the folder, shut,
+        # keeps it to its title bar and one row. One tap opens either.
+        with s.gui.add_folder(SCENE_FOLDER, expand_by_default=False):
+            s.gui.add_markdown(
+                "Robot, path, depth cloud, sampled trajectories coloured by total cost "
+                "(magenta: chosen), goal (red).\n\n**Shift-click** the ground to set a goal."
+            )
+            self.follow = s.gui.add_checkbox("Follow robot", initial_value=True)
+        s.gui.main_panel.minimize()
 
         @s.on_client_connect
         def _(client: Any) -> None:
@@ -111,8 +119,9 @@ class Scene:
             R = pose[0] if pose is not None else np.eye(3)
             offset = R @ FOLLOW_OFFSET
             self._offsets[client.client_id] = offset
-            client.camera.look_at = tuple(t.tolist())
+            # position first: viser moves look_at along with the position
             client.camera.position = tuple((t + offset).tolist())
+            client.camera.look_at = tuple(t.tolist())
 
         @self.follow.on_update
         def _(event: Any) -> None:
@@ -183,8 +192,8 @@ class Scene:
                 offset = self._offsets.setdefault(client_id, R @ FOLLOW_OFFSET)
                 try:
                     with client.atomic():
-                        client.camera.look_at = tuple(t.tolist())
                         client.camera.position = tuple((t + offset).tolist())
+                        client.camera.look_at = tuple(t.tolist())
                 except Exception:  # noqa: BLE001 - a client that left meanwhile
                     pass
             self._seen["robot_t"] = t.copy()
