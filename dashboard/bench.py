@@ -16,7 +16,6 @@ wall time), in percent of one core.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -31,7 +30,22 @@ from robot_agent.wire import DEFAULT_ENDPOINT, TOPICS, Bus, stamp_seconds
 
 from .headless import CHROMIUM_ARGS, free_port
 
-__all__ = ["main", "percentile"]
+__all__ = ["main", "percentile", "latency_verdict"]
+
+MIN_PAINTS = 20  # paints timed (all browsers) before the latency target is judged
+
+
+def latency_verdict(p50_ms: float, *, paints: int, clients: int, seconds: float) -> tuple[str, bool | None]:
+    """The verdict on "p50 < 100 ms at 10 Hz (with 3 browsers)", saying what was measured;
+    and whether it was met (None: too short to judge)."""
+    browsers = f"{clients} browser{'s' if clients != 1 else ''}"
+    measured = f"with {browsers} over {seconds:g} s, {paints} paints timed"
+    head = "target p50 < 100 ms at 10 Hz"
+    if paints < MIN_PAINTS or p50_ms != p50_ms:
+        return f"{head}: too short to judge ({measured}; need >= {MIN_PAINTS})", None
+    met = bool(p50_ms < 100.0)
+    note = "; the target is for 3 browsers" if clients < 3 else ""
+    return f"{head}: {'met' if met else 'NOT met'} (p50 {p50_ms:g} ms {measured}{note})", met
 
 def percentile(values: list[float], q: float) -> float:
     if not values:
@@ -60,20 +74,21 @@ def _wait_http(url: str, timeout: float) -> None:
 def main(argv: list[str] | None = None) -> int:
     import httpx
 
-    p = argparse.ArgumentParser(prog="cropnav bench dashboard", description=__doc__.split("\n\n")[0])
-    p.add_argument("--clients", type=int, default=3, help="browser pages watching (default 3)")
-    p.add_argument("--seconds", type=float, default=20.0, help="measured seconds (default 20)")
-    p.add_argument("--warmup", type=float, default=3.0, help="seconds watched before measuring (default 3)")
+    from planner.cli_args import ArgumentParser, endpoint, nonnegative_float, positive_float, positive_int, usage_error
+
+    p = ArgumentParser(prog="cropnav bench dashboard", description=__doc__.split("\n\n")[0])
+    p.add_argument("--clients", type=positive_int, default=3, help="browser pages watching (default 3)")
+    p.add_argument("--seconds", type=positive_float, default=20.0, help="measured seconds (default 20)")
+    p.add_argument("--warmup", type=nonnegative_float, default=3.0, help="seconds watched before measuring (default 3)")
     p.add_argument("--agent", choices=["synthetic", "external"], default="synthetic", help="synthetic: start dashboard.synthetic (default); external: one already listens on --endpoint")
-    p.add_argument("--endpoint", default=None, help=f"Zenoh endpoint of the agent (default: a free port for synthetic, {DEFAULT_ENDPOINT} for external)")
-    p.add_argument("--samples", type=int, default=256, help="plan samples K of the synthetic agent (default 256)")
+    p.add_argument("--endpoint", type=endpoint, default=None, help=f"Zenoh endpoint of the agent (default: a free port for synthetic, {DEFAULT_ENDPOINT} for external)")
+    p.add_argument("--samples", type=positive_int, default=256, help="plan samples K of the synthetic agent (default 256)")
     p.add_argument("--no-scene", action="store_true", help="run the dashboard without its 3D scene (viser)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     if not os.path.exists(args.chromium):
-        print(f"{args.chromium} not found: install Debian's chromium", file=sys.stderr)
-        return 2
+        return usage_error("cropnav bench dashboard", f"--chromium {args.chromium}: not found (install Debian's chromium)")
     from playwright.sync_api import sync_playwright
 
     endpoint = args.endpoint or (f"tcp/127.0.0.1:{free_port()}" if args.agent == "synthetic" else DEFAULT_ENDPOINT)
@@ -160,15 +175,17 @@ def main(argv: list[str] | None = None) -> int:
             "plan_samples": args.samples if args.agent == "synthetic" else None,
             "cpus": os.cpu_count(),
         }
-        print(f"cropnav bench dashboard: {args.clients} browsers, {result['seconds']} s, {published} frames on the bus ({result['rate_hz']} Hz)")
+        browsers = f"{args.clients} browser{'s' if args.clients != 1 else ''}"
+        print(f"cropnav bench dashboard: {browsers}, {result['seconds']} s, {published} frames on the bus ({result['rate_hz']} Hz)")
         print(f"  paints per browser        {result['paints_per_client']}")
         lat = result["latency_ms"]
         print(f"  bus -> paint latency (ms) p50 {lat['p50']}  p90 {lat['p90']}  p99 {lat['p99']}  max {lat['max']}")
         print(f"  stamp -> paint p50 (ms)   {result['latency_from_stamp_ms_p50']}  (the stamp is taken before rendering and encoding)")
         print(f"  dashboard CPU             {result['dashboard_cpu_percent_of_one_core']} % of one core (3D scene {'on' if result['scene'] else 'off'})")
         print(f"  frames dropped per page   {result['dropped_frames_per_client']} (latest-only: a slow page skips frames)")
-        target = lat["p50"] == lat["p50"] and lat["p50"] < 100.0
-        print(f"  target p50 < 100 ms at 10 Hz with 3 browsers: {'met' if target else 'NOT met'}")
+        verdict, result["target_p50_under_100ms"] = latency_verdict(
+            lat["p50"], paints=len(latencies), clients=args.clients, seconds=result["seconds"])
+        print(f"  {verdict}")
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))
         return 0
@@ -182,4 +199,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav bench dashboard"))

@@ -16,7 +16,6 @@ the future path, build the message), and the background series build.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import tempfile
@@ -178,13 +177,17 @@ def make_log(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cropnav bench replay", description=__doc__.split("\n\n")[0])
+    from planner.cli_args import ArgumentParser, positive_float, positive_int, usage_error
+
+    p = ArgumentParser(prog="cropnav bench replay", description=__doc__.split("\n\n")[0])
     p.add_argument("--log", help="an existing log to time (default: write a synthetic one)")
-    p.add_argument("--minutes", type=float, default=10.0, help="length of the synthetic log (default 10)")
-    p.add_argument("--seeks", type=int, default=50, help="random seeks to time (default 50)")
+    p.add_argument("--minutes", type=positive_float, default=10.0, help="length of the synthetic log (default 10)")
+    p.add_argument("--seeks", type=positive_int, default=50, help="random seeks to time (default 50)")
     p.add_argument("--keep", help="write the synthetic log here and keep it")
     p.add_argument("--browser", action="store_true", help="also time open and seeks in headless Chromium (the page's view)")
     args = p.parse_args(argv)
+    if args.log and not Path(args.log).is_file():
+        return usage_error("cropnav bench replay", f"--log {args.log}: no such file")
     from .logs import LogSession
     from .replay import Replay
 
@@ -317,4 +320,6 @@ def _browser_bench(path: Path, seeks: int) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav bench replay"))

@@ -4,6 +4,11 @@ It lives in the top layer because it reaches all of them. Each subcommand is
 a module with ``main(argv) -> int`` that parses its own arguments; modules are
 imported only when their command runs, so `cropnav --help` is instant, and a
 command is listed only once its module exists.
+
+Every command runs through :func:`planner.cli_args.run_main`: an uncaught
+exception becomes one line ``cropnav CMD: error: ...`` and exit 1, unless
+``cropnav --debug CMD ...`` (or ``CMD ... --debug``, or ``CROPNAV_DEBUG=1``)
+asks for the traceback. Bad arguments exit 2 with one line.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ import argparse
 import importlib
 import importlib.util
 import sys
+
+from planner.cli_args import ArgumentParser, run_main, set_debug, usage_error
 
 # name -> (module with main(argv), one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -55,17 +62,24 @@ def _available(table: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
     return out
 
 
-def _run(module: str, argv: list[str]) -> int:
-    return int(importlib.import_module(module).main(argv) or 0)
+def _run(prog: str, module: str, argv: list[str]) -> int:
+    """The command's ``main(argv)``; an exception (its import's included) is one line and exit 1."""
+    return run_main(lambda a: importlib.import_module(module).main(a), argv, prog=prog)
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = list(sys.argv[1:] if argv is None else argv)
+    while argv and argv[0] == "--debug":
+        set_debug(True)
+        argv = argv[1:]
     commands = _available(COMMANDS)
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="cropnav",
         description="Learn an off-road car's dynamics from cropped image features and drive it safely.",
-        epilog="Run `cropnav COMMAND --help` for a command's options.",
+        epilog="Run `cropnav COMMAND --help` for a command's options.\n"
+               "Bad arguments exit 2, a failure exits 1, each with one line on stderr;\n"
+               "--debug (before or after COMMAND) shows the traceback instead.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in commands.items():
@@ -81,16 +95,21 @@ def main(argv: list[str] | None = None) -> int:
     args, _ = parser.parse_known_args(argv[:1])
     rest = argv[1:]
     if args.command is None:
+        if argv:
+            return usage_error("cropnav", f"unknown option {argv[0]!r} (see cropnav --help)")
         parser.print_help()
-        return 0 if not argv else 2
+        return 0
     if args.command in groups:
         members = groups[args.command][0]
         listing = "\n".join(f"  {n:10s} {h}" for n, (_, h) in members.items())
-        if not rest or rest[0] in ("-h", "--help") or rest[0] not in members:
+        if not rest or rest[0] in ("-h", "--help"):
             print(f"usage: cropnav {args.command} NAME [options]\n\n{args.command}:\n{listing}")
-            return 0 if (not rest or rest[0] in ("-h", "--help")) else 2
-        return _run(members[rest[0]][0], rest[1:])
-    return _run(commands[args.command][0], rest)
+            return 0
+        if rest[0] not in members:
+            return usage_error(f"cropnav {args.command}",
+                               f"no {args.command} named {rest[0]!r} (choose from {', '.join(members)})")
+        return _run(f"cropnav {args.command} {rest[0]}", members[rest[0]][0], rest[1:])
+    return _run(f"cropnav {args.command}", commands[args.command][0], rest)
 
 
 if __name__ == "__main__":

@@ -57,18 +57,24 @@ def _stop(proc: subprocess.Popen, timeout: float = 6.0) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from planner.cli_args import endpoint, usage_error
+
     parser = build_parser("cropnav demo", connect=False)
     parser.description = "Start the simulated agent and the dashboard on 127.0.0.1; print the URL. Ctrl-C stops both."
     parser.add_argument("--agent", choices=["sim", "synthetic"], default="sim", help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: a light stand-in without a simulator")
-    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--endpoint", type=endpoint, default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})")
     parser.add_argument("--agent-args", default="", help="extra arguments for the agent, as one quoted string")
     parser.add_argument("--no-agent", action="store_true", help="do not start an agent (one already runs)")
     args = parser.parse_args(argv)
     args.connect = [args.endpoint]
+    try:
+        agent_args = shlex.split(args.agent_args)
+    except ValueError as exc:
+        return usage_error("cropnav demo", f"--agent-args {args.agent_args!r}: {exc}")
 
     proc: subprocess.Popen | None = None
     if not args.no_agent:
-        cmd = agent_command(args.agent, args.endpoint, shlex.split(args.agent_args))
+        cmd = agent_command(args.agent, args.endpoint, agent_args)
         print("starting the agent:", " ".join(shlex.quote(c) for c in cmd), flush=True)
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
@@ -77,12 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         while time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
         if proc.poll() is not None:
-            print(
-                f"the agent exited at once (code {proc.returncode}).\n"
-                + ("  robot_agent.agent_main may not be installed yet: try `cropnav demo --agent synthetic`.\n" if args.agent == "sim" else ""),
-                file=sys.stderr,
-                flush=True,
-            )
+            print(f"cropnav demo: error: the agent exited at once (code {proc.returncode}; its message is above)",
+                  file=sys.stderr, flush=True)
             return 1
 
         def watch() -> None:
@@ -107,4 +109,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav demo"))

@@ -823,11 +823,13 @@ def create_replay_app(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cropnav replay", description="Open recorded logs (MCAP) in the dashboard's replay view. No bus: files only.")
+    from planner.cli_args import ArgumentParser, any_port, port
+
+    p = ArgumentParser(prog="cropnav replay", description="Open recorded logs (MCAP) in the dashboard's replay view. No bus: files only.")
     p.add_argument("log", help="an episode file (.mcap) or a folder of them (searched 4 levels deep)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    p.add_argument("--viser-port", type=int, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)")
+    p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
+    p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)")
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
     p.add_argument("--model", action="append", default=[],
                    help="a model file or training checkpoint 'predict here' may run, or a folder of them (repeatable)")
@@ -836,11 +838,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from planner.cli_args import usage_error
+
     args = build_parser().parse_args(argv)
     target = Path(args.log)
     if not target.exists():
-        print(f"cropnav replay: {target}: no such file or folder")
-        return 2
+        print(f"cropnav replay: {target}: no such file or folder")  # stdout too: tests/test_replay_logs.py reads it there
+        return usage_error("cropnav replay", f"{target}: no such file or folder")
     open_name = target.name if target.is_file() else None
     if not is_loopback(args.host):
         print(f"warning: binding {args.host}: anyone who can reach it can read these logs", flush=True)
@@ -849,11 +853,12 @@ def main(argv: list[str] | None = None) -> int:
         app = create_replay_app(target, models=args.model, viser_port=None if args.no_scene else args.viser_port,
                                 allowed_hosts=hosts, open_name=open_name)
     except LogError as exc:
-        print(f"cropnav replay: {exc}")
-        return 2
+        return usage_error("cropnav replay", str(exc))
     return run_server(app, host=args.host, port=args.port, log_level=args.log_level,
                       on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav replay"))

@@ -9,7 +9,6 @@ through SwiftShader for the 3D scene), on a desktop window and on a phone
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
 from pathlib import Path
@@ -160,10 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     from .server import create_app
     from .synthetic import SyntheticAgent
 
-    p = argparse.ArgumentParser(prog="python -m dashboard.screenshots", description=__doc__.split("\n\n")[0])
+    from planner.cli_args import ArgumentParser, positive_int
+
+    p = ArgumentParser(prog="python -m dashboard.screenshots", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="docs/screenshots", help="folder for the PNGs (default docs/screenshots)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
-    p.add_argument("--samples", type=int, default=64, help="plan samples K (default 64)")
+    p.add_argument("--samples", type=positive_int, default=64, help="plan samples K (default 64)")
     p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) navigating with the shipped Crop-LSTM: sim-*.png")
     p.add_argument("--only", choices=("desktop", "mobile"), help="only the desktop window's shots, or only the phone's and the tablet's (phone*.png, tablet.png)")
     args = p.parse_args(argv)
@@ -241,4 +242,6 @@ def _done(agent, app, http, H, out: Path) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="python -m dashboard.screenshots"))

@@ -544,13 +544,16 @@ def _scene_goal(app: FastAPI, p_odom: np.ndarray) -> None:
 
 
 def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="Serve the browser dashboard; it talks to the agent over Zenoh.")
+    from planner.cli_args import ArgumentParser, any_port, endpoint, port
+
+    p = ArgumentParser(prog=prog, description="Serve the browser dashboard; it talks to the agent over Zenoh.")
     if connect:
-        p.add_argument("--connect", action="append", default=None, help=f"Zenoh endpoint of the agent (default {DEFAULT_ENDPOINT}); repeatable")
+        p.add_argument("--connect", action="append", type=endpoint, default=None,
+                       help=f"Zenoh endpoint of the agent (default {DEFAULT_ENDPOINT}); repeatable")
     p.add_argument("--robot", default="raicart", help="robot name, the first part of every key (default raicart)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; anything else exposes the robot's controls)")
-    p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    p.add_argument("--viser-port", type=int, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port; default 8081)")
+    p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
+    p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port; default 8081)")
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     return p
@@ -582,4 +585,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav dashboard"))

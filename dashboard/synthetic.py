@@ -533,11 +533,11 @@ class SyntheticAgent:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m dashboard.synthetic``: run the synthetic agent until Ctrl-C."""
-    import argparse
+    from planner.cli_args import ArgumentParser, endpoint, positive_int
 
-    p = argparse.ArgumentParser(prog="python -m dashboard.synthetic", description=__doc__.split("\n\n")[0])
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--samples", type=int, default=64, help="plan samples K (default 64)")
+    p = ArgumentParser(prog="python -m dashboard.synthetic", description=__doc__.split("\n\n")[0])
+    p.add_argument("--listen", type=endpoint, default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--samples", type=positive_int, default=64, help="plan samples K (default 64)")
     p.add_argument("--episode-dir", default=None, help="where recordings go (default: a temporary directory)")
     args = p.parse_args(argv)
     episode_dir = args.episode_dir or tempfile.mkdtemp(prefix="cropnav-synthetic-")
@@ -554,4 +554,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="python -m dashboard.synthetic"))

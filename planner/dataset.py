@@ -971,13 +971,16 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
 
 def _print_info(root: Path) -> int:
     path = root / "index.json"
+    from planner.cli_args import usage_error
+
     if not path.exists():
-        print(f"cropnav dataset info: {root} holds no data set (no index.json)", file=sys.stderr)
-        return 2
-    idx = json.loads(path.read_text())
-    if idx.get("format") != "cropnav-shards":
-        print(f"cropnav dataset info: {path} is not a cropnav data set", file=sys.stderr)
-        return 2
+        return usage_error("cropnav dataset info", f"{root} holds no data set (no index.json)")
+    try:
+        idx = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        return usage_error("cropnav dataset info", f"{path} is not a cropnav data set ({exc})")
+    if not isinstance(idx, dict) or idx.get("format") != "cropnav-shards":
+        return usage_error("cropnav dataset info", f"{path} is not a cropnav data set")
     md = idx.get("metadata", {})
     cam = camera_from_dict(idx["camera"])
     print(f"{root}: {idx['count']} samples in {len(idx['shards'])} shard(s), "
@@ -1014,37 +1017,40 @@ def _print_info(root: Path) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from planner.cli_args import ArgumentParser, float_range, positive_float, positive_int
+
     w, h = DEFAULT_WIDTH, DEFAULT_HEIGHT
     lc = LabelConfig()
-    p = argparse.ArgumentParser(prog="cropnav dataset", description="Labelled data sets from recorded episodes.")
+    p = ArgumentParser(prog="cropnav dataset", description="Labelled data sets from recorded episodes.")
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True)
     b = sub.add_parser("build", help="label MCAP episodes and write a sharded data set",
                        description="Label MCAP episodes (files, or folders searched for *.mcap) and write a "
                                    "sharded data set (planner.data format). See docs/DATASET.md.")
     b.add_argument("logs", nargs="+", metavar="LOGS", help="MCAP files or folders of them")
     b.add_argument("-o", "--out", required=True, metavar="DATA", help="data set folder to write")
-    b.add_argument("--width", type=int, default=w, help=f"image width at model resolution (default {w})")
-    b.add_argument("--height", type=int, default=h, help=f"image height at model resolution (default {h})")
-    b.add_argument("--horizon", type=int, default=lc.horizon, help=f"steps per sample (default {lc.horizon})")
-    b.add_argument("--dt", type=float, default=lc.dt, help=f"seconds per step (default {lc.dt})")
-    b.add_argument("--stride", type=int, default=lc.stride, help="use every N-th camera frame as a sample start")
+    b.add_argument("--width", type=positive_int, default=w, help=f"image width at model resolution (default {w})")
+    b.add_argument("--height", type=positive_int, default=h, help=f"image height at model resolution (default {h})")
+    b.add_argument("--horizon", type=positive_int, default=lc.horizon, help=f"steps per sample (default {lc.horizon})")
+    b.add_argument("--dt", type=positive_float, default=lc.dt, help=f"seconds per step (default {lc.dt})")
+    b.add_argument("--stride", type=positive_int, default=lc.stride, help="use every N-th camera frame as a sample start")
     b.add_argument("--action-mode", choices=("mean", "start"), default=lc.action_mode,
                    help="command per step: time average over the step, or the one at its start")
-    b.add_argument("--max-odom-gap", type=float, default=lc.max_odom_gap,
+    b.add_argument("--max-odom-gap", type=positive_float, default=lc.max_odom_gap,
                    help=f"s; no sample spans a longer odometry gap (default {lc.max_odom_gap})")
-    b.add_argument("--max-cmd-age", type=float, default=lc.max_cmd_age,
+    b.add_argument("--max-cmd-age", type=positive_float, default=lc.max_cmd_age,
                    help=f"s; no sample spans a longer gap in the applied commands (default {lc.max_cmd_age})")
-    b.add_argument("--max-imu-gap", type=float, default=BuildConfig.max_imu_gap,
+    b.add_argument("--max-imu-gap", type=positive_float, default=BuildConfig.max_imu_gap,
                    help=f"s; no bump window spans a longer IMU gap (default {BuildConfig.max_imu_gap})")
-    b.add_argument("--depth-max", type=float, default=BuildConfig.depth_max, help="m (default 10)")
+    b.add_argument("--depth-max", type=positive_float, default=BuildConfig.depth_max, help="m (default 10)")
     b.add_argument("--robot", default=None, help="topic prefix (default: from the episode metadata, else raicart)")
     b.add_argument("--test-episode", default="last",
                    help="held-out test episode: last (default, what `cropnav train` assumes), longest, none, or an id")
-    b.add_argument("--hold-after-termination", type=float, default=BuildConfig.hold_after_termination, metavar="S",
+    b.add_argument("--hold-after-termination", type=float_range(0.0, 30.0, unit="s"),
+                   default=BuildConfig.hold_after_termination, metavar="S",
                    help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
                         f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
                         "0: off; see docs/DATASET.md)")
-    b.add_argument("--shard-size", type=int, default=BuildConfig.shard_size, help="samples per shard (default 512)")
+    b.add_argument("--shard-size", type=positive_int, default=BuildConfig.shard_size, help="samples per shard (default 512)")
     b.add_argument("--overwrite", action="store_true", help="replace a data set already in DATA")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="print what a data set holds")
@@ -1053,6 +1059,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from planner.cli_args import usage_error
+
     args = build_parser().parse_args(argv)
     if args.cmd == "info":
         return _print_info(Path(args.data))
@@ -1060,12 +1068,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             int(args.test_episode)
         except ValueError:
-            print(f"cropnav dataset: --test-episode must be last, longest, none or an id, not {args.test_episode!r}",
-                  file=sys.stderr)
-            return 2
-    if not (0.0 <= args.hold_after_termination <= 30.0):  # NaN fails too
-        print(f"cropnav dataset: --hold-after-termination must be 0-30 s, not {args.hold_after_termination}", file=sys.stderr)
-        return 2
+            return usage_error("cropnav dataset build", "--test-episode must be last, longest, none or an id, "
+                                                        f"not {args.test_episode!r}")
     label = LabelConfig(horizon=args.horizon, dt=args.dt, stride=args.stride, action_mode=args.action_mode,
                         max_odom_gap=args.max_odom_gap, max_cmd_age=args.max_cmd_age)
     cfg = BuildConfig(width=args.width, height=args.height, depth_max=args.depth_max, robot=args.robot,
@@ -1075,11 +1079,9 @@ def main(argv: list[str] | None = None) -> int:
         index = build(args.logs, args.out, label=label, config=cfg, overwrite=args.overwrite,
                       progress=not args.no_progress)
     except FileExistsError as exc:
-        print(f"cropnav dataset: {exc}; pass --overwrite or another -o", file=sys.stderr)
-        return 2
+        return usage_error("cropnav dataset build", f"{exc}; pass --overwrite or another -o")
     except (FileNotFoundError, ValueError) as exc:
-        print(f"cropnav dataset: {exc}", file=sys.stderr)
-        return 2
+        return usage_error("cropnav dataset build", str(exc))
     sm = index["metadata"]["summary"]
     split = index["metadata"]["split"]
     print(
@@ -1093,4 +1095,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav dataset"))

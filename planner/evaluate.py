@@ -287,6 +287,8 @@ def markdown_plan_times(pt: dict) -> str:
 
 
 def _offline_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    from planner.cli_args import nonnegative_int, positive_int
+
     p.add_argument("--data", required=True, help="data set folder (planner.data format) the models were trained on")
     p.add_argument("--models", nargs="+", required=True,
                    help="model files (RUN/model.pt); the split is read from RUN/split.json and RUN/train_config.json")
@@ -295,33 +297,34 @@ def _offline_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS))
     p.add_argument("--max-samples", nargs="*", default=[], metavar="SPLIT=N",
                    help="evaluate a random (seeded) subset of a split, e.g. train=5000")
-    p.add_argument("--ks", type=int, nargs="*", default=[256, 1024], help="plan-time K values (none: skip timing)")
-    p.add_argument("--repeats", type=int, default=5, help="plan-time repeats")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--ks", type=positive_int, nargs="*", default=[256, 1024], help="plan-time K values (none: skip timing)")
+    p.add_argument("--repeats", type=positive_int, default=5, help="plan-time repeats")
+    p.add_argument("--batch-size", type=positive_int, default=64)
+    p.add_argument("--threads", type=nonnegative_int, default=2, help="torch CPU threads (0 = torch's default)")
     p.add_argument("--device", default="cpu")
     return p
 
 
 def offline_main(args: argparse.Namespace) -> int:
+    from planner.cli_args import model_file_problem, usage_error
     from planner.models import load_model
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    prog = "cropnav eval offline"
     caps: dict[str, int | None] = {}
     for it in args.max_samples:
         k, _, v = it.partition("=")
-        if k not in SPLITS or not v.isdigit():
-            print(f"--max-samples expects SPLIT=N with SPLIT in {SPLITS}, got {it!r}", file=sys.stderr)
-            return 2
+        if k not in SPLITS or not v.isdigit() or int(v) < 1:
+            return usage_error(prog, f"--max-samples expects SPLIT=N with SPLIT in {', '.join(SPLITS)} "
+                                     f"and N >= 1, got {it!r}")
         caps[k] = int(v)
-    for m in args.models:
-        if not Path(m).exists():
-            print(f"no such model file: {m}", file=sys.stderr)
-            return 2
     if not (Path(args.data) / "index.json").exists():
-        print(f"{args.data} is not a data set (no index.json)", file=sys.stderr)
-        return 2
+        return usage_error(prog, f"--data {args.data}: not a data set (no index.json)")
+    for m in args.models:
+        problem = model_file_problem(m)
+        if problem:
+            return usage_error(prog, f"--models: {problem}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     records = evaluate_models(args.data, args.models, splits=args.splits, max_samples=caps,
                               batch_size=args.batch_size, device=args.device, log=log)
@@ -362,11 +365,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("closed-loop evaluation drives the simulator, which lives in robot_agent (`cropnav eval nav`, "
               "robot_agent.eval_nav); planner does not import it.", file=sys.stderr)
         return 2
-    p = _offline_parser(argparse.ArgumentParser(
+    from planner.cli_args import ArgumentParser
+
+    p = _offline_parser(ArgumentParser(
         prog="cropnav eval offline",
         description="Table 1: per-split MSE of position, orientation and bumpiness; time per plan."))
     return offline_main(p.parse_args(argv))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav eval offline"))

@@ -349,34 +349,38 @@ def _parse_overrides(items: Sequence[str]) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cropnav train", description="Train a dynamics model (paper Algorithm 1, Eq. 1).")
+    from planner.cli_args import (ArgumentParser, float_range, nonnegative_float, nonnegative_int, positive_float,
+                                  positive_int)
+
+    p = ArgumentParser(prog="cropnav train", description="Train a dynamics model (paper Algorithm 1, Eq. 1).")
     p.add_argument("--model", choices=sorted(MODELS), default="crop_lstm")
     p.add_argument("--data", required=True, help="data set folder (planner.data format)")
     p.add_argument("--out", required=True, help="run folder for checkpoints, metrics and model.pt")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--alpha", type=float, nargs=3, default=[1.0, 1.0, 1.0], metavar=("POS", "ORI", "BUMP"))
+    p.add_argument("--epochs", type=nonnegative_int, default=20, help="epochs (0: save and evaluate the untrained model)")
+    p.add_argument("--batch-size", type=positive_int, default=32)
+    p.add_argument("--lr", type=positive_float, default=1e-3)
+    p.add_argument("--weight-decay", type=nonnegative_float, default=1e-4)
+    p.add_argument("--alpha", type=nonnegative_float, nargs=3, default=[1.0, 1.0, 1.0], metavar=("POS", "ORI", "BUMP"),
+                   help="Eq. 1 weights")
     p.add_argument("--raw-loss", action="store_true", help="Eq. 1 on SI units instead of variance-normalised")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:1, ...")
     p.add_argument("--resume", nargs="?", const="auto", default=None,
                    help="continue from a checkpoint (default: OUT/last.pt)")
-    p.add_argument("--test-episodes", type=int, nargs="*", default=None,
+    p.add_argument("--test-episodes", type=nonnegative_int, nargs="*", default=None,
                    help="episode ids held out as test (default: the data set's metadata.split.test_episodes, "
                         "else the last episode when there are several)")
-    p.add_argument("--val-fraction", type=float, default=0.2)
-    p.add_argument("--workers", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on steps per epoch (smoke runs)")
-    p.add_argument("--max-train-samples", type=int, default=None,
+    p.add_argument("--val-fraction", type=float_range(0.0, 1.0, high_open=True), default=0.2)
+    p.add_argument("--workers", type=nonnegative_int, default=0, help="data loader processes")
+    p.add_argument("--threads", type=nonnegative_int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="cap on steps per epoch (smoke runs)")
+    p.add_argument("--max-train-samples", type=positive_int, default=None,
                    help="train on a random (seeded) subset of this many training samples")
-    p.add_argument("--max-val-samples", type=int, default=None,
+    p.add_argument("--max-val-samples", type=positive_int, default=None,
                    help="validate each epoch on a random (seeded) subset of this many validation samples")
-    p.add_argument("--eval-max-samples", type=int, default=None,
+    p.add_argument("--eval-max-samples", type=positive_int, default=None,
                    help="eval.json: at most this many samples per split (random, seeded); default all")
-    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+    p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
                    help="stop after this much training time (the epoch under way is cut short, validated and saved)")
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="model config fields, e.g. --set crop_channels=32 hidden=128")
@@ -384,14 +388,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_args(args: argparse.Namespace) -> str | None:
+    """What is wrong with the arguments that argparse cannot see (None: nothing)."""
+    data = Path(args.data)
+    if not data.is_dir():
+        return f"--data {args.data}: no such folder"
+    if not (data / "index.json").exists():
+        return f"--data {args.data}: not a data set (no index.json; `cropnav dataset build` writes one)"
+    try:
+        resolve_device(args.device)
+    except (RuntimeError, ValueError) as exc:
+        return f"--device {args.device!r}: {exc}"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from planner.cli_args import usage_error
     from planner.data import ShardDataset, split_indices
 
     args = build_parser().parse_args(argv)
+    problem = _check_args(args)
+    if problem:
+        return usage_error("cropnav train", problem)
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     data = ShardDataset(args.data)
+    if len(data) == 0:
+        return usage_error("cropnav train", f"--data {args.data}: the data set holds no samples")
     episodes = data.episodes()
     uniq = sorted(set(episodes.tolist()))
     # Held-out test episodes: as asked, else as the data set's builder chose, else the last episode.
@@ -404,6 +428,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         test_eps = uniq[-1:] if len(uniq) > 1 else []
     split = split_indices(episodes, test_episodes=test_eps, val_fraction=args.val_fraction, seed=args.seed)
     sets = {k: data.subset(v) for k, v in split.items()}
+    if not len(sets["train"]):
+        return usage_error("cropnav train", f"no training samples: the test episode(s) {list(test_eps)} and "
+                                            f"--val-fraction {args.val_fraction:g} take all of {args.data}")
     fit_sets = dict(sets)  # what training reads: maybe subsets of the split
     for key, cap in (("train", args.max_train_samples), ("val", args.max_val_samples)):
         fit_sets[key] = data.subset(subsample(split[key], cap, seed=args.seed))
@@ -425,8 +452,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.resume is not None:
         resume = out / "last.pt" if args.resume == "auto" else Path(args.resume)
         if not resume.exists():
-            print(f"nothing to resume: {resume} does not exist", file=sys.stderr)
-            return 2
+            return usage_error("cropnav train", f"--resume: nothing to resume, {resume} does not exist")
         ck = load_checkpoint(resume)
         model = model_from_dict(ck["model"])
         if model.name != args.model:
@@ -437,8 +463,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides = _parse_overrides(args.overrides)
         for key, val in (("image_width", w), ("image_height", h)):
             if overrides.setdefault(key, val) != val:
-                print(f"--set {key}={overrides[key]} does not match the data set ({val})", file=sys.stderr)
-                return 2
+                return usage_error("cropnav train", f"--set {key}={overrides[key]} does not match the data set ({val})")
         model = build_model(args.model, camera=data.camera, normalization=data.normalization, **overrides)
     print(
         f"{model.name}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; "
@@ -460,10 +485,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         for split_name, ds in sets.items() if len(ds)
     }
     (out / "eval.json").write_text(json.dumps({"model": best.name, **table}, indent=1))
+    # the outcome, on stdout: each split's MSE (SI), then where the model went and which epoch it is
+    print("MSE (SI units) of the saved model:")
     for split_name, r in table.items():
-        print(f"{split_name:5s} pos {r['pos']:.3e}  ori {r['ori']:.3e}  bump {r['bump']:.3e}", file=sys.stderr)
+        print(f"  {split_name:5s} pos {r['pos']:.3e}  ori {r['ori']:.3e}  bump {r['bump']:.3e}  (loss {r['loss']:.4g})")
+    meta = (torch.load(out / "model.pt", map_location="cpu", weights_only=True).get("metadata") or {})
+    epoch = int(meta.get("epoch", 0))
+    if epoch == 0:
+        which = "untrained (no epoch ran)"
+    else:
+        vl = meta.get("val_loss")
+        on = "validation" if len(fit_sets["val"]) else "training (no validation samples)"
+        which = (f"epoch {epoch} of {config.epochs}, the best on {on}"
+                 + (f" (loss {vl:.4g})" if isinstance(vl, (int, float)) else ""))
+    print(f"model: {out / 'model.pt'} ({best.name}, {which}); figures in {out / 'eval.json'}", flush=True)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav train"))

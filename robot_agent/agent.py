@@ -685,7 +685,8 @@ class Agent:
         self.navigation = NavigationResult(outcome=outcome, success=success, reason=reason,
                                            seconds=self.driver.time - self._nav_start,
                                            distance_to_goal=self._goal_distance())
-        (log.info if success else log.warning)("navigate ended: %s", reason)
+        # an operator's (or the evaluation's) mode change is no failure: it is not warned about
+        (log.info if success or outcome == "cancelled" else log.warning)("navigate ended: %s", reason)
 
     def _end_navigation(self, outcome: str, success: bool, reason: str) -> None:
         """Agent-driven end of navigate: record how, stop, idle."""

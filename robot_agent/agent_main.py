@@ -27,40 +27,53 @@ log = logging.getLogger("robot_agent.agent_main")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cropnav agent", description=__doc__.split("\n\n")[0])
-    p.add_argument("--world-seed", type=int, default=0, help="the simulated world (default 0)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+    from planner.cli_args import (ArgumentParser, endpoint, nonnegative_int, positive_float, positive_int)
+
+    p = ArgumentParser(prog="cropnav agent", description=__doc__.split("\n\n")[0])
+    p.add_argument("--world-seed", type=nonnegative_int, default=0, help="the simulated world (default 0)")
+    p.add_argument("--listen", action="append", type=endpoint, default=None, metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
     p.add_argument("--lockstep", action="store_true", help="run as fast as possible instead of in real time (tests)")
     p.add_argument("--record-dir", default="recordings",
                    help="episode files go to RECORD_DIR/<start time>/ (default recordings)")
-    p.add_argument("--deadman", type=float, default=0.5, help="teleop: stop after this long without a valid command, s")
-    p.add_argument("--sensor-timeout", type=float, default=0.5, help="navigate: stop when the camera is this stale, s")
-    p.add_argument("--max-goal-distance", type=float, default=50.0, help="farthest accepted goal from the robot, m")
-    p.add_argument("--episode-seconds", type=float, default=60.0, help="collect mode: longest episode, s")
-    p.add_argument("--episodes-per-world", type=int, default=4,
+    p.add_argument("--deadman", type=positive_float, default=0.5,
+                   help="teleop: stop after this long without a valid command, s")
+    p.add_argument("--sensor-timeout", type=positive_float, default=0.5,
+                   help="navigate: stop when the camera is this stale, s")
+    p.add_argument("--max-goal-distance", type=positive_float, default=50.0, help="farthest accepted goal from the robot, m")
+    p.add_argument("--episode-seconds", type=positive_float, default=60.0, help="collect mode: longest episode, s")
+    p.add_argument("--episodes-per-world", type=positive_int, default=4,
                    help="collect mode: episodes from the start pose of one world before the next world (default 4)")
     p.add_argument("--mode", default="idle", choices=("idle", "collect"), help="mode at start (default idle)")
     p.add_argument("--model", default=None, metavar="PATH|NAME",
                    help="navigate with this dynamics model: a model file, a shipped name (crop_lstm, badgr_modified: "
                         "planner/weights/NAME.pt), bicycle (terrain-blind) or oracle (the simulator itself)")
-    p.add_argument("--samples", type=int, default=None, help="navigate: sampled sequences K (default 1024; oracle 256)")
+    p.add_argument("--samples", type=positive_int, default=None,
+                   help="navigate: sampled sequences K (default 1024; oracle 256)")
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="navigate: sampler (default mppi)")
     p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1",
                    help="navigate: Eq. 4 weights (unnamed ones keep their defaults)")
-    p.add_argument("--navigate-time-limit", type=float, default=None,
+    p.add_argument("--navigate-time-limit", type=positive_float, default=None,
                    help="navigate: give up (failure 'timeout') after this many seconds")
-    p.add_argument("--plan-samples", type=int, default=None,
+    p.add_argument("--plan-samples", type=positive_int, default=None,
                    help="navigate: trajectories per Plan message, the cheapest (default: all K)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the planner (default 2)")
-    p.add_argument("--seconds", type=float, default=None, help="exit after this many seconds of driving (tests)")
+    p.add_argument("--threads", type=nonnegative_int, default=2,
+                   help="torch CPU threads for the planner (0: torch's default; default 2)")
+    p.add_argument("--seconds", type=positive_float, default=None, help="exit after this many seconds of driving (tests)")
     p.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from planner.cli_args import one_line, usage_error
+    from planner.cost import CostWeights
+
     args = build_parser().parse_args(argv)
+    try:
+        CostWeights.parse(args.cost_weights)
+    except (TypeError, ValueError) as exc:
+        return usage_error("cropnav agent", f"--cost-weights {args.cost_weights!r}: {exc}")
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     listen = args.listen or [DEFAULT_ENDPOINT]
@@ -70,20 +83,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         # torch/torchvision before the renderer draws its first frame (importing them later crashes)
         try:
             model = _load_model(args)
-        except (OSError, ValueError, KeyError, RuntimeError) as exc:
-            print(f"cropnav agent: cannot load the model {args.model}: {exc}", file=sys.stderr)
+        except Exception as exc:  # noqa: BLE001 - a file that is no model (pickle, zip, format errors)
+            print(f"cropnav agent: error: cannot load the model {args.model}: {one_line(exc)}", file=sys.stderr)
             return 1
     try:
         driver = _resolve(args.driver)(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
     except Exception as exc:  # noqa: BLE001 - say why there is no robot
-        print(f"cropnav agent: cannot start the driver {args.driver}: {exc}", file=sys.stderr)
+        print(f"cropnav agent: error: cannot start the driver {args.driver}: {one_line(exc)}", file=sys.stderr)
         return 1
     planner = None
     if args.model is not None:
         try:
             planner = _make_planner(args, model, driver)
         except (ValueError, TypeError) as exc:
-            print(f"cropnav agent: cannot build the planner: {exc}", file=sys.stderr)
+            print(f"cropnav agent: error: cannot build the planner: {one_line(exc)}", file=sys.stderr)
             driver.close()
             return 1
     stop = threading.Event()
@@ -168,4 +181,6 @@ def _make_planner(args: argparse.Namespace, model, driver):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from planner.cli_args import run_main
+
+    sys.exit(run_main(main, prog="cropnav agent"))

@@ -308,44 +308,49 @@ def _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode) -> 
         raise RuntimeError("collection failed:\n" + "\n".join(errors))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+def build_parser():
+    from planner.cli_args import (ArgumentParser, nonnegative_float, nonnegative_int, positive_float, positive_int,
+                                  probability)
+
+    parser = ArgumentParser(
         prog="cropnav collect",
         description="Headless random-command data collection in the simulator (lockstep, faster than real time). "
         "Writes OUT/episodes/ep_NNNNN.mcap and OUT/index.json (+ index.csv).",
     )
-    parser.add_argument("--episodes", type=int, default=40, help="number of episodes (default 40)")
-    parser.add_argument("--seconds", type=float, default=60.0, help="longest episode, simulated seconds (default 60)")
-    parser.add_argument("--world-seed", type=int, default=0,
+    parser.add_argument("--episodes", type=positive_int, default=40, help="number of episodes (default 40)")
+    parser.add_argument("--seconds", type=positive_float, default=60.0,
+                        help="longest episode, simulated seconds (default 60)")
+    parser.add_argument("--world-seed", type=nonnegative_int, default=0,
                         help="episode i runs in world WORLD_SEED + i // EPISODES_PER_WORLD (default 0)")
-    parser.add_argument("--episodes-per-world", type=int, default=4,
+    parser.add_argument("--episodes-per-world", type=positive_int, default=4,
                         help="episodes in one world, each from the start pose, before the next world (default 4)")
-    parser.add_argument("--command-seed", type=int, default=None, help="seed of the random commands (default: the world seed)")
+    parser.add_argument("--command-seed", type=nonnegative_int, default=None,
+                        help="seed of the random commands (default: the world seed)")
     parser.add_argument("--out", default="data/collect", help="output folder (default data/collect)")
-    parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+    parser.add_argument("--jobs", type=positive_int, default=min(2, os.cpu_count() or 1),
                         help="worker processes, one simulator each (default: min(2, CPUs))")
     parser.add_argument("--overwrite", action="store_true", help="write into an output folder that already holds episodes")
-    parser.add_argument("--min-speed", type=float, default=RandomCommandConfig.min_speed, help="slowest random speed, m/s")
-    parser.add_argument("--max-speed", type=float, default=None, help="fastest random speed, m/s (default: the car's limit)")
-    parser.add_argument("--reverse-probability", type=float, default=RandomCommandConfig.reverse_probability)
-    parser.add_argument("--stop-probability", type=float, default=RandomCommandConfig.stop_probability)
-    parser.add_argument("--min-hold", type=float, default=RandomCommandConfig.min_hold, help="shortest hold of a command, s")
-    parser.add_argument("--max-hold", type=float, default=RandomCommandConfig.max_hold, help="longest hold of a command, s")
-    parser.add_argument("--heading-gain", type=float, default=RandomCommandConfig.heading_gain,
+    parser.add_argument("--min-speed", type=nonnegative_float, default=RandomCommandConfig.min_speed,
+                        help="slowest random speed, m/s")
+    parser.add_argument("--max-speed", type=positive_float, default=None,
+                        help="fastest random speed, m/s (default: the car's limit)")
+    parser.add_argument("--reverse-probability", type=probability, default=RandomCommandConfig.reverse_probability)
+    parser.add_argument("--stop-probability", type=probability, default=RandomCommandConfig.stop_probability)
+    parser.add_argument("--min-hold", type=positive_float, default=RandomCommandConfig.min_hold,
+                        help="shortest hold of a command, s")
+    parser.add_argument("--max-hold", type=positive_float, default=RandomCommandConfig.max_hold,
+                        help="longest hold of a command, s")
+    parser.add_argument("--heading-gain", type=nonnegative_float, default=RandomCommandConfig.heading_gain,
                         help="heading guard, rad of steering per rad of heading error (0: pure uniform random)")
     parser.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return parser
 
-    out = Path(args.out)
-    holds_episodes = (out / "index.json").exists() or any((out / "episodes").glob("*.mcap"))
-    if holds_episodes and not args.overwrite:
-        print(f"cropnav collect: {out} already holds episodes; pass --overwrite or another --out", file=sys.stderr)
-        return 2
-    if args.overwrite:
-        for old in (out / "episodes").glob("ep_*.mcap"):
-            old.unlink()
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from planner.cli_args import debug_enabled, one_line, usage_error
+
+    args = build_parser().parse_args(argv)
     try:
         commands = RandomCommandConfig(
             min_speed=args.min_speed,
@@ -356,6 +361,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_hold=args.max_hold,
             heading_gain=args.heading_gain,
         )
+    except ValueError as exc:
+        return usage_error("cropnav collect", str(exc))
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+    out = Path(args.out)
+    holds_episodes = (out / "index.json").exists() or any((out / "episodes").glob("*.mcap"))
+    if holds_episodes and not args.overwrite:
+        return usage_error("cropnav collect", f"--out {out} already holds episodes; pass --overwrite or another --out")
+    if args.overwrite:
+        for old in (out / "episodes").glob("ep_*.mcap"):
+            old.unlink()
+    try:
         result = collect(
             out,
             episodes=args.episodes,
@@ -372,7 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cropnav collect: interrupted; {out / 'index.json'} lists the episodes finished so far", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, ImportError) as exc:
-        print(f"cropnav collect: {exc}", file=sys.stderr)
+        print(f"cropnav collect: error: {exc if debug_enabled() else one_line(exc)}", file=sys.stderr)
         return 1
     idx = result.index
     ended = ", ".join(f"{k} {v}" for k, v in idx["ended_by"].items())
@@ -386,4 +403,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from planner.cli_args import run_main
+
+    sys.exit(run_main(main, prog="cropnav collect"))

@@ -499,15 +499,17 @@ def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cropnav eval nav",
-                                description="closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3)")
+    from planner.cli_args import ArgumentParser, nonnegative_float, nonnegative_int, positive_float, positive_int
+
+    p = ArgumentParser(prog="cropnav eval nav",
+                       description="closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3)")
     p.add_argument("--planner", nargs="+", default=list(PLANNERS),
                    help="crop_lstm, badgr_modified (planner/weights/NAME.pt, or NAME=PATH), oracle, bicycle, "
                         "or any model file")
-    p.add_argument("--distance", type=float, nargs="+", default=[15.0, 25.0, 45.0], help="goal distances along the course, m")
-    p.add_argument("--trials", type=int, nargs="+", default=[30, 30, 15],
+    p.add_argument("--distance", type=positive_float, nargs="+", default=[15.0, 25.0, 45.0], help="goal distances along the course, m")
+    p.add_argument("--trials", type=positive_int, nargs="+", default=[30, 30, 15],
                    help="trials per distance (one number for all, or one per distance; default 30 30 15)")
-    p.add_argument("--world-seed", type=int, default=1000, help="trial i runs in world SEED + i (default 1000: not a training world)")
+    p.add_argument("--world-seed", type=nonnegative_int, default=1000, help="trial i runs in world SEED + i (default 1000: not a training world)")
     p.add_argument("--appearance", default="default", choices=("default", "two_months_later"))
     p.add_argument("--course", default="test", choices=("test", "train"),
                    help="course family: test (the v2 benchmark's: sharp bends, edge trees, obstacles; default) "
@@ -515,20 +517,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", default="paper", choices=("paper", "legacy"),
                    help="paper: leaving the straw blanket ends a trial (off_path; default); legacy: only stuck, "
                         "collision, flipped and off_map do")
-    p.add_argument("--samples", type=int, default=1024, help="K for the model planners (default 1024)")
-    p.add_argument("--oracle-samples", type=int, default=256,
+    p.add_argument("--samples", type=positive_int, default=1024, help="K for the model planners (default 1024)")
+    p.add_argument("--oracle-samples", type=positive_int, default=256,
                    help="K for the oracle (default 256: each is 3 s of physics, ~9 s a plan on 2 cores)")
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
-    p.add_argument("--sampler-seed", type=int, default=0)
+    p.add_argument("--sampler-seed", type=nonnegative_int, default=0)
     p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1")
-    p.add_argument("--latency", type=float, default=None,
+    p.add_argument("--latency", type=nonnegative_float, default=None,
                    help="fixed delay for the model planners, s (default: each plan's measured wall time)")
-    p.add_argument("--oracle-latency", type=float, default=0.1, help="delay applied to the oracle's plans, s (default 0.1)")
-    p.add_argument("--timeout-speed", type=float, default=0.5, help="time limit = distance / this + margin (m/s)")
-    p.add_argument("--timeout-margin", type=float, default=20.0, help="s")
+    p.add_argument("--oracle-latency", type=nonnegative_float, default=0.1, help="delay applied to the oracle's plans, s (default 0.1)")
+    p.add_argument("--timeout-speed", type=positive_float, default=0.5, help="time limit = distance / this + margin (m/s)")
+    p.add_argument("--timeout-margin", type=nonnegative_float, default=20.0, help="s")
     p.add_argument("--weights-dir", default=None, help="where shipped names resolve (default planner/weights)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads per process (default 2)")
-    p.add_argument("--jobs", type=int, default=1, help="processes, one world seed at a time each (default 1)")
+    p.add_argument("--threads", type=nonnegative_int, default=2, help="torch threads per process (default 2)")
+    p.add_argument("--jobs", type=positive_int, default=1, help="processes, one world seed at a time each (default 1)")
     p.add_argument("--record-dir", default=None, help="record every trial (MCAP, plans included) under this folder")
     p.add_argument("--out", default=None,
                    help="markdown report; rows go to the same name .json, and to .rows.jsonl as each trial ends "
@@ -543,7 +545,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from planner.cli_args import model_file_problem, usage_error
+    from planner.cost import CostWeights
+
     args = build_parser().parse_args(argv)
+    try:
+        CostWeights.parse(args.cost_weights)
+    except (TypeError, ValueError) as exc:
+        return usage_error("cropnav eval nav", f"--cost-weights {args.cost_weights!r}: {exc}")
     if args.merge:
         return _merge(args)
     from tqdm import tqdm
@@ -553,8 +562,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif len(args.trials) == len(args.distance):
         trials = args.trials
     else:
-        print("cropnav eval nav: --trials takes one number or one per --distance", file=sys.stderr)
-        return 2
+        return usage_error("cropnav eval nav", f"--trials takes one number or one per --distance "
+                                               f"({len(args.distance)}), got {len(args.trials)}")
     weights: dict[str, str] = {}
     planners: list[str] = []
     for spec in args.planner:
@@ -569,13 +578,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         path = weights_path(weights.get(name, name), args.weights_dir)
         if not path.exists():
-            print(f"cropnav eval nav: no model file for {name!r} ({path}); train it or pass {name}=PATH",
-                  file=sys.stderr)
-            return 2
+            return usage_error("cropnav eval nav", f"--planner: no model file for {name!r} ({path}); "
+                                                   f"train it or pass {name}=PATH")
+        problem = model_file_problem(path)
+        if problem:
+            return usage_error("cropnav eval nav", f"--planner {name}: {problem}")
     if args.out is None:
         if args.resume:
-            print("cropnav eval nav: --resume needs the --out of the run to resume", file=sys.stderr)
-            return 2
+            return usage_error("cropnav eval nav", "--resume needs the --out of the run to resume")
         stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
         args.out = str(Path("runs") / "eval_nav" / stamp / "nav.md")
     out_path = Path(args.out) if args.out else None
@@ -697,4 +707,6 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav eval nav"))

@@ -152,27 +152,20 @@ class OraclePlanner(NavigationPlanner):
 
 def main(argv: list[str] | None = None) -> int:
     """``cropnav bench oracle``: wall time of one oracle plan per K, on a test-family world."""
-    import argparse
     import statistics
-    import sys
 
-    from planner.sampler import SamplerConfig
+    from planner.cli_args import ArgumentParser, nonnegative_int, positive_int
 
     from .driver import Command, VioPose
     from .sim import SimDriver, TerminationParams
     from .sim.course import FAMILIES
 
-    p = argparse.ArgumentParser(prog="cropnav bench oracle", description=main.__doc__.split(":")[1].strip(),
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--ks", type=int, nargs="+", default=[32, 256, 1024])
-    p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--nthread", type=int, default=2, help="MuJoCo rollout threads")
-    p.add_argument("--world-seed", type=int, default=4000)
+    p = ArgumentParser(prog="cropnav bench oracle", description=main.__doc__.split(":")[1].strip())
+    p.add_argument("--ks", type=positive_int, nargs="+", default=[32, 256, 1024])
+    p.add_argument("--repeats", type=positive_int, default=2)
+    p.add_argument("--nthread", type=positive_int, default=2, help="MuJoCo rollout threads")
+    p.add_argument("--world-seed", type=nonnegative_int, default=4000)
     args = p.parse_args(argv)
-    bad = [k for k in args.ks if k < 1] + ([args.repeats] if args.repeats < 1 else [])
-    if bad:
-        print(f"cropnav bench oracle: K and --repeats must be at least 1, got {bad[0]}", file=sys.stderr)
-        return 2
     drv = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES["test"],
                     termination_params=TerminationParams.paper())
     try:
@@ -200,4 +193,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav bench oracle"))

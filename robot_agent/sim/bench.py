@@ -11,7 +11,6 @@ inverse estimates the real-time factor on otherwise idle cores.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -53,13 +52,15 @@ def _run(seed: int, seconds: float, render: bool) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="cropnav bench sim", description=__doc__.split("\n")[0])
-    ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
-    ap.add_argument("--world-seed", type=int, default=0)
+    from planner.cli_args import ArgumentParser, float_range, nonnegative_int
+
+    ap = ArgumentParser(prog="cropnav bench sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float_range(0.1), default=20.0, help="simulated seconds per run")
+    ap.add_argument("--world-seed", type=nonnegative_int, default=0)
     args = ap.parse_args(argv)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"cropnav bench sim: world seed {args.world_seed}, {args.seconds:.0f} s simulated, "
+    print(f"cropnav bench sim: world seed {args.world_seed}, {args.seconds:g} s simulated, "
           f"{cores} cores, load {load:.1f}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     full = _run(args.world_seed, args.seconds, render=True)
     print(f"all sensors on : real-time factor {full['rtf']:.2f}x "
@@ -76,4 +77,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from planner.cli_args import run_main
+
+    sys.exit(run_main(main, prog="cropnav bench sim"))

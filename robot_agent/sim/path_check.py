@@ -19,10 +19,8 @@ two never trigger and the third does (docs/NAVIGATION.md).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import math
-import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -80,15 +78,13 @@ def drive_and_measure(driver: SimDriver, style: str, *, length: float = 45.0, se
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cropnav bench offpath", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--worlds", type=int, default=10)
-    p.add_argument("--world-seed", type=int, default=4000, help="first world (4000...: tuning worlds)")
+    from planner.cli_args import ArgumentParser, nonnegative_int, positive_int
+
+    p = ArgumentParser(prog="cropnav bench offpath", description=__doc__.splitlines()[0])
+    p.add_argument("--worlds", type=positive_int, default=10)
+    p.add_argument("--world-seed", type=nonnegative_int, default=4000, help="first world (4000...: tuning worlds)")
     p.add_argument("--course", default="test", choices=sorted(FAMILIES))
     args = p.parse_args(argv)
-    if args.worlds < 1:
-        print(f"cropnav bench offpath: --worlds must be at least 1, got {args.worlds}", file=sys.stderr)
-        return 2
     tp = TerminationParams.paper()
     rows = collections.defaultdict(list)
     driver = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES[args.course],
@@ -113,4 +109,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from planner.cli_args import run_main
+
+    raise SystemExit(run_main(main, prog="cropnav bench offpath"))

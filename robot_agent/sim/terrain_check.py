@@ -15,8 +15,6 @@ ditch), so "straw" windows never touched anything else.
 
 from __future__ import annotations
 
-import argparse
-
 import math
 import sys
 
@@ -89,39 +87,62 @@ def run_tree(seed: int, speed: float) -> dict:
             "peak_decel_x": float(-ax.min()), "t": ts}
 
 
+MIN_WINDOWS = 5  # of each of straw, root and ditch before the ratio is judged
+
+
+def verdict(per: dict[str, list[float]], *, seconds: float, speed: float) -> tuple[str, int]:
+    """The verdict on 'ditch and roots >= 3x straw', saying what was measured, and the exit
+    status (0 also when there are too few windows to judge)."""
+    counts = {k: len(per.get(k, [])) for k in ("straw", "root", "ditch")}
+    measured = (f"{', '.join(f'{k} {n}' for k, n in counts.items())} windows from {seconds:g} s per lane "
+                f"at {speed:g} m/s")
+    head = "ditch and roots >= 3x straw"
+    if min(counts.values()) < MIN_WINDOWS:
+        return (f"{head}: too short to judge ({measured}; need >= {MIN_WINDOWS} windows of each: "
+                f"try --seconds 10)", 0)
+    straw, root, ditch = (float(np.mean(per[k])) for k in ("straw", "root", "ditch"))
+    ok = ditch >= 3 * straw and root >= 3 * straw
+    return (f"{head}: {'yes' if ok else 'NO'} (ditch {ditch / straw:.1f}x, root {root / straw:.1f}x straw; "
+            f"{measured})", 0 if ok else 1)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="cropnav bench terrain", description=__doc__.split("\n")[0])
-    ap.add_argument("--world-seed", type=int, default=0)
-    ap.add_argument("--speed", type=float, default=1.5, help="m/s")
-    ap.add_argument("--seconds", type=float, default=10.0, help="per lane")
+    from planner.cli_args import ArgumentParser, nonnegative_int, positive_float
+
+    ap = ArgumentParser(prog="cropnav bench terrain", description=__doc__.split("\n")[0])
+    ap.add_argument("--world-seed", type=nonnegative_int, default=0)
+    ap.add_argument("--speed", type=positive_float, default=1.5, help="m/s")
+    ap.add_argument("--seconds", type=positive_float, default=10.0, help="per lane")
     args = ap.parse_args(argv)
     per = run_lanes(args.world_seed, args.speed, args.seconds)
     print(f"bumpiness = variance of IMU z acceleration over 1 s windows, (m/s^2)^2, "
-          f"world seed {args.world_seed}, {args.speed} m/s")
+          f"world seed {args.world_seed}, {args.speed} m/s, {args.seconds:g} s per lane")
     print(f"{'terrain':<8} {'windows':>7} {'mean':>8} {'median':>8} {'x straw':>8}")
     straw = float(np.mean(per["straw"])) if per["straw"] else float("nan")
-    rows = {}
     for typ in ("straw", "dirt", "grass", "rock", "root", "ditch"):
         v = per[typ]
         if not v:
             print(f"{typ:<8} {0:>7} {'-':>8} {'-':>8} {'-':>8}")
             continue
         m = float(np.mean(v))
-        rows[typ] = m
-        print(f"{typ:<8} {len(v):>7} {m:>8.3f} {float(np.median(v)):>8.3f} {m / straw:>8.1f}")
+        ratio = f"{m / straw:>8.1f}" if straw == straw else f"{'-':>8}"
+        print(f"{typ:<8} {len(v):>7} {m:>8.3f} {float(np.median(v)):>8.3f} {ratio}")
     tree = run_tree(args.world_seed, 2.0)
     if tree:
+        times = f" ({tree['max_window_var'] / straw:.0f}x straw)" if straw == straw else ""
         print(f"tree hit at 2.0 m/s: termination={tree['termination']}, highest 1-s variance "
-              f"{tree['max_window_var']:.2f} ({tree['max_window_var'] / straw:.0f}x straw), "
+              f"{tree['max_window_var']:.2f}{times}, "
               f"peak |a_z - g| {tree['peak_abs_az_minus_g']:.1f} m/s^2, "
               f"peak deceleration {tree['peak_decel_x']:.1f} m/s^2")
-    ok = all(k in rows for k in ("straw", "ditch", "root")) and rows["ditch"] >= 3 * straw and rows["root"] >= 3 * straw
-    print("ditch and roots >= 3x straw:", "yes" if ok else "NO")
-    return 0 if ok else 1
+    line, code = verdict(per, seconds=args.seconds, speed=args.speed)
+    print(line)
+    return code
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from planner.cli_args import run_main
+
+    sys.exit(run_main(main, prog="cropnav bench terrain"))
 
 
 

@@ -107,11 +107,26 @@ def recorder_rate(seconds_of_data: float = 20.0) -> tuple[float, float]:
     return written / elapsed / 1e6, live_bytes_per_s / 1e6
 
 
+MIN_FRAMES = 20  # camera frames per topic (2 s) before the latency target is judged
+TARGETS = "targets (p50 < 2 ms, nothing lost, recorder >= 10x live)"
+
+
+def verdict(ok: bool, *, seconds: float, frames: int, imu: int) -> tuple[str, int]:
+    """The verdict line, saying what was measured, and the exit status (0 also when too short to judge)."""
+    measured = f"{seconds:g} s streamed, {frames} frames per camera topic, {imu} IMU messages"
+    if frames < MIN_FRAMES:
+        return (f"{TARGETS}: too short to judge ({measured}; need >= {MIN_FRAMES} frames: --seconds 2 or more)", 0)
+    return f"{TARGETS}: {'met' if ok else 'MISSED'} ({measured})", 0 if ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="cropnav bench bus", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="how long to stream (default 10)")
+    from planner.cli_args import ArgumentParser, endpoint, float_range
+
+    parser = ArgumentParser(prog="cropnav bench bus", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float_range(0.1), default=10.0, help="how long to stream (default 10)")
     parser.add_argument(
-        "--endpoint", default="tcp/127.0.0.1:7457", help=f"loopback endpoint to use (not {DEFAULT_ENDPOINT}, so a running agent is undisturbed)"
+        "--endpoint", type=endpoint, default="tcp/127.0.0.1:7457",
+        help=f"loopback endpoint to use (default tcp/127.0.0.1:7457, not {DEFAULT_ENDPOINT}, so a running agent is undisturbed)"
     )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -140,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         ready = child.stdout.readline().strip()
         if ready != "ready":
-            print(f"publisher failed to start: {ready!r}", file=sys.stderr)
+            print(f"cropnav bench bus: error: the publisher failed to start: {ready!r}", file=sys.stderr)
             return 1
         with lock:
             for v in latencies.values():
@@ -162,9 +177,13 @@ def main(argv: list[str] | None = None) -> int:
     rate, live = recorder_rate()
     print(f"recorder: {rate:.1f} MB/s sustained vs {live:.2f} MB/s live = {rate / live:.1f}x (target >= 10x)")
     ok &= rate / live >= 10
-    print("targets met (p50 < 2 ms, nothing lost, recorder >= 10x live)" if ok else "TARGETS MISSED")
-    return 0 if ok else 1
+    line, code = verdict(ok, seconds=args.seconds, frames=min(sent[t.name] for t in _CAMERA_TOPICS),
+                         imu=sent[TOPICS.IMU.name])
+    print(line)
+    return code
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from planner.cli_args import run_main
+
+    sys.exit(run_main(main, prog="cropnav bench bus"))
