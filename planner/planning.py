@@ -6,11 +6,18 @@
 
 and, for MPPI, the sampler's update with the costs. Line 2 (the goal in the
 current robot frame) and line 6 (execute) belong to the caller (the agent's
-navigation planner); so does the torch thread setting.
+navigation planner); so does the torch thread count, which plan_step gives
+to the rollout alone (:func:`plan_step`).
 
 ``model`` is anything with ``encode(image, state) -> encoding`` and
 ``rollout(encoding, actions) -> Prediction`` (planner.models, the kinematic
-bicycle, the simulator oracle).
+bicycle, the simulator oracle); a ``plan_rollout`` (the learned models' fast
+inference path, planner.models.fast) is used instead where it exists.
+
+Anytime planning (:class:`SampleBudget`): with a time budget per plan, K is
+chosen after the encoder, from the time already spent and the recent cost
+per sample, so that a loaded machine plans with fewer samples instead of
+less often.
 
 ``python -m planner.planning`` times the whole step (sampling, encoder,
 rollout, cost, argmin, update) for K = 256, 1024, 4096.
@@ -19,6 +26,7 @@ rollout, cost, argmin, update) for K = 256, 1024, 4096.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import statistics
 import time
@@ -31,7 +39,7 @@ import torch
 from planner.cost import COST_NAMES, CostWeights, trajectory_costs
 from planner.sampler import MPPI, RandomShooting, SamplerConfig, make_sampler
 
-__all__ = ["PlanOutput", "plan_step", "choose", "time_plan_step", "main"]
+__all__ = ["PlanOutput", "SampleBudget", "plan_step", "choose", "torch_threads", "time_plan_step", "main"]
 
 
 @dataclasses.dataclass
@@ -65,6 +73,66 @@ class PlanOutput:
         return self.commands[self.chosen].numpy().astype(np.float64)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op threads set to ``n`` inside the block (the caller's count restored after)."""
+    old = torch.get_num_threads()
+    if old != n:
+        torch.set_num_threads(n)
+    try:
+        yield old
+    finally:
+        if old != n:
+            torch.set_num_threads(old)
+
+
+@dataclasses.dataclass(kw_only=True)
+class SampleBudget:
+    """How many samples (K) fit one plan's time budget: the planner keeps its rate, K gives.
+
+    :meth:`choose` takes the seconds this plan has already spent (the
+    observation, the encoder) and returns the largest K, a multiple of
+    ``quantum`` within [``min_samples``, ``max_samples``], whose sampling,
+    rollout and cost should end within ``seconds`` less a ``margin`` share,
+    at the seconds per sample recent plans took. :meth:`update` records what
+    that part took. A slowdown counts at once; a speed-up only by
+    ``recovery`` of the difference per plan, so K comes back over a few
+    plans. The first plan, with nothing measured yet, uses ``max_samples``.
+    Below ``min_samples`` the budget is overrun rather than K cut further.
+    """
+
+    seconds: float  # per plan, from the observation to the chosen sequence
+    max_samples: int = 1024
+    min_samples: int = 64
+    quantum: int = 32
+    margin: float = 0.1  # share of ``seconds`` kept free (timer noise, the caller's own work after the plan)
+    recovery: float = 0.3
+    per_sample: float | None = None  # s per sample of sampling + rollout + cost, the running estimate
+
+    def __post_init__(self) -> None:
+        if not self.seconds > 0:
+            raise ValueError("the budget must be positive")
+        if self.max_samples < 1 or self.min_samples < 1 or self.quantum < 1:
+            raise ValueError("sample counts must be positive")
+
+    def choose(self, elapsed: float = 0.0) -> int:
+        """K for a plan that has spent ``elapsed`` seconds before sampling."""
+        lo = min(self.min_samples, self.max_samples)
+        if self.per_sample is None:
+            return self.max_samples
+        left = self.seconds * (1.0 - self.margin) - elapsed
+        k = int(left / self.per_sample) // self.quantum * self.quantum if left > 0 else 0
+        return max(lo, min(self.max_samples, k))
+
+    def update(self, k: int, seconds: float) -> None:
+        """A plan with ``k`` samples spent ``seconds`` sampling, rolling out and costing them."""
+        per = max(float(seconds), 0.0) / max(int(k), 1)
+        if self.per_sample is None or per >= self.per_sample:
+            self.per_sample = per
+        else:
+            self.per_sample += self.recovery * (per - self.per_sample)
+
+
 def choose(total: torch.Tensor) -> int:
     """Eq. 3: the index of the least total cost (non-finite costs never win unless all are)."""
     t = torch.where(torch.isfinite(total), total, torch.full_like(total, float("inf")))
@@ -81,13 +149,23 @@ def plan_step(
     weights: CostWeights = CostWeights(),
     start: float | None = None,
     clock=time.perf_counter,
+    budget: SampleBudget | None = None,
 ) -> PlanOutput:
-    """Sample, roll out all K in one batch, cost, choose, update the sampler.
+    """Encode, sample, roll out all K in one batch, cost, choose, update the sampler.
 
     ``image``: the model input (``model.prepare_image``), ``state`` (S,) or
     (1, S) s_t (:func:`planner.labels.make_state`), ``goal`` (3,) in base_link
     now. ``start``: a ``clock()`` reading taken when the observation was
     received, so the latency includes the caller's preprocessing.
+    ``budget``: K is the budget's choice after the encoder (the sampler's
+    own K is the most it uses); without one, the sampler's K.
+
+    Threads: the encoder (one B = 1 image), the sampler and the cost run on
+    one; the rollout gets the caller's torch threads (the learned models
+    split the K sequences between them, planner.models.fast.split_rollout).
+    With more than one, torch's per-operation OpenMP threads wait for each
+    other after every small operation, which costs little on idle cores and
+    seconds per plan when other processes keep them busy.
     """
     t0 = clock()
     start = t0 if start is None else start
@@ -96,23 +174,31 @@ def plan_step(
     goal_t = torch.as_tensor(np.asarray(goal, dtype=np.float32) if not torch.is_tensor(goal) else goal,
                              dtype=torch.float32).reshape(3)
     with torch.inference_mode():
-        actions = sampler.sample()
-        t1 = clock()
-        encoding = model.encode(image, state_t)
-        t2 = clock()
-        pred = model.rollout(encoding, actions)
+        with torch_threads(1):
+            encoding = model.encode(image, state_t)
+            t1 = clock()
+            k = None
+            if budget is not None:
+                k = min(budget.choose(t1 - start), int(sampler.config.num_samples))
+            actions = sampler.sample(k) if k is not None else sampler.sample()
+            t2 = clock()
+        roll = getattr(model, "plan_rollout", None) or model.rollout  # the model's inference path
+        pred = roll(encoding, actions)
         t3 = clock()
-        rpy = pred.rpy()
-        costs = trajectory_costs(positions=pred.positions, orientations=rpy, bumpiness=pred.bump, goal=goal_t,
-                                 weights=weights)
-        total = costs.sum(dim=1)
-        chosen = choose(total)
-        sampler.update(actions, total, chosen)
-        t4 = clock()
+        with torch_threads(1):
+            rpy = pred.rpy()
+            costs = trajectory_costs(positions=pred.positions, orientations=rpy, bumpiness=pred.bump, goal=goal_t,
+                                     weights=weights)
+            total = costs.sum(dim=1)
+            chosen = choose(total)
+            sampler.update(actions, total, chosen)
+            t4 = clock()
+    if budget is not None:
+        budget.update(int(actions.shape[0]), t4 - t1)
     return PlanOutput(
         commands=actions, positions=pred.positions, rpy=rpy, bump=pred.bump, costs=costs, total=total,
         chosen=chosen, goal=goal_t, dt=float(getattr(sampler.config, "dt", 0.3)), latency=t4 - start,
-        timings={"sample": t1 - t0, "encode": t2 - t1, "rollout": t3 - t2, "cost": t4 - t3},
+        timings={"sample": t2 - t1, "encode": t1 - t0, "rollout": t3 - t2, "cost": t4 - t3},
     )
 
 

@@ -166,11 +166,12 @@ class MPPI:
         if self.best is not None:
             self.best = time_shift(self.best, seconds, dt)
 
-    def sample(self) -> torch.Tensor:
+    def sample(self, n: int | None = None) -> torch.Tensor:
+        """K = ``n`` (default ``num_samples``) sequences, (K, H, 2)."""
         c = self.config
         if self.mean is None:
-            return self._shooting.sample()
-        k, h = c.num_samples, c.horizon
+            return self._shooting.sample(n)
+        k, h = (c.num_samples if n is None else int(n)), c.horizon
         noise = torch.randn(k, h, 2, generator=self.generator) * torch.tensor([c.noise_speed, c.noise_steering])
         seg = hold_pattern(k, h, 1, max(1, c.noise_hold_steps), self.generator)
         noise = noise.gather(1, seg[..., None].expand(k, h, 2))

@@ -12,12 +12,17 @@ Each :meth:`~NavigationPlanner.plan` (the agent calls it every ``period`` =
    twist and attitude;
 3. runs :func:`planner.planning.plan_step`: K sampled sequences (MPPI
    shifted by the time since the last plan, or random shooting), one
-   batched rollout, Eq. 4 sub-costs, argmin (lines 3-5);
+   batched rollout, Eq. 4 sub-costs, argmin (lines 3-5). K is at most
+   ``samples.num_samples``; with a budget (``budget_share`` of the period,
+   :class:`planner.planning.SampleBudget`) it is lowered when the plans
+   would take longer, so that a loaded machine plans with fewer samples,
+   not less often;
 4. returns the chosen sequence as 10 Hz commands (each 0.3 s step held
    three ticks) and the ``cropnav_msgs/Plan`` message (all K trajectories,
    their sub-costs, the chosen index, the goal, the latency from the camera
    frame to the chosen sequence: the frame's age at the cycle plus the
-   computation, inference included), which the agent publishes and records
+   computation, inference included; ``samples_used``, the K of this plan),
+   which the agent publishes and records
    (line 6: the agent executes it). ``last_latency`` is the computation
    alone (what the evaluation applies as a delay).
 
@@ -46,7 +51,7 @@ import numpy as np
 from planner.cost import COST_NAMES, CostWeights
 from planner.geometry import quat_to_matrix
 from planner.labels import make_state
-from planner.planning import PlanOutput, plan_step
+from planner.planning import PlanOutput, SampleBudget, plan_step
 from planner.sampler import SamplerConfig, make_sampler
 
 from .driver import Command, VioPose
@@ -79,6 +84,10 @@ class NavigationConfig:
     seed: int = 0  # the sampler's generator
     message_samples: int | None = None  # cap on trajectories in the Plan message (None: all K)
     reset_after: float = 2.0  # s without a plan: MPPI forgets its mean
+    # Anytime planning: a plan's time budget as a share of the period (None: always samples.num_samples);
+    # K is lowered to fit it, never below min_samples.
+    budget_share: float | None = 0.3
+    min_samples: int = 64
 
 
 def goal_in_base(goal_odom: Sequence[float], position: Sequence[float], quat: Sequence[float], *,
@@ -97,11 +106,13 @@ def goal_in_base(goal_odom: Sequence[float], position: Sequence[float], quat: Se
 class NavigationPlanner:
     """A dynamics model + sampler + Eq. 4 cost, behind the agent's Planner protocol."""
 
-    def __init__(self, model: Any, *, config: NavigationConfig | None = None, name: str | None = None):
+    def __init__(self, model: Any, *, config: NavigationConfig | None = None, name: str | None = None,
+                 clock=time.perf_counter):
         self.model = model
         self.config = cfg = config or NavigationConfig()
         self.name = name or str(getattr(model, "name", "model"))
         self.period = float(cfg.period)
+        self.clock = clock  # the latencies' and the budget's
         if hasattr(model, "eval"):
             model.eval()
         self.needs_image = bool(getattr(model, "needs_image", True))
@@ -112,6 +123,10 @@ class NavigationPlanner:
         self.last_latency = 0.0
         self.latencies: list[float] = []
         self.plans = 0
+        self.budget = None
+        if cfg.budget_share:
+            self.budget = SampleBudget(seconds=cfg.budget_share * self.period, max_samples=cfg.samples.num_samples,
+                                       min_samples=cfg.min_samples)
 
     # --- hooks (the oracle overrides them) ------------------------------------------
     def robot_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +161,7 @@ class NavigationPlanner:
             self._last_stamp = None
 
     def plan(self, observation: Observation) -> PlanResult:
-        start = time.perf_counter()
+        start = self.clock()
         obs = observation
         if obs.pose is None or (self.needs_image and obs.frame is None):
             return PlanResult(commands=[], command_dt=self.config.command_dt)  # nothing to plan from: stop
@@ -162,11 +177,11 @@ class NavigationPlanner:
         goal = goal_in_base(obs.goal, position, quat)
         image, state = self.model_input(obs)
         out = plan_step(self.model, image=image, state=state, goal=goal, sampler=self.sampler,
-                        weights=self.config.weights, start=start)
+                        weights=self.config.weights, start=start, clock=self.clock, budget=self.budget)
         seq = out.chosen_commands  # (H, 2)
         repeat = max(1, int(round(out.dt / self.config.command_dt)))
         commands = [Command(speed=float(s), steering=float(d)) for s, d in np.repeat(seq, repeat, axis=0)]
-        latency = time.perf_counter() - start
+        latency = self.clock() - start
         out.latency = latency
         self.last, self.last_latency = out, latency
         self.latencies.append(latency)
@@ -192,6 +207,7 @@ class NavigationPlanner:
             bumpiness=out.bump.numpy()[idx], commands=out.commands.numpy()[idx],
             cost_names=out.cost_names, costs=out.costs.numpy()[idx], chosen=int(chosen),
             goal=out.goal.numpy().tolist(), latency=out.latency if latency is None else latency,
+            samples_used=out.num_samples,
         )
 
 

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from planner.geometry import integrate_deltas_torch
+from planner.models import fast
 from planner.models.common import DynamicsModel, GlobalEncoder, InitialState, ModelConfig, Prediction, mlp
 
 __all__ = ["BadgrOriginalConfig", "BadgrModifiedConfig", "BadgrOriginal", "BadgrModified"]
@@ -74,6 +75,11 @@ class _Badgr(DynamicsModel):
         bump = self.denorm_bump(self.head_bump(out_bump))
         positions, rotations = integrate_deltas_torch(dp, dr)
         return Prediction(dp=dp, dr=dr, bump=bump, positions=positions, rotations=rotations)
+
+    def plan_rollout(self, encoding, actions):
+        if fast.fast_rollout_supported(encoding, actions):
+            return fast.split_rollout(fast.badgr_rollout, self, encoding, actions)
+        return self.rollout(encoding, actions)
 
 
 class BadgrOriginal(_Badgr):

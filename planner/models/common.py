@@ -179,6 +179,12 @@ class DynamicsModel(nn.Module):
     def rollout(self, encoding: dict[str, torch.Tensor], actions: torch.Tensor) -> Prediction:
         raise NotImplementedError
 
+    def plan_rollout(self, encoding: dict[str, torch.Tensor], actions: torch.Tensor) -> Prediction:
+        """What the planner calls: ``rollout``'s prediction, computed by the model's inference path
+        (planner.models.fast, from the same weights) where it has one and the call is the planner's
+        (one encoded image, no gradients); otherwise ``rollout`` itself."""
+        return self.rollout(encoding, actions)
+
     def forward(self, image: torch.Tensor, state: torch.Tensor, actions: torch.Tensor) -> Prediction:
         return self.rollout(self.encode(image, state), actions)
 

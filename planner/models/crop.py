@@ -27,6 +27,7 @@ from torch import nn
 from torchvision.ops import roi_align
 
 from planner.geometry import integrate_step_torch, pixels_to_feature_cells
+from planner.models import fast
 from planner.models.common import (
     BACKBONE_CHANNELS,
     DynamicsModel,
@@ -150,6 +151,11 @@ class CropLSTM(_CropModel):
 
     def _encode_image(self, image, fmap):
         return {"fmap": self.reduce(fmap)}
+
+    def plan_rollout(self, encoding, actions):
+        if fast.fast_rollout_supported(encoding, actions):
+            return fast.split_rollout(fast.crop_lstm_rollout, self, encoding, actions)
+        return self.rollout(encoding, actions)
 
     def crop(self, encoding, P, R):
         c = self.config

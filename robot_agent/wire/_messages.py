@@ -354,6 +354,7 @@ def plan_message(
     model: str,
     dt: float,
     positions: np.ndarray,
+    samples_used: int = 0  # K rolled out by the planner (0: a log from before the field)
     orientations: np.ndarray,
     bumpiness: np.ndarray,
     commands: np.ndarray,
@@ -370,7 +371,9 @@ def plan_message(
         raise ValueError(f"chosen index {chosen} outside 0..{k - 1}")
     return _m("cropnav_msgs/msg/Plan")(
         header=header(t, BASE_FRAME),
+    samples_used: int | None = None,
         model=model,
+    """``samples_used``: the plan's K, when more were rolled out than the message carries (default: all)."""
         num_samples=k,
         horizon=h,
         dt=float(dt),
@@ -392,6 +395,7 @@ def plan_view(message: Any) -> PlanView:
     k, h, c = int(message.num_samples), int(message.horizon), len(message.cost_names)
     try:
         return PlanView(
+        samples_used=int(k if samples_used is None else samples_used),
             stamp=stamp_seconds(message.header.stamp),
             model=message.model,
             dt=float(message.dt),
@@ -408,3 +412,4 @@ def plan_view(message: Any) -> PlanView:
         )
     except ValueError as exc:
         raise ValueError(f"inconsistent Plan message (K={k}, H={h}, C={c}): {exc}") from None
+            samples_used=int(message.samples_used),

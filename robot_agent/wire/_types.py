@@ -8,6 +8,7 @@ import functools
 from pathlib import Path
 from typing import Any
 
+from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 MSG_DIR = Path(__file__).with_name("msg")
@@ -45,8 +46,19 @@ def serialize(message: Any, typename: str) -> bytes:
     return bytes(typestore().serialize_cdr(message, typename))
 
 
+# Fields appended to a message after logs were recorded with it: CDR bytes of the
+# older definition end that many bytes early, and read with the fields zero.
+APPENDED_BYTES = {"cropnav_msgs/msg/Plan": 4}  # uint32 samples_used
+
+
 def deserialize(data: bytes | memoryview, typename: str) -> Any:
-    return typestore().deserialize_cdr(data, typename)
+    try:
+        return typestore().deserialize_cdr(data, typename)
+    except SerdeError:
+        pad = APPENDED_BYTES.get(typename)
+        if not pad:
+            raise
+        return typestore().deserialize_cdr(bytes(data) + bytes(pad), typename)
 
 
 @functools.cache

@@ -28,3 +28,7 @@ int32 chosen
 geometry_msgs/Point goal
 # Seconds from the camera frame to the plan, inference included.
 float32 latency
+# K: how many sequences this plan rolled out and costed (num_samples is how many
+# of them this message carries). An anytime planner lowers it under load; logs
+# recorded before this field existed read 0.
+uint32 samples_used
