@@ -44,7 +44,7 @@ from .live import DEPTH_VIEW_MAX, depth_view_jpeg, encode_frame, status_payload
 from .logs import LogError, LogLibrary, LogSession
 from .overlay import CHOSEN_RGB, camera_json, cost_colors, motion_between, motion_json, plan_payload, plan_polylines, project_polyline
 from .requests import valid_client
-from .http_guard import allowed_hosts_for, guard, is_loopback, run_server
+from .http_guard import ConnectionLimits, add_entrance_args, allowed_hosts_for, entrance_from_args, guard, is_loopback, run_server
 from .server import STATIC_DIR
 
 __all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
@@ -53,6 +53,8 @@ FUTURE_SECONDS = 3.0  # the actual path drawn ahead of the frame (the paper's ho
 MAX_CLIP_FRAMES = 1200
 MAX_SAMPLES = 1024
 MAX_SESSIONS = 8  # open logs (one per page) kept at once
+CLIP_QUEUE = 2  # clip exports waiting behind the one running; more get 503
+CLIP_MEMORY = 256 << 20  # bytes a clip's frames may take while it is encoded
 SHIPPED_MODELS = ("crop_lstm", "badgr_modified")
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "planner" / "weights"
 
@@ -69,7 +71,7 @@ class PredictBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     t: float = Field(allow_inf_nan=False)
     model: str = Field(min_length=1, max_length=200)
-    commands: list[list[float]] | list[list[list[float]]] | None = None
+    commands: list[list[float]] | list[list[list[float]]] | None = Field(default=None, max_length=64)
     samples: int = Field(default=0, ge=0, le=MAX_SAMPLES)
     logged: bool = True  # include the command sequence the log says was applied
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
@@ -494,23 +496,33 @@ class Replay:
             raise ValueError(f"no frames between {start:.3f} and {end:.3f}")
         if len(sel) > MAX_CLIP_FRAMES:
             raise ValueError(f"{len(sel)} frames: a clip holds at most {MAX_CLIP_FRAMES}; choose a shorter span")
-        frames = [self.render(float(t), scale=scale) for t in sel]
+        first = self.render(float(sel[0]), scale=scale)
+        h, w = first.shape[:2]
+        need = len(sel) * h * w * (1 if fmt == "gif" else 0) + 8 * h * w * 3
+        if need > CLIP_MEMORY:
+            raise ValueError(f"a clip of {len(sel)} frames needs about {need >> 20} MB; the limit is {CLIP_MEMORY >> 20} MB: choose a shorter span")
+        # one frame rendered at a time; a GIF keeps each as a palette image (1 byte a pixel)
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / f"clip.{fmt}"
             if fmt == "mp4":
-                h, w = frames[0].shape[:2]
                 writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
                 if not writer.isOpened():
                     raise RuntimeError("OpenCV cannot write MP4 here")
-                for f in frames:
-                    writer.write(f)
+                for i, t in enumerate(sel):
+                    writer.write(first if i == 0 else self.render(float(t), scale=scale))
                 writer.release()
             else:
                 from PIL import Image
 
-                images = [Image.fromarray(cv2.cvtColor(f, cv2.COLOR_BGR2RGB)) for f in frames]
+                def palette(bgr: np.ndarray) -> Any:
+                    return Image.fromarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+
+                images = [palette(first)]
+                for t in sel[1:]:
+                    images.append(palette(self.render(float(t), scale=scale)))
                 images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False)
-            return path.read_bytes(), len(frames)
+                del images
+            return path.read_bytes(), len(sel)
 
 
 def _same_camera(a: CameraModel, b: CameraModel) -> bool:
@@ -532,7 +544,12 @@ def _typed_sequences(commands: Any, H: int) -> list[np.ndarray]:
     to H by holding its last command (at most H are used)."""
     if not commands:
         return []
-    seqs = commands if isinstance(commands[0][0], list) else [commands]
+    if any(not isinstance(c, list) or not c for c in commands):
+        raise ValueError("each command is [speed m/s, steering rad], and a command sequence is a non-empty list of them")
+    nested = [isinstance(c[0], list) for c in commands]
+    if any(nested) and not all(nested):
+        raise ValueError("give one command sequence [[speed, steering], ...] or a list of them, not a mix")
+    seqs = commands if nested[0] else [commands]
     if len(seqs) > 64:
         raise ValueError("at most 64 typed command sequences")
     out = []
@@ -615,8 +632,12 @@ def create_replay_app(
     viser_port: int | None = None,
     allowed_hosts: list[str] | None = None,
     open_name: str | None = None,
+    token: str | None = None,
+    secure: bool = False,
 ) -> FastAPI:
-    """The replay app over the logs under ``library`` (a folder, or one file)."""
+    """The replay app over the logs under ``library`` (a folder, or one file),
+    behind the same entrance as the live dashboard (``token``; the 3D scene at
+    ``/scene/``)."""
     static = Path(static_dir) if static_dir else STATIC_DIR
     lib = LogLibrary(library)
     store = ModelStore(extra=list(models), folders=[lib.root] if lib.single is None else [], weights_dir=Path(weights_dir) if weights_dir else WEIGHTS_DIR)
@@ -663,11 +684,20 @@ def create_replay_app(
                 r.session.close()
 
     app = FastAPI(title="cropnav replay", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
-    guard(app, allowed_hosts=allowed_hosts)
+    if token is None and allowed_hosts and "*" in allowed_hosts:
+        raise ValueError("answering any Host needs a token")
+    guard(app, allowed_hosts=allowed_hosts, token=token, secure=secure)
+    from .scene import mount_scene_proxy
+
+    mount_scene_proxy(app, lambda: holder["scene"], limits=ConnectionLimits(total=16, per_address=8))
+    clip_gate = threading.BoundedSemaphore(1)
+    clip_waiting = {"n": 0}
+    clip_lock = threading.Lock()
 
 
     app.state.library = lib
     app.state.models = store
+    app.state.clip_waiting = clip_waiting
     app.state.holder = holder
 
     # Each page (X-Client-Id header on POSTs, ?client= on GETs) has its own open
@@ -808,10 +838,22 @@ def create_replay_app(
         check_t(r, end, "end")
         if end <= start:
             raise HTTPException(422, "end must be after start")
+        # one export at a time; a short queue behind it; beyond that, come back later
+        with clip_lock:
+            if clip_waiting["n"] >= CLIP_QUEUE + 1:
+                raise HTTPException(503, f"{clip_waiting['n']} clip exports are running or waiting: try again when one is done",
+                                    headers={"Retry-After": "10"})
+            clip_waiting["n"] += 1
         try:
-            data, n = r.clip(start, end, format, fps=fps)
+            with clip_gate:
+                data, n = r.clip(start, end, format, fps=fps)
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
+        except RuntimeError as exc:
+            raise HTTPException(422, str(exc)) from None
+        finally:
+            with clip_lock:
+                clip_waiting["n"] -= 1
         name = f"{Path(r.name).stem}_{start - r.session.start_time:.1f}-{end - r.session.start_time:.1f}.{format}"
         return Response(data, media_type="image/gif" if format == "gif" else "video/mp4",
                         headers={"Content-Disposition": f'attachment; filename="{name}"', "X-Frames": str(n)})
@@ -831,6 +873,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
     p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)")
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
+    add_entrance_args(p)
     p.add_argument("--model", action="append", default=[],
                    help="a model file or training checkpoint 'predict here' may run, or a folder of them (repeatable)")
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
@@ -846,16 +889,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cropnav replay: {target}: no such file or folder")  # stdout too: tests/test_replay_logs.py reads it there
         return usage_error("cropnav replay", f"{target}: no such file or folder")
     open_name = target.name if target.is_file() else None
+    token, tls = entrance_from_args(args, "cropnav replay")
     if not is_loopback(args.host):
-        print(f"warning: binding {args.host}: anyone who can reach it can read these logs", flush=True)
+        print(f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
+              + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"), flush=True)
     hosts = allowed_hosts_for(args.host)
     try:
         app = create_replay_app(target, models=args.model, viser_port=None if args.no_scene else args.viser_port,
-                                allowed_hosts=hosts, open_name=open_name)
+                                allowed_hosts=hosts, open_name=open_name, token=token, secure=bool(tls))
     except LogError as exc:
         return usage_error("cropnav replay", str(exc))
-    return run_server(app, host=args.host, port=args.port, log_level=args.log_level,
-                      on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True))
+    return run_server(app, host=args.host, port=args.port, log_level=args.log_level, token=token,
+                      on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True), **tls)
 
 
 if __name__ == "__main__":

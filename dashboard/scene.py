@@ -4,27 +4,40 @@ It shows, in odom: the robot (a box the car's size, its axes and the camera
 frustum), the path it drove, the depth image as a point cloud coloured from
 the camera, every sampled trajectory of the last plan coloured by total cost
 like the overlay (the chosen one magenta and thicker), and the goal.
-Shift-click on the ground sets a goal (the ray meets the plane of the robot's
-wheels); the agent's answer shows in the page's notices.
+Shift-click on the ground proposes a goal (the ray meets the plane of the
+robot's wheels): the pages fill it in, and only the browser holding control
+can send it, through the guarded API.
+
+The scene is reached only through the dashboard's own entrance: viser binds
+127.0.0.1 and takes a connection only from :func:`mount_scene_proxy`'s bridge
+(``/scene/`` on the dashboard's port, behind its token and Origin checks),
+which presents a secret header that no browser page can send; any other
+WebSocket to viser's port is closed at once and its clicks are ignored.
 
 viser serves its own client bundle from its package: nothing is downloaded.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from fastapi import WebSocket  # at module level: FastAPI resolves the bridge's annotations here
 
 from planner.geometry import matrix_to_quat
 from .live import LiveState
 from .overlay import CHOSEN_RGB, GOAL_RGB, cost_colors
 
-__all__ = ["Scene", "depth_points"]
+__all__ = ["Scene", "depth_points", "mount_scene_proxy", "SCENE_HEADER"]
+
+SCENE_HEADER = "X-Cropnav-Scene"  # the bridge's secret, on its connection to viser
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +93,12 @@ class Scene:
                 port = s.getsockname()[1]
         self.live = live
         self.on_goal = on_goal
+        self.secret = secrets.token_urlsafe(24)
+        self._trusted: set[int] = set()
+        self.refused = 0  # connections to viser's port without the bridge's secret
         self.server = viser.ViserServer(host=host, port=port, verbose=False, label="cropnav")
         self.port = int(self.server.get_port())
+        self.server._websock_server.on_client_connect(self._gate)  # viser 1.x: before any message of the client
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._seen: dict[str, Any] = {}
@@ -114,6 +131,8 @@ class Scene:
 
         @s.on_client_connect
         def _(client: Any) -> None:
+            if not self._admit(client):
+                return
             pose = self.live.pose()
             t = pose[1] if pose is not None else np.zeros(3)
             R = pose[0] if pose is not None else np.eye(3)
@@ -133,9 +152,37 @@ class Scene:
                     except Exception:  # noqa: BLE001
                         pass
 
+        @s.on_client_disconnect
+        def _(client: Any) -> None:
+            self._trusted.discard(client.client_id)
+
         @s.scene.on_click(modifier="shift")
         def _(event: Any) -> None:
+            if getattr(event.client, "client_id", None) not in self._trusted:
+                return  # not through the guarded bridge: ignored
             self._clicked(np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float))
+
+    async def _gate(self, connection: Any) -> None:
+        """viser's own connect hook, at the handshake: a connection without the
+        bridge's secret header is closed at once (and its clicks never count)."""
+        client_id = getattr(connection, "client_id", None)
+        live = None
+        with contextlib.suppress(Exception):
+            live = self.server._websock_server._live_connections.get(client_id)  # viser 1.x internals
+        given = None
+        with contextlib.suppress(Exception):
+            given = live.request.headers.get(SCENE_HEADER)
+        if given is not None and secrets.compare_digest(str(given), self.secret):
+            self._trusted.add(client_id)
+            return
+        self.refused += 1
+        log.warning("closed a 3D-scene connection that did not come through the dashboard's entrance")
+        if live is not None:
+            with contextlib.suppress(Exception):
+                await live.close(1008, "use the dashboard's entrance")
+
+    def _admit(self, client: Any) -> bool:
+        return client.client_id in self._trusted
 
     def _clicked(self, origin: np.ndarray, direction: np.ndarray) -> None:
         pose = self.live.pose()
@@ -266,3 +313,100 @@ class Scene:
             self._seen["goal_shown"] = bool(status.has_goal)
         self.updates += 1
         self._seen["time"] = time.monotonic()
+
+
+# --- the scene behind the dashboard's entrance -----------------------------------------------
+
+
+def _viser_build():
+    import viser
+
+    from pathlib import Path
+
+    return Path(viser.__file__).resolve().parent / "client" / "build"
+
+
+def mount_scene_proxy(app: Any, get_scene: Callable[[], Scene | None], *, limits: Any = None) -> None:
+    """Serve the 3D scene at ``/scene/`` on ``app``: viser's client bundle from
+    its package, and its WebSocket bridged to viser on 127.0.0.1 with the
+    secret header. The app's guard (token, Host, body limit) and the Origin
+    check below apply, as to every other route."""
+    from fastapi import HTTPException
+    from fastapi.responses import FileResponse, RedirectResponse
+
+    build = _viser_build()
+
+    @app.get("/scene", include_in_schema=False)
+    async def scene_root() -> RedirectResponse:
+        return RedirectResponse("/scene/", status_code=307)
+
+    @app.get("/scene/", include_in_schema=False)
+    async def scene_page() -> FileResponse:
+        if get_scene() is None:
+            raise HTTPException(404, "no 3D scene (started with --no-scene)")
+        return FileResponse(build / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def bridge(websocket: WebSocket) -> None:
+        from websockets.asyncio.client import connect
+
+        scene = get_scene()
+        origin = websocket.headers.get("origin")
+        if origin and origin.split("://", 1)[-1] != websocket.headers.get("host", ""):
+            await websocket.close(code=1008, reason="cross-origin")
+            return
+        if scene is None:
+            await websocket.close(code=1008, reason="no 3D scene")
+            return
+        release = limits.admit(websocket) if limits is not None else None
+        if limits is not None and release is None:
+            await websocket.close(code=1013, reason="too many connections")
+            return
+        try:
+            offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+            proto = next((p for p in offered if p.startswith("viser-v")), None)
+            try:
+                upstream = await connect(f"ws://127.0.0.1:{scene.port}/", subprotocols=[proto] if proto else None,
+                                         additional_headers={SCENE_HEADER: scene.secret}, max_size=50 * 1024 * 1024,
+                                         compression=None, open_timeout=5)
+            except Exception as exc:  # noqa: BLE001
+                log.warning("the 3D scene did not answer: %s", exc)
+                await websocket.close(code=1011, reason="the 3D scene did not answer")
+                return
+            await websocket.accept(subprotocol=proto)
+
+            async def down() -> None:
+                async for message in upstream:
+                    if isinstance(message, bytes):
+                        await websocket.send_bytes(message)
+                    else:
+                        await websocket.send_text(message)
+
+            async def up() -> None:
+                while True:
+                    message = await websocket.receive()
+                    if message["type"] == "websocket.disconnect":
+                        return
+                    if message.get("bytes") is not None:
+                        await upstream.send(message["bytes"])
+                    elif message.get("text") is not None:
+                        await upstream.send(message["text"])
+
+            tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+            try:
+                await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for task in tasks:
+                    task.cancel()
+                for task in tasks:
+                    with contextlib.suppress(BaseException):
+                        await task
+                with contextlib.suppress(Exception):
+                    await upstream.close()
+                with contextlib.suppress(Exception):
+                    await websocket.close()
+        finally:
+            if release is not None:
+                release()
+
+    app.add_api_websocket_route("/scene", bridge)
+    app.add_api_websocket_route("/scene/", bridge)

@@ -7,8 +7,12 @@ validated (:mod:`dashboard.requests`) and forwarded as the wire's requests,
 whose replies pass through: ok -> 200, refused -> 409 with the agent's
 message, no answer -> 503. See docs/DASHBOARD.md for the protocol.
 
-Only one browser holds teleop control at a time (``/api/control/take``); the
-others watch. Control goes when its holder's page closes, and on e-stop.
+Only one browser holds control at a time: ``/api/control/take`` answers it
+with a capability (a secret never shown to other clients) that every request
+with authority must carry (``X-Control``); the others watch, and any of them
+may press e-stop. Control goes when its holder's page closes or it releases
+it. The whole app sits behind :mod:`dashboard.http_guard`'s entrance (token
+beyond loopback). See docs/SAFETY.md.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import json
 import logging
 import math
 import os
+import secrets
 import threading
 import time
 from collections import Counter
@@ -44,7 +49,15 @@ from robot_agent.wire import (
     teleop_message,
 )
 
-from .http_guard import allowed_hosts_for, guard, is_loopback, run_server
+from .http_guard import (
+    ConnectionLimits,
+    add_entrance_args,
+    allowed_hosts_for,
+    entrance_from_args,
+    guard,
+    is_loopback,
+    run_server,
+)
 from .live import GoalError, Hub, LiveState
 from .requests import (
     MAX_GOAL_COORD,
@@ -63,39 +76,73 @@ log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(os.environ.get("CROPNAV_STATIC", Path(__file__).resolve().parent.parent / "static"))
 RESET_TIMEOUT_S = 30.0  # building a new simulated world takes seconds
-CONTROL_LEASE_S = 5.0  # a holder with no page open keeps control this long after its last command
+CONTROL_LEASE_S = 5.0  # a holder with no page open keeps control this long after its last request
+AGENT_SILENT_S = 2.0  # no status for this long: control requests get 503
+HEARTBEAT_S = 3.0  # an idle holder's dashboard sends a zero this often, so the agent keeps it as controller
 
 
 class Control:
-    """Which browser may drive. Thread-safe."""
+    """Which browser may drive, and its capability. Thread-safe.
+
+    ``holder`` is the holder's public client id (shown to everyone); the
+    capability, returned only to the holder by :meth:`grant`, is what proves
+    it. ``seq`` is the last browser seq accepted under this capability: a new
+    take starts it afresh. ``teleop`` says whether the agent has this
+    dashboard as its teleop controller now (a mode change or an e-stop ends it)."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.take_lock = threading.Lock()  # one take at a time (it waits for the agent)
         self.holder: str | None = None
         self.since: float | None = None
-        self.pages: Counter[str] = Counter()  # open WebSockets per client
-        self.last_seen: dict[str, float] = {}
+        self.capability: str | None = None
+        self.seq: int | None = None
+        self.teleop = False
+        self.slots: set[Any] = set()  # the holder's page(s): WebSockets that showed the capability
+        self.last_seen = -math.inf
+        self.last_publish = -math.inf
 
-    def alive(self, client: str) -> bool:
-        return self.pages[client] > 0 or time.monotonic() - self.last_seen.get(client, -math.inf) < CONTROL_LEASE_S
+    def check(self, capability: str | None) -> bool:
+        cap = self.capability
+        return bool(capability) and cap is not None and secrets.compare_digest(str(capability).encode(), cap.encode())
+
+    def alive(self) -> bool:
+        return bool(self.slots) or time.monotonic() - self.last_seen < CONTROL_LEASE_S
 
     def holder_alive(self) -> str | None:
         with self.lock:
-            if self.holder is not None and not self.alive(self.holder):
-                self.holder, self.since = None, None
+            if self.holder is not None and not self.alive():
+                self._clear()
             return self.holder
 
-    def set(self, client: str | None) -> None:
+    def grant(self, client: str, *, teleop: bool, keep_slots: bool = False) -> str:
         with self.lock:
             self.holder = client
-            self.since = time.time() if client else None
-            if client:
-                self.last_seen[client] = time.monotonic()
+            self.since = time.time()
+            self.capability = secrets.token_urlsafe(32)
+            self.seq = None
+            self.teleop = teleop
+            if not keep_slots:
+                self.slots = set()
+            self.last_seen = time.monotonic()
+            return self.capability
 
-    def seen(self, client: str) -> None:
+    def _clear(self) -> None:
+        self.holder, self.since, self.capability, self.seq, self.teleop = None, None, None, None, False
+        self.slots = set()
+        self.last_seen = -math.inf
+
+    def set(self, client: str | None) -> None:
+        """Free control (``None``); tests use it to start clean."""
         with self.lock:
-            self.last_seen[client] = time.monotonic()
+            if client is None:
+                self._clear()
+            else:
+                self.holder, self.since = client, time.time()
+
+    def seen(self) -> None:
+        with self.lock:
+            self.last_seen = time.monotonic()
 
     def as_dict(self) -> dict[str, Any]:
         return {"type": "control", "holder": self.holder, "since": self.since}
@@ -119,17 +166,26 @@ def create_app(
     static_dir: str | os.PathLike | None = None,
     request_timeout: float = 2.0,
     allowed_hosts: list[str] | None = None,
+    token: str | None = None,
+    secure: bool = False,
+    max_ws_clients: int = 32,
+    max_ws_per_address: int = 8,
 ) -> FastAPI:
     """The dashboard app. The bus session opens when the app starts (lifespan).
 
     ``viser_port``: serve the 3D scene with viser on 127.0.0.1 at that port
-    (0 = any free port; None = no 3D scene). ``allowed_hosts``: the Host
-    names the app answers (default the loopback names; ``["*"]`` for any),
-    which keeps DNS-rebinding pages away from the robot's controls.
+    (0 = any free port; None = no 3D scene), reached through ``/scene/``.
+    ``allowed_hosts``: the Host names the app answers (default the loopback
+    names; ``["*"]`` for any, with a token only). ``token``: the entrance's
+    secret (None: none needed, for loopback). WebSockets (``/ws`` and the
+    scene's together) are capped at ``max_ws_clients``, ``max_ws_per_address``
+    from one address.
     """
     static = Path(static_dir) if static_dir else STATIC_DIR
     hub = Hub()
     control = Control()
+    limits = ConnectionLimits(total=max_ws_clients, per_address=max_ws_per_address)
+    wire_client = "dash-" + secrets.token_hex(6)  # this dashboard, as the agent's teleop controller
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -158,10 +214,18 @@ def create_app(
             await asyncio.to_thread(live.close)
 
     app = FastAPI(title="cropnav dashboard", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
-    guard(app, allowed_hosts=allowed_hosts, require_client_id=True)
+    if token is None and allowed_hosts and "*" in allowed_hosts:
+        raise ValueError("answering any Host needs a token: without one a DNS-rebinding page could drive the robot")
+    guard(app, allowed_hosts=allowed_hosts, require_client_id=True, token=token, secure=secure)
+
+    from .scene import mount_scene_proxy
+
+    mount_scene_proxy(app, lambda: getattr(app.state, "scene", None), limits=limits)
 
     app.state.hub = hub
     app.state.control = control
+    app.state.limits = limits
+    app.state.wire_client = wire_client
     app.state.robot = robot
     app.state.request_timeout = request_timeout
     app.state.cpu0 = (time.process_time(), time.monotonic())
@@ -185,27 +249,56 @@ def create_app(
     def broadcast_control() -> None:
         hub.post("control", control.as_dict())
 
-    # The seq on the wire is the dashboard's own per-client counter (it starts
-    # from the clock, so it keeps increasing across dashboard restarts); the
-    # browser's seq only orders that browser's requests.
-    wire_seq: dict[str, int] = {}
-    browser_seq: dict[str, int] = {}
+    # The seq on the wire is the dashboard's own counter (it starts from the
+    # clock, so it keeps increasing across dashboard restarts); the browser's
+    # seq only orders its holder's requests, and starts afresh with each take.
+    wire = {"seq": int(time.time() * 20) % (2**31)}
     seq_lock = threading.Lock()
 
-    def next_wire_seq(client: str) -> int:
+    def publish_teleop(speed: float, steering: float) -> None:
         with seq_lock:
-            seq = wire_seq.get(client, int(time.time() * 20) % (2**31)) + 1
-            wire_seq[client] = seq
-            return seq
+            wire["seq"] += 1
+            seq = wire["seq"]
+        control.last_publish = time.monotonic()
+        app.state.teleop_pub.put(teleop_message(seq=seq, client=wire_client, speed=speed, steering=steering, t=time.time()))
 
-    def publish_teleop(client: str, speed: float, steering: float) -> None:
-        seq = next_wire_seq(client)
-        app.state.teleop_pub.put(teleop_message(seq=seq, client=client, speed=speed, steering=steering, t=time.time()))
-
-    def zero_teleop(client: str) -> None:
+    def zero_teleop(client: str | None = None) -> None:
         with contextlib.suppress(Exception):
-            publish_teleop(client, 0.0, 0.0)
+            publish_teleop(0.0, 0.0)
 
+    def require_holder(capability: str | None, what: str) -> str:
+        """The holder's client id if ``capability`` is the current one, else 409."""
+        holder = control.holder_alive()
+        if holder is not None and control.check(capability):
+            control.seen()
+            return holder
+        if holder is None:
+            raise HTTPException(409, f"take control first: only the browser holding control may {what}")
+        raise HTTPException(409, f"control is held by another browser ({holder[:8]}): only it may {what}")
+
+    def require_agent() -> LiveState:
+        live = live_of()
+        age = live.agent_age()
+        if age > AGENT_SILENT_S:
+            said = "nothing heard from it yet" if math.isinf(age) else f"nothing heard from it for {age:.1f} s"
+            raise HTTPException(503, f"no agent answers ({said}): nothing was sent")
+        return live
+
+    def free_control(reason: str | None = None) -> None:
+        """Control goes: a zero first, and the agent leaves teleop if it was ours."""
+        had_teleop = control.teleop
+        if control.holder is not None and had_teleop:
+            zero_teleop()
+        control.set(None)
+        broadcast_control()
+        if had_teleop:
+            with contextlib.suppress(Exception):
+                ask(SERVICES.SET_MODE, set_mode_request("idle", client=wire_client))
+        if reason:
+            hub.post("notice", {"type": "notice", "level": "info", "text": reason})
+
+    app.state.free_control = free_control
+    app.state.publish_teleop = publish_teleop
     app.state.zero_teleop = zero_teleop
     app.state.broadcast_control = broadcast_control
 
@@ -257,78 +350,95 @@ def create_app(
 
     # --- requests to the agent -------------------------------------------------------
 
+    Cap = Header(default=None, alias="X-Control", description="the capability /api/control/take returned")
+
     @app.post("/api/mode")
-    def set_mode(body: ModeRequest, x_client_id: str | None = Header(default=None)) -> JSONResponse:
+    def set_mode(body: ModeRequest, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "change the mode")
         if body.mode == "teleop":
-            return take_control(x_client_id)
-        client = valid_client(x_client_id) or ""
-        reply = ask(SERVICES.SET_MODE, set_mode_request(body.mode, client=client))
-        if reply.ok and control.holder is not None:
-            holder = control.holder
-            control.set(None)
-            zero_teleop(holder)
-            broadcast_control()
+            reply = ask(SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
+            if reply.ok:
+                control.teleop = True
+            return _reply_response(reply, mode=body.mode)
+        if control.teleop:
+            zero_teleop()
+        reply = ask(SERVICES.SET_MODE, set_mode_request(body.mode, client=wire_client))
+        if reply.ok:
+            control.teleop = False
         return _reply_response(reply, mode=body.mode)
 
     @app.post("/api/control/take")
-    def take_control(x_client_id: str | None = Header(default=None)) -> JSONResponse:
+    def take_control(x_client_id: str | None = Header(default=None), x_control: str | None = Cap) -> JSONResponse:
+        """Take control (or, for its holder, take it afresh: a new capability, seq from 0)."""
         client = client_of(x_client_id)
         with control.take_lock:
             holder = control.holder_alive()
-            if holder is not None and holder != client:
+            mine = holder is not None and control.check(x_control)
+            if holder is not None and not mine:
                 raise HTTPException(409, f"control is held by another browser ({holder[:8]}); it must release it first")
-            reply = ask(SERVICES.SET_MODE, set_mode_request("teleop", client=client))
-            if reply.ok:
-                control.set(client)
+            live = live_of()
+            status = live.status_json or {}
+            if status.get("connected") and status.get("mode") == "estop" and live.agent_age() <= AGENT_SILENT_S:
+                # the agent takes no teleop while latched: hold control to release it
+                cap = control.grant(client, teleop=False, keep_slots=mine)
                 broadcast_control()
-        return _reply_response(reply, holder=control.holder)
+                return JSONResponse({"ok": True, "message": "control taken; the e-stop is latched: release it to drive",
+                                     "holder": client, "capability": cap})
+            reply = ask(SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
+            if not reply.ok:
+                return _reply_response(reply, holder=control.holder)
+            cap = control.grant(client, teleop=True, keep_slots=mine)
+            broadcast_control()
+        return JSONResponse({"ok": True, "message": reply.message, "holder": client, "capability": cap})
 
     @app.post("/api/control/release")
-    def release_control(x_client_id: str | None = Header(default=None)) -> JSONResponse:
-        client = client_of(x_client_id)
-        holder = control.holder_alive()
-        if holder != client:
-            raise HTTPException(409, "this browser does not hold control" + (f" ({holder[:8]} does)" if holder else ""))
-        zero_teleop(client)
+    def release_control(x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "release control")
+        had_teleop = control.teleop
+        if had_teleop:
+            zero_teleop()
         control.set(None)
         broadcast_control()
-        reply = ask(SERVICES.SET_MODE, set_mode_request("idle", client=client))
+        if not had_teleop:
+            return JSONResponse({"ok": True, "message": "control released", "holder": None})
+        reply = ask(SERVICES.SET_MODE, set_mode_request("idle", client=wire_client))
         return _reply_response(reply, holder=None)
 
     @app.post("/api/teleop")
-    async def teleop(body: TeleopBody, x_client_id: str | None = Header(default=None)) -> JSONResponse:
-        client = client_of(x_client_id)
-        holder = control.holder_alive()
-        if holder != client:
-            msg = "take control first" if holder is None else f"control is held by another browser ({holder[:8]})"
-            raise HTTPException(409, msg)
-        live_of()
+    async def teleop(body: TeleopBody, x_control: str | None = Cap) -> JSONResponse:
+        require_agent()  # no agent: 503, whoever asks
+        require_holder(x_control, "drive")
         with seq_lock:
-            last = browser_seq.get(client)
+            last = control.seq
             if last is not None and body.seq <= last:
-                raise HTTPException(409, f"stale teleop command: seq {body.seq} after {last}")
-            browser_seq[client] = body.seq
-        control.seen(client)
-        publish_teleop(client, body.speed, body.steering)
+                raise HTTPException(409, f"stale teleop command: seq {body.seq} after {last} (take control again to start afresh)")
+            control.seq = body.seq
+        if not control.teleop:
+            reply = await asyncio.to_thread(ask, SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
+            if not reply.ok:
+                return _reply_response(reply)
+            control.teleop = True
+        publish_teleop(body.speed, body.steering)
         return JSONResponse({"ok": True, "seq": body.seq})
 
     @app.post("/api/estop")
-    def estop(x_client_id: str | None = Header(default=None)) -> JSONResponse:
-        holder = control.holder
-        if holder is not None:
-            zero_teleop(holder)  # belt and braces: the holder's last word is zero
+    def estop() -> JSONResponse:
+        """Any browser may press it; the holder keeps control (to release it)."""
+        if control.teleop:
+            zero_teleop()  # belt and braces: the holder's last word is zero
         reply = ask(SERVICES.ESTOP, empty_request())
-        if reply.ok and control.holder is not None:
-            control.set(None)
-            broadcast_control()
+        if reply.ok:
+            control.teleop = False
         return _reply_response(reply)
 
     @app.post("/api/release")
-    def release() -> JSONResponse:
+    def release(x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "release the e-stop")
         return _reply_response(ask(SERVICES.RELEASE, empty_request()))
 
     @app.post("/api/goal")
-    def goal(body: GoalBody) -> JSONResponse:
+    def goal(body: GoalBody, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "set a goal")
         live = live_of()
         try:
             if body.is_pixel:
@@ -343,22 +453,25 @@ def create_app(
         return _send_goal(app, p_odom, source)
 
     @app.post("/api/recording")
-    def recording(body: RecordingBody) -> JSONResponse:
+    def recording(body: RecordingBody, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "record")
         return _reply_response(ask(SERVICES.RECORDING, recording_request(body.start, label=body.label)))
 
     @app.post("/api/collection")
-    def collection(body: CollectionBody, x_client_id: str | None = Header(default=None)) -> JSONResponse:
+    def collection(body: CollectionBody, x_control: str | None = Cap) -> JSONResponse:
         """Random-command collection: mode collect (start) or idle (stop). The
         agent records its own episodes in collect mode (one file each)."""
-        client = valid_client(x_client_id) or ""
-        reply = ask(SERVICES.SET_MODE, set_mode_request("collect" if body.start else "idle", client=client))
-        if reply.ok and body.start and control.holder is not None:
-            control.set(None)
-            broadcast_control()
+        require_holder(x_control, "collect")
+        if control.teleop:
+            zero_teleop()
+        reply = ask(SERVICES.SET_MODE, set_mode_request("collect" if body.start else "idle", client=wire_client))
+        if reply.ok:
+            control.teleop = False
         return _reply_response(reply)
 
     @app.post("/api/reset")
-    def reset(body: ResetBody) -> JSONResponse:
+    def reset(body: ResetBody, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "reset the world")
         # a new world is built before the agent answers (seconds in the simulator)
         reply = ask(SERVICES.RESET, reset_request(body.world_seed), timeout=max(app.state.request_timeout, RESET_TIMEOUT_S))
         if reply.ok:
@@ -382,10 +495,12 @@ def create_app(
         if live is None:
             await websocket.close(code=1013, reason="starting")
             return
+        release_slot = limits.admit(websocket)
+        if release_slot is None:
+            await websocket.close(code=1013, reason="too many connections: close another page")
+            return
         await websocket.accept()
         slot = hub.add(client)
-        with control.lock:
-            control.pages[client] += 1
         try:
             scene = getattr(app.state, "scene", None)
             await websocket.send_text(
@@ -411,18 +526,14 @@ def create_app(
                 with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, Exception):
                     await task
         finally:
+            release_slot()
             hub.remove(slot)
             with control.lock:
-                control.pages[client] -= 1
-                gone = control.pages[client] <= 0
-                if gone:
-                    del control.pages[client]
-                    control.last_seen.pop(client, None)
-            if gone and control.holder == client:
-                zero_teleop(client)
-                control.set(None)
-                broadcast_control()
-                hub.post("notice", {"type": "notice", "level": "info", "text": "the browser holding control left; control is free"})
+                was_holders = slot in control.slots
+                control.slots.discard(slot)
+                gone = was_holders and not control.slots
+            if gone:
+                await asyncio.to_thread(free_control, "the browser holding control left; control is free")
 
     return app
 
@@ -481,8 +592,14 @@ async def _receive_loop(websocket: WebSocket, slot, app: FastAPI) -> None:
                         header, jpeg = live.frame_header, live.frame_jpeg
                     if header is not None:
                         slot.put("frame", encode_frame(header, jpeg))
+        elif kind == "hold":
+            # the holder's page shows its capability: control lasts while this page is open
+            control: Control = app.state.control
+            if control.check(message.get("capability")):
+                with control.lock:
+                    control.slots.add(slot)
+                    control.last_seen = time.monotonic()
         elif kind == "ping":
-            app.state.control.seen(slot.client)
             await websocket.send_text(_dumps({"type": "pong", "t": message.get("t"), "server": time.time()}))
 
 
@@ -503,6 +620,9 @@ async def _periodic(app: FastAPI) -> None:
             holder = control.holder_alive()
             if before is not None and holder is None:
                 app.state.broadcast_control()
+            if holder is not None and control.teleop and time.monotonic() - control.last_publish > HEARTBEAT_S:
+                with contextlib.suppress(Exception):
+                    app.state.publish_teleop(0.0, 0.0)  # keeps this dashboard the agent's controller
             agent_age, frame_age = live.agent_age(), live.frame_age()
             hub.post(
                 "health",
@@ -528,16 +648,13 @@ def _send_goal(app: FastAPI, p_odom: np.ndarray, source: dict[str, Any]) -> JSON
 
 
 def _scene_goal(app: FastAPI, p_odom: np.ndarray) -> None:
-    """A click in the 3D scene: send the goal, tell every page what the agent said."""
+    """A shift-click in the 3D scene proposes a goal: every page is told, and only
+    the browser holding control can send it (``POST /api/goal`` with its capability)."""
+    p = [round(float(c), 3) for c in np.asarray(p_odom, dtype=float)]
+    if not all(math.isfinite(c) and abs(c) <= MAX_GOAL_COORD for c in p):
+        return
     hub: Hub = app.state.hub
-    try:
-        response = _send_goal(app, p_odom, {"scene": [round(float(c), 3) for c in p_odom]})
-        body = json.loads(response.body)
-        ok = response.status_code == 200
-        text = body.get("message") if ok else body.get("detail")
-    except HTTPException as exc:
-        ok, text = False, str(exc.detail)
-    hub.post("notice", {"type": "notice", "level": "ok" if ok else "error", "text": f"3D goal: {text}"})
+    hub.post("scene_goal", {"type": "scene_goal", "x": p[0], "y": p[1], "z": p[2], "frame": "odom"})
 
 
 # --- command line ------------------------------------------------------------------
@@ -555,19 +672,24 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
     p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
     p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port; default 8081)")
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
+    add_entrance_args(p)
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     return p
 
 
 def serve(args: argparse.Namespace, *, on_ready=None) -> int:
+    token, tls = entrance_from_args(args, "cropnav dashboard")
     if not is_loopback(args.host):
-        print(f"warning: binding {args.host}: anyone who can reach it can drive the robot", flush=True)
+        print(f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
+              + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"), flush=True)
     hosts = allowed_hosts_for(args.host)
     app = create_app(
         connect=args.connect or [DEFAULT_ENDPOINT],
         robot=args.robot,
         viser_port=None if args.no_scene else args.viser_port,
         allowed_hosts=hosts,
+        token=token,
+        secure=bool(tls),
     )
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -577,7 +699,7 @@ def serve(args: argparse.Namespace, *, on_ready=None) -> int:
             on_ready(url)
 
     return run_server(app, host=args.host, port=args.port, log_level=args.log_level, on_started=started,
-                      ws_max_size=1 << 20)
+                      token=token, ws_max_size=1 << 20, **tls)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -96,6 +96,9 @@ class Received:
         return [m for s, m in self.requests if s == service_name]
 
 
+CONTROL_LEASE_S = 5.0  # as robot_agent.safety.CONTROL_LEASE
+
+
 class SyntheticAgent:
     """Listens on ``endpoint`` and behaves like the agent over the wire.
 
@@ -217,6 +220,13 @@ class SyntheticAgent:
         if mode == "teleop":
             if not request.client:
                 return Reply.error("teleop needs the client that takes control")
+            # one controller at a time, as robot_agent.safety.TeleopGate.held: another
+            # client may take over only once the holder has been quiet for CONTROL_LEASE_S
+            quiet = time.monotonic() - max(getattr(self, "_teleop_time", -math.inf), getattr(self, "_granted_time", -math.inf))
+            if self.mode == "teleop" and self.controller and str(request.client) != self.controller and quiet < CONTROL_LEASE_S:
+                return Reply.error(f"teleop control is held by {self.controller!r}, which is still active")
+            if str(request.client) != self.controller:
+                self._granted_time = time.monotonic()
             self.controller = str(request.client)
         elif mode == "navigate" and self.goal is None:
             return Reply.error("no goal: set a goal before navigating")

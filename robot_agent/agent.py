@@ -298,7 +298,7 @@ class Agent:
             client=client,
             planner=self.planner,
             has_goal=self.goal is not None,
-            controller_active=self.gate.active(self.clock()),
+            controller_active=self.gate.held(self.clock()),
             can_collect=self.config.record_dir is not None,
             collect_problem="no record directory is configured (--record-dir)",
         )
@@ -326,7 +326,7 @@ class Agent:
     def _mode_changed(self, old: Mode, client: str) -> None:
         new = self.modes.mode
         if new is Mode.TELEOP and (old is not Mode.TELEOP or self.gate.controller != client):
-            self.gate.grant(client)
+            self.gate.grant(client, now=self.clock())
         elif new is not Mode.TELEOP and old is Mode.TELEOP:
             self.gate.revoke()
         if old is Mode.COLLECT and new is not Mode.COLLECT:

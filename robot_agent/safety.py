@@ -19,6 +19,12 @@ Teleop rules (:class:`TeleopGate`):
   ``now + tick - received <= deadman``: it never stays applied past
   ``deadman`` seconds after it arrived, whatever the phase between commands
   and ticks. With no fresh command the car is stopped.
+- One controller per agent (:meth:`TeleopGate.held`): after a grant, control
+  stays with its client while it is active, i.e. until ``lease`` seconds
+  (5 s) pass with no accepted command from it (or since the grant); until
+  then no other client may take over, however many dashboards ask. A
+  dashboard keeps an idle holder's control with a zero command every few
+  seconds, and gives it up by asking for another mode.
 
 Stale sensors (:class:`SensorWatchdog`): a stream with no reading for more
 than ``timeout`` seconds is stale. The agent stops the car in navigate at the
@@ -35,11 +41,12 @@ from typing import Any
 from .control import CommandError, validate_command
 from .driver import Command
 
-__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "REASONS"]
+__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "REASONS", "CONTROL_LEASE"]
 
 log = logging.getLogger(__name__)
 
 EPS = 1e-6
+CONTROL_LEASE = 5.0  # s: a controller this quiet may be taken over
 
 #: Why a teleop command was rejected.
 REASONS = {
@@ -72,26 +79,30 @@ class RejectCounter:
 class TeleopGate:
     """Decides which teleop commands are obeyed, and for how long."""
 
-    def __init__(self, *, deadman: float = 0.5, tick: float = 0.1):
+    def __init__(self, *, deadman: float = 0.5, tick: float = 0.1, lease: float = CONTROL_LEASE):
         if deadman <= 0:
             raise ValueError(f"the deadman timeout must be positive, got {deadman}")
         self.deadman = deadman
         self.tick = tick
+        self.lease = lease
+        self._granted: float | None = None
         self.controller = ""
         self.rejected = RejectCounter()
         self._last_seq: dict[str, int] = {}
         self._command: Command | None = None
         self._received: float | None = None
 
-    def grant(self, client: str) -> None:
+    def grant(self, client: str, *, now: float | None = None) -> None:
         """``client`` holds control from now on; no command is in force yet."""
         self.controller = client
+        self._granted = now
         self._last_seq.pop(client, None)
         self._command = None
         self._received = None
 
     def revoke(self) -> None:
         self.controller = ""
+        self._granted = None
         self._command = None
         self._received = None
 
@@ -129,6 +140,14 @@ class TeleopGate:
     def active(self, now: float) -> bool:
         """Whether the last accepted command may still be applied for a tick."""
         return self._received is not None and now + self.tick - self._received <= self.deadman + EPS
+
+    def held(self, now: float) -> bool:
+        """Whether the controller is still active: a command accepted from it, or
+        its grant, less than ``lease`` seconds ago (another client may not take over)."""
+        if not self.controller:
+            return False
+        last = max(t for t in (self._received, self._granted, -float("inf")) if t is not None)
+        return now - last < self.lease or self.active(now)
 
     def command(self, now: float) -> Command | None:
         """The command to apply during the tick starting at ``now``; None = stop."""

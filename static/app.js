@@ -13,6 +13,11 @@
     CLIENT = newId();
     sessionStorage.setItem("cropnav-client", CLIENT);
   }
+  // The client id is public (every page sees who holds control); what proves
+  // control is the capability /api/control/take returns: kept here, in this
+  // page's memory only (never in a URL or storage), sent as X-Control. The
+  // entrance's token is an HttpOnly cookie the browser sends by itself.
+  let CAP = null;
 
   // Same stops as dashboard/overlay.py (matplotlib viridis at 17 points).
   const VIRIDIS = [
@@ -90,7 +95,7 @@
     try {
       r = await fetch(path, {
         method: "POST",
-        headers: { "Content-Type": "application/json", "X-Client-Id": CLIENT },
+        headers: Object.assign({ "Content-Type": "application/json", "X-Client-Id": CLIENT }, CAP ? { "X-Control": CAP } : {}),
         body: JSON.stringify(body === undefined ? {} : body),
       });
     } catch (e) {
@@ -98,6 +103,9 @@
       return { ok: false, status: 0, body: {} };
     }
     try { j = await r.json(); } catch (e) { j = {}; }
+    if (r.status === 401) j.detail = "this page needs the dashboard's token: open the URL the server printed (…/?token=…)";
+    // control was lost (taken afresh elsewhere, freed): forget the capability
+    if (r.status === 409 && CAP && /take control first|held by another browser/.test(j.detail || "")) { CAP = null; updateControl(); }
     if (!r.ok && !quiet) notify("error", `${path.replace("/api/", "")}: ${j.detail || r.statusText} (${r.status})`);
     return { ok: r.ok, status: r.status, body: j };
   }
@@ -114,6 +122,7 @@
       backoff = 250;
       setPill("conn", "ok", "live");
       if (state.depth) send({ type: "view", depth: true });
+      if (CAP) send({ type: "hold", capability: CAP });
     };
     ws.onclose = () => {
       state.connected = false;
@@ -175,7 +184,13 @@
         break;
       case "control":
         state.control = m;
+        if (m.holder !== CLIENT) CAP = null;
         updateControl();
+        break;
+      case "scene_goal":
+        // a shift-click in the 3D scene: filled in here; only the holder can send it
+        $("goal-x").value = m.x; $("goal-y").value = m.y; $("goal-frame").value = "odom";
+        notify("info", `3D scene: goal (${fmt(m.x)}, ${fmt(m.y)}) odom filled in: ${iHold() ? "press Send goal to set it" : "take control to set it"}`);
         break;
       case "series":
         addSeries(m.data, m.reset);
@@ -183,7 +198,7 @@
       case "health":
         state.health = m;
         updateHealth();
-        if (m.holder !== state.control.holder) { state.control.holder = m.holder; updateControl(); }
+        if (m.holder !== state.control.holder) { state.control.holder = m.holder; if (m.holder !== CLIENT) CAP = null; updateControl(); }
         break;
       case "notice":
         notify(m.level || "info", m.text);
@@ -542,6 +557,7 @@
     requestDraw(false);
   }
   async function sendPixelGoal(u, v) {
+    if (!(await ensureControl())) return;
     const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
     if (r.ok) {
       const g = r.body.goal;
@@ -633,6 +649,8 @@
   // --- modes, e-stop ------------------------------------------------------------------
   for (const b of document.querySelectorAll("#modes button")) {
     b.addEventListener("click", async () => {
+      if (!(await ensureControl())) return;
+      if (b.dataset.mode === "teleop") { notify("ok", "teleop: you hold control"); return; }
       const r = await api("/api/mode", { mode: b.dataset.mode });
       if (r.ok) notify("ok", r.body.message || `mode ${b.dataset.mode}`);
     });
@@ -672,6 +690,7 @@
   if (vv) { vv.addEventListener("resize", pinEstop); vv.addEventListener("scroll", pinEstop); }
   window.addEventListener("resize", pinEstop);
   $("release-estop").addEventListener("click", async () => {
+    if (!(await ensureControl())) return;
     const r = await api("/api/release", {});
     if (r.ok) notify("ok", r.body.message);
   });
@@ -681,6 +700,7 @@
     const x = parseFloat($("goal-x").value), y = parseFloat($("goal-y").value);
     const frame = $("goal-frame").value;
     // NaN becomes null in JSON: the server says what is wrong
+    if (!(await ensureControl())) return;
     const r = await api("/api/goal", { x, y, frame });
     if (r.ok) notify("ok", `goal (${fmt(r.body.goal.x)}, ${fmt(r.body.goal.y)}) odom: ${r.body.message}`);
   });
@@ -689,29 +709,38 @@
   const keys = new Set();
   const pad = { active: false, x: 0, y: 0, pointer: null }; // pointer: the id of the one finger (or mouse) that drives
   let gp = { throttle: 0, steer: 0, id: null, estopWas: false };
-  let seq = Math.floor(Date.now() / 1000) % 100000 * 1000; // increases across page reloads
+  let seq = 0; // starts afresh with each take of control
   let zerosLeft = 0, wasActive = false, takePending = false, lastRefusal = 0;
   const KEYMAP = { w: [1, 0], arrowup: [1, 0], s: [-1, 0], arrowdown: [-1, 0], a: [0, 1], arrowleft: [0, 1], d: [0, -1], arrowright: [0, -1] };
 
-  function iHold() { return state.control.holder === CLIENT; }
+  function iHold() { return CAP !== null && state.control.holder === CLIENT; }
+  state.holds = () => iHold();
+  function tookControl(r) {
+    CAP = r.body.capability;
+    seq = 0; // the server's count starts afresh with each take
+    state.control.holder = CLIENT;
+    send({ type: "hold", capability: CAP }); // control lasts while this page is open
+    updateControl();
+    notify("ok", r.body.message || "control taken");
+  }
   function updateControl() {
     const el = $("control-state");
     const h = state.control.holder;
-    if (h === CLIENT) { el.textContent = "you are driving (this browser holds control)"; el.className = "mine"; }
+    if (iHold()) { el.textContent = "you are driving (this browser holds control)"; el.className = "mine"; }
     else if (h) { el.textContent = `watching: control is held by another browser (${h.slice(0, 8)})`; el.className = "other"; }
     else { el.textContent = "nobody holds control: press a drive key or Take control"; el.className = "muted"; }
-    $("take").disabled = h === CLIENT;
-    $("give").disabled = h !== CLIENT;
+    $("take").disabled = iHold();
+    $("give").disabled = !iHold();
   }
   $("take").addEventListener("click", async () => {
     const r = await api("/api/control/take", {});
-    if (r.ok) { state.control.holder = CLIENT; updateControl(); notify("ok", r.body.message || "control taken"); }
+    if (r.ok) tookControl(r);
   });
   $("give").addEventListener("click", async () => {
     keys.clear();
     await sendTeleop(0, 0);
     const r = await api("/api/control/release", {});
-    if (r.ok) { state.control.holder = null; updateControl(); notify("ok", "control released"); }
+    if (r.ok) { CAP = null; state.control.holder = null; updateControl(); notify("ok", "control released"); }
   });
 
   function currentInput() {
@@ -738,19 +767,22 @@
     }
   }
 
+  // Take control if nobody holds it; true when this page holds it.
   async function ensureControl() {
-    if (iHold() || takePending) return;
-    if (state.control.holder) {
+    if (iHold()) return true;
+    if (takePending) return false;
+    if (state.control.holder && state.control.holder !== CLIENT) {
       if (performance.now() - lastRefusal > 3000) {
         lastRefusal = performance.now();
         notify("error", "another browser holds control: you are watching");
       }
-      return;
+      return false;
     }
     takePending = true;
     const r = await api("/api/control/take", {});
     takePending = false;
-    if (r.ok) { state.control.holder = CLIENT; updateControl(); notify("ok", r.body.message || "control taken"); }
+    if (r.ok) tookControl(r);
+    return iHold();
   }
 
   function teleopTick() {
@@ -895,24 +927,29 @@
 
   // --- collection ------------------------------------------------------------------
   $("collect-start").addEventListener("click", async () => {
+    if (!(await ensureControl())) return;
     const r = await api("/api/collection", { start: true });
     if (r.ok) notify("ok", `collection: ${r.body.message}`);
   });
   $("collect-stop").addEventListener("click", async () => {
+    if (!(await ensureControl())) return;
     const r = await api("/api/collection", { start: false });
     if (r.ok) notify("ok", `collection stopped: ${r.body.message}`);
   });
   $("rec-start").addEventListener("click", async () => {
+    if (!(await ensureControl())) return;
     const r = await api("/api/recording", { start: true, label: $("collect-label").value });
     if (r.ok) notify("ok", r.body.message);
   });
   $("rec-stop").addEventListener("click", async () => {
+    if (!(await ensureControl())) return;
     const r = await api("/api/recording", { start: false });
     if (r.ok) notify("ok", r.body.message);
   });
   $("reset").addEventListener("click", async () => {
     const raw = $("reset-seed").value.trim();
     const body = raw === "" ? {} : { world_seed: Number(raw) };
+    if (!(await ensureControl())) return;
     const r = await api("/api/reset", body);
     if (r.ok) notify("ok", r.body.message);
   });
@@ -994,7 +1031,7 @@
     const wrap = $("scene-wrap");
     const old = wrap.querySelector("iframe");
     if (!port) { if (old) old.remove(); $("scene-off").hidden = false; return; }
-    const src = `${location.protocol}//${location.hostname}:${port}/`;
+    const src = "/scene/"; // through the dashboard's own entrance (token, Origin), never viser's port
     if (old && old.dataset.src === src) return;
     if (old) old.remove();
     const f = document.createElement("iframe");

@@ -23,10 +23,15 @@
   window.__replay = R;
 
   // --- requests ------------------------------------------------------------------
+  // The entrance's token is an HttpOnly cookie (set when the printed URL
+  // …/?token=… was opened): same-origin fetches send it by themselves.
+  const NEEDS_TOKEN = "this page needs the server's token: open the URL it printed (…/?token=…)";
   async function getJson(path) {
-    const r = await fetch(path);
+    const r = await fetch(path, { credentials: "same-origin" });
     let j = {};
     try { j = await r.json(); } catch (e) { j = {}; }
+    if (r.status === 401) j.detail = NEEDS_TOKEN;
+    if (r.status === 503 && r.headers.get("Retry-After")) j.detail = (j.detail || "busy") + ` (try again in ${r.headers.get("Retry-After")} s)`;
     if (!r.ok) C.notify("error", `${path.split("?")[0].replace("/api/", "")}: ${j.detail || r.statusText} (${r.status})`);
     return { ok: r.ok, status: r.status, body: j };
   }
@@ -137,6 +142,7 @@
     try { r = await fetch(url); } catch (e) { C.notify("error", `frame: ${e}`); return false; }
     if (!r.ok) {
       let j = {}; try { j = await r.json(); } catch (e) { /* */ }
+      if (r.status === 401) j.detail = NEEDS_TOKEN;
       C.notify("error", `frame: ${j.detail || r.statusText} (${r.status})`);
       return false;
     }
@@ -387,7 +393,12 @@
     const url = `/api/replay/clip?start=${(R.log.start + a).toFixed(3)}&end=${(R.log.start + b).toFixed(3)}&format=${fmtSel}&client=${CLIENT}`;
     C.notify("info", `rendering the ${fmtSel.toUpperCase()} clip ${fmt(a, 1)}–${fmt(b, 1)} s…`);
     const r = await fetch(url);
-    if (!r.ok) { let j = {}; try { j = await r.json(); } catch (e) { /* */ } C.notify("error", `clip: ${j.detail || r.status}`); return; }
+    if (!r.ok) {
+      let j = {}; try { j = await r.json(); } catch (e) { /* */ }
+      if (r.status === 401) j.detail = NEEDS_TOKEN;
+      C.notify("error", `clip: ${j.detail || r.status}`); // 503: other exports are running or waiting
+      return;
+    }
     const blob = await r.blob();
     const link = document.createElement("a");
     link.href = URL.createObjectURL(blob);

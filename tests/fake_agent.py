@@ -85,9 +85,10 @@ def free_port() -> int:
 
 
 @contextmanager
-def running_dashboard(endpoint: str, *, wait_camera: bool = True, **kw: Any) -> Iterator[tuple[str, Any]]:
+def running_dashboard(endpoint: str, *, wait_camera: bool = True, bind: str = "127.0.0.1", **kw: Any) -> Iterator[tuple[str, Any]]:
     """The real app under a real uvicorn on a free 127.0.0.1 port, in a thread.
-    Yields (base URL, app) once it serves (and, by default, knows the camera)."""
+    Yields (base URL, app) once it serves (and, by default, knows the camera).
+    ``bind="0.0.0.0"``: the "beyond loopback" server (clients still use 127.0.0.1)."""
     import httpx
     import uvicorn
 
@@ -95,15 +96,17 @@ def running_dashboard(endpoint: str, *, wait_camera: bool = True, **kw: Any) -> 
 
     app = create_app(connect=endpoint, **kw)
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=1 << 20))
+    server = uvicorn.Server(uvicorn.Config(app, host=bind, port=port, log_level="warning", ws_max_size=1 << 20))
     thread = threading.Thread(target=server.run, name="dashboard-under-test", daemon=True)
     thread.start()
     base = f"http://127.0.0.1:{port}"
     try:
         assert wait_for(lambda: server.started, 20), "the dashboard did not start"
         if wait_camera:
+            auth = {"Authorization": f"Bearer {kw['token']}"} if kw.get("token") else {}
+
             def ready() -> bool:
-                state = httpx.get(base + "/api/state", timeout=2).json()
+                state = httpx.get(base + "/api/state", timeout=2, headers=auth).json()
                 return state["camera"] is not None and state["has_plan"] and state["status"] is not None
             assert wait_for(ready, 10, 0.1), "the dashboard got no camera, plan or status from the agent"
         yield base, app

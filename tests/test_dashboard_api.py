@@ -40,6 +40,15 @@ def env(stack):
     agent.clear()
 
 
+def take(http, headers=A) -> dict:
+    """Take control: the headers that carry the capability from now on."""
+    r = http.post("/api/control/take", json={}, headers=headers)
+    assert r.status_code == 200, r.text
+    cap = r.json()["capability"]
+    assert isinstance(cap, str) and len(cap) >= 32
+    return {**headers, "X-Control": cap}
+
+
 def post(http, path, body=None, headers=A, raw=None):
     if raw is not None:
         return http.post(path, content=raw, headers={**headers, "Content-Type": "application/json"})
@@ -71,10 +80,9 @@ BAD = [
 @pytest.mark.parametrize("path,body,words", BAD, ids=[f"{p}:{i}" for i, (p, _, _) in enumerate(BAD)])
 def test_bad_requests_get_4xx_with_a_message_and_reach_nothing(env, path, body, words):
     agent, http, app = env
-    if path == "/api/teleop":
-        assert post(http, "/api/control/take").status_code == 200
-        agent.received.requests.clear()
-    r = post(http, path, body)
+    held = take(http)
+    agent.received.requests.clear()
+    r = post(http, path, body, headers=held)
     assert 400 <= r.status_code < 500, r.text
     detail = r.json()["detail"]
     assert isinstance(detail, str) and words.lower() in detail.lower(), detail
@@ -86,7 +94,7 @@ def test_bad_requests_get_4xx_with_a_message_and_reach_nothing(env, path, body, 
 @pytest.mark.parametrize("raw", [b'{"x": NaN, "y": 0}', b'{"x": Infinity, "y": 0}', b'{"x": 1, "y": -Infinity}', b"not json"])
 def test_non_finite_json_numbers_are_refused(env, raw):
     agent, http, _ = env
-    r = post(http, "/api/goal", raw=raw)
+    r = post(http, "/api/goal", raw=raw, headers=take(http))
     assert r.status_code == 422
     assert r.json()["detail"]
     time.sleep(0.1)
@@ -95,12 +103,13 @@ def test_non_finite_json_numbers_are_refused(env, raw):
 
 def test_typed_goals_in_odom_and_base_link(env):
     agent, http, _ = env
-    r = post(http, "/api/goal", {"x": 4.0, "y": -1.5})
+    H = take(http)
+    r = post(http, "/api/goal", {"x": 4.0, "y": -1.5}, headers=H)
     assert r.status_code == 200, r.text
     (goal,) = agent.wait_request("srv/goal")
     assert goal.header.frame_id == "odom"
     assert (goal.point.x, goal.point.y) == pytest.approx((4.0, -1.5))
-    r = post(http, "/api/goal", {"x": 2.0, "y": 0.5, "frame": "base_link"})
+    r = post(http, "/api/goal", {"x": 2.0, "y": 0.5, "frame": "base_link"}, headers=H)
     assert r.status_code == 200, r.text
     goal = agent.wait_request("srv/goal", 2)[-1]
     expected = agent.odom_from_base(np.array([2.0, 0.5, 0.0]))
@@ -111,7 +120,7 @@ def test_typed_goals_in_odom_and_base_link(env):
 def test_a_pixel_goal_is_the_point_the_depth_image_gives(env):
     agent, http, _ = env
     u, v = 200.0, 140.0
-    r = post(http, "/api/goal", {"u": u, "v": v})
+    r = post(http, "/api/goal", {"u": u, "v": v}, headers=take(http))
     assert r.status_code == 200, r.text
     (goal,) = agent.wait_request("srv/goal")
     _, points = ground_depth(agent.camera)
@@ -123,11 +132,12 @@ def test_a_pixel_goal_is_the_point_the_depth_image_gives(env):
 
 def test_agent_refusals_pass_through_as_409(env):
     agent, http, _ = env
-    r = post(http, "/api/goal", {"x": 500.0, "y": 0.0})
+    H = take(http)
+    r = post(http, "/api/goal", {"x": 500.0, "y": 0.0}, headers=H)
     assert r.status_code == 409
     assert "limit is 50 m" in r.json()["detail"]
     agent.refuse["srv/reset"] = "the simulator is busy"
-    r = post(http, "/api/reset", {"world_seed": 7})
+    r = post(http, "/api/reset", {"world_seed": 7}, headers=H)
     assert r.status_code == 409 and r.json()["detail"] == "the simulator is busy"
 
 
@@ -137,75 +147,81 @@ def test_no_agent_is_503():
         r = httpx.post(base + "/api/estop", json={}, headers=A, timeout=5)
         assert r.status_code == 503
         assert "no reply from agent" in r.json()["detail"]
-        r = httpx.post(base + "/api/goal", json={"u": 10, "v": 10}, headers=A, timeout=5)
-        assert r.status_code == 503 and "camera" in r.json()["detail"]
+        r = httpx.post(base + "/api/control/take", json={}, headers=A, timeout=5)
+        assert r.status_code == 503 and "no reply from agent" in r.json()["detail"]
 
 
 def test_one_browser_holds_control(env):
-    agent, http, _ = env
+    agent, http, app = env
     assert post(http, "/api/teleop", {"seq": 1, "speed": 1.0, "steering": 0.0}).status_code == 409  # nobody holds
-    r = post(http, "/api/control/take")
-    assert r.status_code == 200, r.text
+    HA = take(http)
     (mode,) = agent.wait_request("srv/set_mode")
-    assert (mode.mode, mode.client) == ("teleop", "browserA1")
+    assert (mode.mode, mode.client) == ("teleop", app.state.wire_client)  # the agent sees the dashboard, not a browser
     r = post(http, "/api/control/take", headers=B)
     assert r.status_code == 409 and "held by another browser" in r.json()["detail"]
     r = post(http, "/api/teleop", {"seq": 2, "speed": 1.0, "steering": 0.1}, headers=B)
     assert r.status_code == 409
-    r = post(http, "/api/teleop", {"seq": 3, "speed": 1.0, "steering": 0.1})
+    r = post(http, "/api/teleop", {"seq": 3, "speed": 1.0, "steering": 0.1}, headers=HA)
     assert r.status_code == 200
-    r = post(http, "/api/teleop", {"seq": 3, "speed": 1.0, "steering": 0.1})
+    r = post(http, "/api/teleop", {"seq": 3, "speed": 1.0, "steering": 0.1}, headers=HA)
     assert r.status_code == 409 and "stale" in r.json()["detail"]
     assert wait_for(lambda: any(t.drive.speed == pytest.approx(1.0) for t in agent.teleops()))
-    assert {t.client for t in agent.teleops()} == {"browserA1"}
+    assert {t.client for t in agent.teleops()} == {app.state.wire_client}
     assert post(http, "/api/control/release", headers=B).status_code == 409
-    assert post(http, "/api/control/release").status_code == 200
+    assert post(http, "/api/control/release", headers=HA).status_code == 200
     assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0)  # release sends a zero
-    assert post(http, "/api/control/take", headers=B).status_code == 200
-    assert post(http, "/api/teleop", {"seq": 1, "speed": 0.5, "steering": 0.0}, headers={"X-Client-Id": "bad id!"}).status_code == 400
+    HB = take(http, B)
+    assert post(http, "/api/teleop", {"seq": 1, "speed": 0.5, "steering": 0.0}, headers=HB).status_code == 200
+    assert post(http, "/api/teleop", {"seq": 2, "speed": 0.5, "steering": 0.0}, headers={"X-Client-Id": "bad id!"}).status_code == 400
 
 
-def test_estop_frees_control_and_sends_a_zero_first(env):
+def test_estop_keeps_control_with_its_holder_and_sends_a_zero_first(env):
     agent, http, _ = env
-    assert post(http, "/api/control/take").status_code == 200
-    assert post(http, "/api/teleop", {"seq": 10, "speed": 1.2, "steering": 0.0}).status_code == 200
-    r = post(http, "/api/estop")
+    H = take(http)
+    assert post(http, "/api/teleop", {"seq": 10, "speed": 1.2, "steering": 0.0}, headers=H).status_code == 200
+    r = post(http, "/api/estop", headers=B)  # any browser may press it
     assert r.status_code == 200 and r.json()["message"] == "e-stop engaged"
     agent.wait_request("srv/estop")
     assert agent.teleops()[-1].drive.speed == 0.0
     assert agent.mode == "estop"
-    assert post(http, "/api/teleop", {"seq": 11, "speed": 1.2, "steering": 0.0}).status_code == 409
-    r = post(http, "/api/mode", {"mode": "navigate"})
+    r = post(http, "/api/teleop", {"seq": 11, "speed": 1.2, "steering": 0.0}, headers=H)
     assert r.status_code == 409 and "release" in r.json()["detail"]
-    assert post(http, "/api/release").status_code == 200
+    r = post(http, "/api/mode", {"mode": "navigate"}, headers=H)
+    assert r.status_code == 409 and "release" in r.json()["detail"]
+    assert post(http, "/api/release", headers=B).status_code == 409  # only the holder releases it
+    assert agent.mode == "estop"
+    assert post(http, "/api/release", headers=H).status_code == 200
     assert agent.mode == "idle"
 
 
 def test_collection_starts_and_stops_collect_mode(env):
     agent, http, _ = env
-    r = post(http, "/api/collection", {"start": True})
+    H = take(http)
+    agent.received.requests.clear()
+    r = post(http, "/api/collection", {"start": True}, headers=H)
     assert r.status_code == 200, r.text
     assert agent.mode == "collect" and agent.recording  # collect mode records its own episodes
     (mode,) = agent.requests("srv/set_mode")
     assert mode.mode == "collect"
-    r = post(http, "/api/recording", {"start": True})
+    r = post(http, "/api/recording", {"start": True}, headers=H)
     assert r.status_code == 409 and "records its own episodes" in r.json()["detail"]
-    r = post(http, "/api/collection", {"start": False})
+    r = post(http, "/api/collection", {"start": False}, headers=H)
     assert r.status_code == 200, r.text
     assert agent.mode == "idle" and not agent.recording
     assert agent.episodes >= 1
     agent.refuse["srv/set_mode"] = "collect needs a record directory"
-    r = post(http, "/api/collection", {"start": True})
+    r = post(http, "/api/collection", {"start": True}, headers=H)
     assert r.status_code == 409 and r.json()["detail"] == "collect needs a record directory"
 
 
 def test_recording_start_and_stop(env):
     agent, http, _ = env
-    assert post(http, "/api/recording", {"start": True, "label": "by hand"}).status_code == 200
+    H = take(http)
+    assert post(http, "/api/recording", {"start": True, "label": "by hand"}, headers=H).status_code == 200
     assert agent.recording
-    r = post(http, "/api/recording", {"start": True})
+    r = post(http, "/api/recording", {"start": True}, headers=H)
     assert r.status_code == 409 and "already recording" in r.json()["detail"]
-    assert post(http, "/api/recording", {"start": False}).status_code == 200
+    assert post(http, "/api/recording", {"start": False}, headers=H).status_code == 200
     assert not agent.recording
 
 
@@ -279,7 +295,7 @@ def test_other_sites_cannot_drive(env):
     agent, http, _ = env
     r = http.post("/api/estop", json={})  # no X-Client-Id: a cross-site "simple" request looks like this
     assert r.status_code == 400
-    r = http.post("/api/release", content=b"{}", headers={**A, "Origin": "http://evil.example", "Content-Type": "text/plain"})
+    r = http.post("/api/estop", content=b"{}", headers={**A, "Origin": "http://evil.example", "Content-Type": "text/plain"})
     assert r.status_code == 403 and "cross-origin" in r.json()["detail"]
     r = http.get("/api/state", headers={"Host": "evil.example:8080"})  # DNS rebinding
     assert r.status_code == 400

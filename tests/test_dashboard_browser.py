@@ -175,14 +175,14 @@ def test_a_bad_typed_goal_shows_the_servers_message_and_changes_nothing(env):
 
 
 def test_keys_drive_and_their_release_stops(env):
-    agent, open_page, _ = env
+    agent, open_page, app = env
     page = open_page()
     page.locator("#camera").click(modifiers=["Alt"])  # focus the page without setting a goal
     page.keyboard.down("w")
     assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 3), agent.teleops()
-    (mode,) = agent.requests("srv/set_mode")
-    client = page.evaluate("__dash.client")
-    assert (mode.mode, mode.client) == ("teleop", client)  # the page took control itself
+    (mode,) = [m for m in agent.requests("srv/set_mode") if m.mode == "teleop"]  # (a closed page's idle may come late)
+    assert (mode.mode, mode.client) == ("teleop", app.state.wire_client)  # the page took control itself
+    assert page.evaluate("__dash.holds()")
     page.keyboard.down("a")
     assert wait_for(lambda: any(t.drive.speed > 0 and t.drive.steering_angle > 0 for t in agent.teleops()), 2)
     n_moving = len(agent.teleops())
@@ -195,7 +195,7 @@ def test_keys_drive_and_their_release_stops(env):
     time.sleep(1.0)  # the page repeats the zero a few times, then goes quiet
     after = agent.teleops()
     assert after[-1].drive.speed == 0.0 and after[-1].drive.steering_angle == 0.0
-    assert all(t.client == client for t in after)
+    assert all(t.client == app.state.wire_client for t in after)
     assert agent.command.speed == 0.0  # the agent obeyed the last one
     # while no key is held the page stops sending
     n = len(agent.teleops())
@@ -219,7 +219,7 @@ def test_estop_button_and_space_bar(env):
 
 
 def test_one_browser_drives_the_others_watch(env):
-    agent, open_page, _ = env
+    agent, open_page, app = env
     driver, watcher = open_page(), open_page()
     driver.click("#take")
     agent.wait_request("srv/set_mode", 1)
@@ -238,8 +238,8 @@ def test_one_browser_drives_the_others_watch(env):
     driver.context.close()
     watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('nobody')", timeout=10000)
     watcher.click("#take")
-    agent.wait_request("srv/set_mode", 2)
-    assert agent.controller == watcher.evaluate("__dash.client")
+    watcher.wait_for_function("__dash.holds()", timeout=10000)
+    assert agent.mode == "teleop" and agent.controller == app.state.wire_client
 
 
 def test_depth_toggle_shows_the_depth_image(env):
@@ -286,7 +286,7 @@ def test_gamepad_drives_its_centre_stops_and_b_is_estop(env):
     page.wait_for_function("document.getElementById('gamepad').textContent.includes('Test Pad')", timeout=10000)
     page.evaluate("__pad.axes[1] = -0.8; __pad.axes[2] = 0.5")  # left stick forward, right stick right
     assert wait_for(lambda: any(t.drive.speed > 0 and t.drive.steering_angle < 0 for t in agent.teleops()), 5), agent.teleops()
-    (mode,) = agent.requests("srv/set_mode")
+    (mode,) = [m for m in agent.requests("srv/set_mode") if m.mode == "teleop"]  # (a closed page's idle may come late)
     assert mode.mode == "teleop"
     page.evaluate("__pad.axes[1] = 0.05; __pad.axes[2] = 0")  # back to the centre (inside the dead zone)
     assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0 and agent.teleops()[-1].drive.steering_angle == 0.0, 3)

@@ -56,7 +56,11 @@ def test_demo_serves_and_stops_on_ctrl_c():
                 return False
 
         assert wait_for(ready, 30, 0.2), "the demo did not serve frames"
-        r = httpx.post(base + "/api/goal", json={"x": 3.0, "y": 0.0}, headers={"X-Client-Id": "cli-test"}, timeout=5)
+        me = {"X-Client-Id": "cli-test"}
+        r = httpx.post(base + "/api/control/take", json={}, headers=me, timeout=5)
+        assert r.status_code == 200, r.text
+        me["X-Control"] = r.json()["capability"]
+        r = httpx.post(base + "/api/goal", json={"x": 3.0, "y": 0.0}, headers=me, timeout=5)
         assert r.status_code == 200, r.text
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)

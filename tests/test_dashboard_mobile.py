@@ -216,9 +216,8 @@ def test_a_finger_on_the_stick_drives_a_second_changes_nothing_and_lifting_stops
     fingers.down(1, cx, cy)
     fingers.move(1, cx, cy - 0.4 * box["height"])  # up = forward
     assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 5), agent.teleops()
-    client = page.evaluate("__dash.client")
-    (mode,) = agent.requests("srv/set_mode")
-    assert (mode.mode, mode.client) == ("teleop", client)  # the touch took control
+    (mode,) = [m for m in agent.requests("srv/set_mode") if m.mode == "teleop"]  # (a closed page's idle may come late)
+    assert mode.mode == "teleop" and mode.client.startswith("dash-") and page.evaluate("__dash.holds()")  # the touch took control
     # a second finger on the stick, dragged to the right and lifted, neither steers nor stops
     fingers.down(2, cx + 0.4 * box["width"], cy)
     fingers.move(2, cx + 0.45 * box["width"], cy + 0.3 * box["height"])

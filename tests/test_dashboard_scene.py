@@ -1,5 +1,5 @@
 """The 3D scene (viser on 127.0.0.1): built from the live state, served from the
-viser package itself, embedded in the page, a shift-click goal reaches the agent,
+viser package itself, embedded in the page, a shift-click proposes a goal to the pages,
 and on a phone viser's own panel leaves the view clear."""
 
 from __future__ import annotations
@@ -47,19 +47,31 @@ def test_the_scene_follows_the_live_state(stack):
     assert page.status_code == 200 and "<html" in page.text.lower()
 
 
-def test_a_shift_click_in_the_scene_sets_a_goal(stack):
+def test_a_shift_click_in_the_scene_proposes_a_goal_to_the_pages(stack):
+    """The click reaches no agent by itself: every page is told, and only the
+    browser holding control can send it (tests/test_dashboard_security.py)."""
+    import json
+
+    from websockets.sync.client import connect
+
     agent, base, app = stack
     agent.clear()
     scene = app.state.scene
-    # a ray from above, down onto the ground at (4, 3)
-    scene._clicked(np.array([4.0, 3.0, 10.0]), np.array([0.0, 0.0, -1.0]))
-    (goal,) = agent.wait_request("srv/goal")
-    assert goal.header.frame_id == "odom"
-    assert (goal.point.x, goal.point.y, goal.point.z) == pytest.approx((4.0, 3.0, 0.0), abs=1e-6)
-    # a ray into the sky sets nothing
+    with connect(base.replace("http", "ws") + "/ws?client=scenewatch1", open_timeout=5, max_size=1 << 22) as ws:
+        assert wait_for(lambda: any(s.client == "scenewatch1" for s in app.state.hub.slots), 5)
+        # a ray from above, down onto the ground at (4, 3)
+        scene._clicked(np.array([4.0, 3.0, 10.0]), np.array([0.0, 0.0, -1.0]))
+        proposal, deadline = None, time.monotonic() + 10
+        while proposal is None and time.monotonic() < deadline:
+            m = ws.recv(timeout=5)
+            if isinstance(m, str) and json.loads(m)["type"] == "scene_goal":
+                proposal = json.loads(m)
+    assert proposal is not None and proposal["frame"] == "odom"
+    assert (proposal["x"], proposal["y"], proposal["z"]) == pytest.approx((4.0, 3.0, 0.0), abs=1e-3)
+    # a ray into the sky proposes nothing; nothing reached the agent
     scene._clicked(np.array([4.0, 3.0, 10.0]), np.array([0.0, 0.0, 1.0]))
     time.sleep(0.3)
-    assert len(agent.requests("srv/goal")) == 1
+    assert agent.requests("srv/goal") == []
 
 
 @pytest.mark.browser
@@ -71,7 +83,7 @@ def test_the_page_embeds_the_scene(stack):
         page.goto(base + "/")
         page.wait_for_selector("#scene-wrap iframe", timeout=5000)
         src = page.get_attribute("#scene-wrap iframe", "src")
-        assert src == f"http://127.0.0.1:{scene.port}/"
+        assert src == "/scene/"  # through the dashboard's entrance, not viser's port
         assert wait_for(lambda: (page.wait_for_timeout(100) or True) and len(scene.server.get_clients()) >= 1, 15)
 
         # the viewer looks at the robot from behind and above (viser moves
@@ -128,8 +140,8 @@ def test_on_a_phone_the_scene_panel_leaves_the_view_clear_and_its_controls_open_
         page.goto(base + "/")
         iframe = page.locator("#scene-wrap iframe")
         iframe.scroll_into_view_if_needed(timeout=10000)
-        assert wait_for(lambda: any(f.url.startswith(f"http://127.0.0.1:{app.state.scene.port}/") for f in page.frames), 10)
-        scene_frame = next(f for f in page.frames if f.url.startswith(f"http://127.0.0.1:{app.state.scene.port}/"))
+        assert wait_for(lambda: any(f.url.startswith(f"{base}/scene/") for f in page.frames), 10)
+        scene_frame = next(f for f in page.frames if f.url.startswith(f"{base}/scene/"))
 
         def boxes() -> dict:
             return scene_frame.evaluate(VISER_BOXES_JS, [SCENE_FOLDER, "Follow robot"])

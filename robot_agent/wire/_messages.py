@@ -104,7 +104,11 @@ def color_message(frame: CameraFrame, *, frame_id: str, quality: int = 90) -> An
 
 def decode_color(message: Any) -> np.ndarray:
     """(H, W, 3) uint8 RGB from a jpeg or png CompressedImage."""
-    bgr = cv2.imdecode(np.asarray(message.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    data = np.asarray(message.data, dtype=np.uint8)
+    try:
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    except cv2.error:
+        bgr = None
     if bgr is None:
         raise ValueError(f"could not decode a {message.format!r} CompressedImage")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -173,6 +177,10 @@ def camera_model_from_info(info: Any, tf: Any) -> CameraModel:
     """Rebuild the CameraModel from a CameraInfo and the tf_static that places it."""
     from planner.geometry import quat_to_matrix
 
+    if not len(tf.transforms):
+        raise ValueError("tf_static holds no transform: the camera cannot be placed")
+    if len(info.k) != 9:
+        raise ValueError(f"CameraInfo.k has {len(info.k)} values, not 9")
     tr = tf.transforms[0].transform
     T = np.eye(4)
     T[:3, :3] = quat_to_matrix(np.array([tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w]))
