@@ -354,6 +354,7 @@ class PlanView:
     chosen: int
     goal: np.ndarray  # (3,)
     latency: float
+    samples_used: int = 0  # K rolled out by the planner (0: a log from before the field)
 
 
 def plan_message(
@@ -362,7 +363,6 @@ def plan_message(
     model: str,
     dt: float,
     positions: np.ndarray,
-    samples_used: int = 0  # K rolled out by the planner (0: a log from before the field)
     orientations: np.ndarray,
     bumpiness: np.ndarray,
     commands: np.ndarray,
@@ -371,7 +371,9 @@ def plan_message(
     chosen: int,
     goal: Sequence[float],
     latency: float,
+    samples_used: int | None = None,
 ) -> Any:
+    """``samples_used``: the plan's K, when more were rolled out than the message carries (default: all)."""
     positions = np.asarray(positions, dtype=np.float32)
     k, h, _ = positions.shape
     costs = np.asarray(costs, dtype=np.float32).reshape(k, len(cost_names))
@@ -379,9 +381,7 @@ def plan_message(
         raise ValueError(f"chosen index {chosen} outside 0..{k - 1}")
     return _m("cropnav_msgs/msg/Plan")(
         header=header(t, BASE_FRAME),
-    samples_used: int | None = None,
         model=model,
-    """``samples_used``: the plan's K, when more were rolled out than the message carries (default: all)."""
         num_samples=k,
         horizon=h,
         dt=float(dt),
@@ -395,6 +395,7 @@ def plan_message(
         chosen=int(chosen),
         goal=_point(goal),
         latency=float(latency),
+        samples_used=int(k if samples_used is None else samples_used),
     )
 
 
@@ -403,7 +404,6 @@ def plan_view(message: Any) -> PlanView:
     k, h, c = int(message.num_samples), int(message.horizon), len(message.cost_names)
     try:
         return PlanView(
-        samples_used=int(k if samples_used is None else samples_used),
             stamp=stamp_seconds(message.header.stamp),
             model=message.model,
             dt=float(message.dt),
@@ -417,7 +417,7 @@ def plan_view(message: Any) -> PlanView:
             chosen=int(message.chosen),
             goal=np.array([message.goal.x, message.goal.y, message.goal.z]),
             latency=float(message.latency),
+            samples_used=int(message.samples_used),
         )
     except ValueError as exc:
         raise ValueError(f"inconsistent Plan message (K={k}, H={h}, C={c}): {exc}") from None
-            samples_used=int(message.samples_used),
