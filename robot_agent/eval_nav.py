@@ -316,8 +316,9 @@ def _planner_for(name: str, opts: dict, sim: Any):
     from .navigation import NavigationConfig, NavigationPlanner, load_dynamics_model
     from .oracle import OraclePlanner
 
+    # fixed K (no anytime budget): a benchmark's plans must not depend on the machine's load
     cfg = NavigationConfig(sampler=opts["sampler"], weights=CostWeights.parse(opts["cost_weights"]),
-                           seed=int(opts["sampler_seed"]))
+                           seed=int(opts["sampler_seed"]), budget_share=None)
     if name == "oracle":
         cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["oracle_samples"]))
         key = ("oracle", id(sim))

@@ -137,6 +137,8 @@ class OraclePlanner(NavigationPlanner):
         if config is None:
             config = NavigationConfig()
             config.samples = dataclasses.replace(config.samples, num_samples=ORACLE_SAMPLES)
+        # the upper bound always simulates all K samples: no anytime budget (its plans take seconds)
+        config = dataclasses.replace(config, budget_share=None)
         self.driver = driver
         super().__init__(SimRollout(driver, dt=config.samples.dt, termination_bump=termination_bump,
                                     nthread=nthread), config=config, name="oracle")
