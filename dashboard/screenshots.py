@@ -125,7 +125,7 @@ def _sim_shots(args, out: Path) -> None:
             except Exception:  # noqa: BLE001
                 pass
             time.sleep(0.5)
-        H = {"X-Client-Id": "screenshots"}
+        H = _take_control(httpx.Client(base_url=base, timeout=10))
         httpx.post(base + "/api/goal", json={"x": 12.0, "y": 0.0}, headers=H, timeout=10).raise_for_status()
         httpx.post(base + "/api/mode", json={"mode": "navigate"}, headers=H, timeout=10).raise_for_status()
         time.sleep(3.0)
@@ -149,6 +149,15 @@ def _sim_shots(args, out: Path) -> None:
         thread.join(10)
         proc.terminate()
         proc.wait(15)
+
+
+def _take_control(http, held: dict | None = None) -> dict:
+    """Headers that carry a controller's capability (only the holder may set goals, modes, recording);
+    ``held``: the headers of an earlier take, to take it afresh (control lapses when its holder is quiet)."""
+    head = {"X-Client-Id": "screenshots"}
+    r = http.post("/api/control/take", json={}, headers=held or head)
+    r.raise_for_status()
+    return {**head, "X-Control": r.json()["capability"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.05)
         time.sleep(1.5)
         http = httpx.Client(base_url=base, timeout=5)
-        H = {"X-Client-Id": "screenshots"}
+        H = _take_control(http)
         http.post("/api/recording", json={"start": True, "label": "screenshot"}, headers=H)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
@@ -196,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             page.goto(base + "/")
             page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan", timeout=15000)
             page.wait_for_timeout(3000)  # the 3D scene loads, plots fill
+            H = _take_control(http, H)
             http.post("/api/goal", json={"x": 30.0, "y": -0.5}, headers=H).raise_for_status()
             http.post("/api/mode", json={"mode": "navigate"}, headers=H).raise_for_status()
             page.wait_for_timeout(4000)  # a path behind the robot
