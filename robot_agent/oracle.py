@@ -46,7 +46,7 @@ from planner.models.common import Prediction
 from .modes import Observation
 from .navigation import NavigationConfig, NavigationPlanner
 
-__all__ = ["SimRollout", "OraclePlanner", "ORACLE_SAMPLES"]
+__all__ = ["SimRollout", "OraclePlanner", "ORACLE_SAMPLES", "rolling_start"]
 
 ORACLE_SAMPLES = 256
 
@@ -152,13 +152,26 @@ class OraclePlanner(NavigationPlanner):
         return None, np.zeros(8, np.float32)
 
 
+def rolling_start(driver: Any, *, goal_along: float, speed: float = 1.0, seconds: float = 1.0):
+    """Drive ``seconds`` at ``speed`` straight on, then return a function that gives the
+    planner's :class:`Observation` of that moment (goal ``goal_along`` m along the course)."""
+    from .driver import Command, VioPose
+
+    driver.send(Command(speed=speed, steering=0.0))
+    readings = driver.advance(seconds, camera=False)
+    pose = [r for r in readings if isinstance(r, VioPose)][-1]
+    imu = tuple(r for r in readings if hasattr(r, "linear_acceleration"))
+    goal = np.array([*driver.course.point_along(goal_along), 0.0])
+    return lambda: Observation(stamp=driver.time, frame=None, pose=pose, imu=imu, goal=goal,
+                               last_command=driver.command, limits=driver.limits, camera=driver.camera)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``cropnav bench oracle``: wall time of one oracle plan per K, on a test-family world."""
     import statistics
 
     from planner.cli_args import ArgumentParser, nonnegative_int, positive_int
 
-    from .driver import Command, VioPose
     from .sim import SimDriver, TerminationParams
     from .sim.course import FAMILIES
 
@@ -171,21 +184,15 @@ def main(argv: list[str] | None = None) -> int:
     drv = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES["test"],
                     termination_params=TerminationParams.paper())
     try:
-        drv.send(Command(speed=1.0, steering=0.0))
-        readings = drv.advance(1.0, camera=False)
-        pose = [r for r in readings if isinstance(r, VioPose)][-1]
-        imu = tuple(r for r in readings if hasattr(r, "linear_acceleration"))
-        goal = np.array([*drv.course.point_along(25.0), 0.0])
+        observe = rolling_start(drv, goal_along=25.0)
         print(f"oracle plan, H = 10 x 0.3 s of physics per sample, {args.nthread} rollout thread(s), world {args.world_seed}")
         for k in args.ks:
             cfg = NavigationConfig(samples=dataclasses.replace(NavigationConfig().samples, num_samples=k))
             oracle = OraclePlanner(drv, config=cfg, nthread=args.nthread)
             times = []
             for _ in range(args.repeats):
-                obs = Observation(stamp=drv.time, frame=None, pose=pose, imu=imu, goal=goal,
-                                  last_command=drv.command, limits=drv.limits, camera=drv.camera)
                 t = time.perf_counter()
-                oracle.plan(obs)
+                oracle.plan(observe())
                 times.append(time.perf_counter() - t)
             print(f"K = {k:5d}: {statistics.median(times):7.2f} s per plan (median of {len(times)}), "
                   f"{statistics.median(times) / k * 1e3:.1f} ms per sample")

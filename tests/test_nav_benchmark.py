@@ -161,28 +161,20 @@ def test_the_oracle_with_more_samples_finds_cheaper_plans():
     the best of 256 samples costs less than the best of 32 (three draws each)."""
     from planner.sampler import SamplerConfig
 
-    from robot_agent.driver import VioPose
-    from robot_agent.modes import Observation
     from robot_agent.navigation import NavigationConfig
-    from robot_agent.oracle import OraclePlanner
+    from robot_agent.oracle import OraclePlanner, rolling_start
 
     drv = SimDriver(world_seed=4002, render=False, course_params=FAMILIES["test"],
                     termination_params=TerminationParams.paper())
     try:
-        drv.send(Command(speed=1.0, steering=0.0))
-        readings = drv.advance(1.0, camera=False)
-        pose = [r for r in readings if isinstance(r, VioPose)][-1]
-        imu = tuple(r for r in readings if hasattr(r, "linear_acceleration"))
-        goal = np.array([*drv.course.point_along(12.0), 0.0])
+        observe = rolling_start(drv, goal_along=12.0)
         best = {}
         for K, seeds in ((32, (0, 1, 2)), (256, (0,))):
             costs = []
             for seed in seeds:
                 cfg = NavigationConfig(samples=SamplerConfig(num_samples=K), sampler="random", seed=seed)
                 oracle = OraclePlanner(drv, config=cfg)
-                obs = Observation(stamp=drv.time, frame=None, pose=pose, imu=imu, goal=goal,
-                                  last_command=drv.command, limits=drv.limits, camera=drv.camera)
-                oracle.plan(obs)
+                oracle.plan(observe())
                 out = oracle.last
                 costs.append(float(out.total[out.chosen]))
             best[K] = costs

@@ -35,6 +35,7 @@ import mujoco
 import mujoco.rollout as mjr
 import numpy as np
 
+from planner.geometry import quats_to_matrices
 from robot_agent.driver import Termination
 from robot_agent.sim import car as carmod
 from robot_agent.sim.driver import _RR, _VISC, CAMERA_EVERY, IMU_EVERY, STEPS_PER_SECOND, SimDriver
@@ -101,13 +102,8 @@ def _ackermann(p: carmod.CarParams, steering: np.ndarray, speed: np.ndarray) -> 
 
 
 def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    """(K, 4) w, x, y, z -> (K, 3, 3)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
+    """(K, 4) MuJoCo quaternions (w, x, y, z) -> (K, 3, 3)."""
+    return quats_to_matrices(q[:, [1, 2, 3, 0]])
 
 
 class BatchRollout:
