@@ -615,7 +615,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in planners:
                 if (name, float(d), args.world_seed + i) not in finished:
                     per_seed[args.world_seed + i].append((name, float(d), i))
-    tasks = [(seed, jobs, opts) for seed, jobs in sorted(per_seed.items())]
+    if args.jobs <= 1:  # one process: one world at a time keeps its simulator
+        tasks = [(seed, jobs, opts) for seed, jobs in sorted(per_seed.items())]
+    else:  # a pool: one trial per task, so the journal gains every trial as it ends (nothing lost to a stop)
+        tasks = [(seed, [job], opts) for seed, jobs in sorted(per_seed.items()) for job in jobs]
     total = sum(len(j) for _, j, _ in tasks)
     rows: list[dict] = [r for r in done if r["planner"] in planners]
     if rows:
