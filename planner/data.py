@@ -37,6 +37,7 @@ import os
 import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -208,7 +209,7 @@ class ShardWriter:
         self.w, self.h, self.H = int(image_width), int(image_height), int(horizon)
         self.S = len(state_names)
         self.shard_size = int(shard_size)
-        self.index = {
+        self.index: dict[str, Any] = {
             "format": FORMAT,
             "version": VERSION,
             "image_width": self.w,
@@ -242,7 +243,7 @@ class ShardWriter:
             raise ValueError(
                 f"image must be {self.h}x{self.w} (rgb {rgb.shape}, depth {depth.shape}); resize with resize_rgbd"
             )
-        rec = {
+        rec: dict[str, Any] = {
             "rgb": rgb,
             "depth_mm": depth,
             "state": np.asarray(sample["state"], np.float32).reshape(self.S),
@@ -329,7 +330,7 @@ class ShardDataset(torch.utils.data.Dataset):
             raise IndexError("indices out of range")
         self.normalization = normalization or self.default_normalization()
         self._maps: dict[int, dict[str, np.ndarray]] = {}
-        self._pid = None
+        self._pid: int | None = None
 
     @property
     def camera(self) -> CameraModel:

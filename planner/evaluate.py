@@ -30,12 +30,16 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
+
+if TYPE_CHECKING:
+    from planner.models import DynamicsModel
 
 __all__ = ["PAPER_ORDER", "DISPLAY", "run_split", "predict", "split_metrics", "evaluate_models", "plan_times",
            "markdown_table1", "markdown_plan_times", "main"]
@@ -159,7 +163,7 @@ def evaluate_models(data_dir: str | Path, model_paths: Sequence[str | Path], *, 
             raise ValueError(f"{path} takes {model.config.image_width}x{model.config.image_height} images, "
                              f"{data_dir} holds {w}x{h}")
         split, split_info = run_split(data, path.parent)
-        rec = {"model": model.name, "file": str(path), "split": split_info, "metrics": {}, "seconds": {}}
+        rec: dict[str, Any] = {"model": model.name, "file": str(path), "split": split_info, "metrics": {}, "seconds": {}}
         for s in splits:
             idx = _cap(split[s], max_samples.get(s), split_info["seed"])
             t0 = time.perf_counter()
@@ -181,7 +185,7 @@ def aggregate(records: Sequence[dict]) -> dict[str, dict]:
         kinds.setdefault(r["model"], []).append(r)
     out = {}
     for name, rs in kinds.items():
-        agg = {"runs": len(rs), "files": [r["file"] for r in rs], "splits": {}}
+        agg: dict[str, Any] = {"runs": len(rs), "files": [r["file"] for r in rs], "splits": {}}
         for s in SPLITS:
             vals = [r["metrics"][s] for r in rs if s in r["metrics"]]
             if not vals:
@@ -244,7 +248,7 @@ def markdown_table1(agg: dict[str, dict], *, metrics: Sequence[str] = ("pos", "o
 # --- plan time -------------------------------------------------------------------
 
 
-def plan_times(models: dict[str, object], *, ks: Sequence[int] = (256, 1024), repeats: int = 5,
+def plan_times(models: Mapping[str, DynamicsModel], *, ks: Sequence[int] = (256, 1024), repeats: int = 5,
                threads: int | None = 2) -> dict:
     """Median (and min) time per plan for each model and K; image-domain / feature-map ratio."""
     from planner.bench_plan import time_plan
@@ -337,7 +341,7 @@ def offline_main(args: argparse.Namespace) -> int:
              markdown_table1(agg, metrics=("traj", "fde"))]
     result = {"records": records, "aggregate": agg}
     if args.ks:
-        one = {}
+        one: dict[str, str] = {}
         for r in records:  # one file per kind: timing does not depend on the weights
             one.setdefault(r["model"], r["file"])
         models = {n: load_model(f, map_location=args.device) for n, f in one.items()}

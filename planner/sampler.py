@@ -26,6 +26,7 @@ same samples.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import torch
 
@@ -75,7 +76,7 @@ class SamplerConfig:
     def within(self, *, max_speed: float | None = None, min_speed: float | None = None,
                max_steering: float | None = None) -> SamplerConfig:
         """This config narrowed to actuator limits (never widened)."""
-        kw = {}
+        kw: dict[str, Any] = {}
         if max_speed is not None:
             kw["max_speed"] = min(self.max_speed, float(max_speed))
         if min_speed is not None:

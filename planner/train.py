@@ -35,6 +35,7 @@ import random
 import shutil
 import sys
 import time
+from typing import cast
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -88,6 +89,7 @@ def eq1_loss(pred, batch: Mapping[str, torch.Tensor], *, model: DynamicsModel, a
         "ori": ((pred.dr - batch["dr"]) ** 2).mean(),
         "bump": ((pred.bump - batch["bump"]) ** 2).mean(),
     }
+    scale: dict[str, torch.Tensor | float]
     if normalise:
         scale = {
             "pos": (model.dp_std**2).mean(),
@@ -137,7 +139,7 @@ def _rng_state() -> dict:
         "torch": torch.get_rng_state(),
         "python": random.getstate(),
     }
-    _, keys, pos, has_gauss, cached = np.random.get_state()
+    _, keys, pos, has_gauss, cached = cast(tuple[str, np.ndarray, int, int, float], np.random.get_state())
     st["numpy"] = {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
                    "has_gauss": int(has_gauss), "cached": float(cached)}
     if torch.cuda.is_available():
@@ -290,7 +292,7 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
         train_time = time.perf_counter() - t0
         val = evaluate(model, val_set, batch_size=config.batch_size, device=device, alpha=config.alpha,
                        normalise=config.normalise_loss, num_workers=config.num_workers) if len(val_set) else {}
-        row = {"epoch": epoch + 1}
+        row: dict[str, float] = {"epoch": epoch + 1}
         row.update({f"train_{k}": v / max(n, 1) for k, v in sums.items()})
         row.update({f"val_{k}": val.get(k, math.nan) for k in ("loss", *EVENTS, "traj")})
         row.update({"lr": optimizer.param_groups[0]["lr"], "epoch_seconds": time.perf_counter() - t0,

@@ -14,6 +14,7 @@ Training calls ``forward`` with B = N.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import torch
@@ -61,7 +62,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict):
         fields = {f.name: f for f in dataclasses.fields(cls)}
-        kw = {}
+        kw: dict[str, Any] = {}
         for k, v in d.items():
             if k not in fields:
                 continue
@@ -108,8 +109,10 @@ def mlp(sizes: list[int], *, zero_last: bool = False) -> nn.Sequential:
             layers.append(nn.ReLU())
     if zero_last:
         # Start at the label mean: a sane first rollout and a loss that starts near 1.
-        nn.init.zeros_(layers[-1].weight)
-        nn.init.zeros_(layers[-1].bias)
+        last = layers[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
     return nn.Sequential(*layers)
 
 
@@ -118,6 +121,19 @@ class DynamicsModel(nn.Module):
 
     name: str = "base"
     config_class = ModelConfig
+    # buffers (register_buffer), declared so that type checkers see tensors
+    K: torch.Tensor
+    T_camera_base: torch.Tensor
+    state_mean: torch.Tensor
+    state_std: torch.Tensor
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+    dp_mean: torch.Tensor
+    dp_std: torch.Tensor
+    dr_mean: torch.Tensor
+    dr_std: torch.Tensor
+    bump_mean: torch.Tensor
+    bump_std: torch.Tensor
 
     def __init__(self, *, config: ModelConfig, camera: CameraModel, normalization: Normalization | None = None):
         super().__init__()

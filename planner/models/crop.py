@@ -71,6 +71,9 @@ class CropImageConfig(_CropConfig):
 class _CropModel(DynamicsModel):
     """Two LSTM cells stepped by hand, because each step's input depends on the last output."""
 
+    config: _CropConfig
+    crop_offset: torch.Tensor
+
     def __init__(self, *, config, camera, normalization=None):
         super().__init__(config=config, camera=camera, normalization=normalization)
         c = config

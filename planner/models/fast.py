@@ -47,6 +47,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from typing import Any, cast
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -75,9 +76,13 @@ def lstm_weights(cell: nn.LSTMCell | nn.LSTM) -> tuple[torch.Tensor, torch.Tenso
     if isinstance(cell, nn.LSTM):
         if cell.num_layers != 1 or cell.bidirectional or cell.proj_size or not cell.bias:
             raise ValueError("fast rollout expects a one-layer, one-way LSTM with biases")
-        return cell.weight_ih_l0, cell.weight_hh_l0, cell.bias_ih_l0 + cell.bias_hh_l0
+        # nn.LSTM's per-layer parameters are looked up by name: typed Tensor | Module
+        w_ih, w_hh, b_ih, b_hh = (cast(torch.Tensor, getattr(cell, f"{k}_l0"))
+                                  for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+        return w_ih, w_hh, b_ih + b_hh
     if not cell.bias:
         raise ValueError("fast rollout expects LSTM cells with biases")
+    assert cell.bias_ih is not None and cell.bias_hh is not None
     return cell.weight_ih, cell.weight_hh, cell.bias_ih + cell.bias_hh
 
 
@@ -331,9 +336,10 @@ def split_rollout(fn, model, encoding: dict, actions: torch.Tensor, threads: int
         futures = [pool.submit(_in_one_thread, fn, model, encoding, a) for a in chunks[1:]]
         first = fn(model, encoding, chunks[0])
         preds = [first] + [f.result() for f in futures]
-    return Prediction(**{f.name: (None if getattr(first, f.name) is None
-                                  else torch.cat([getattr(p, f.name) for p in preds]))
-                         for f in dataclasses.fields(Prediction)})
+    joined: dict[str, Any] = {f.name: (None if getattr(first, f.name) is None
+                                       else torch.cat([getattr(p, f.name) for p in preds]))
+                              for f in dataclasses.fields(Prediction)}
+    return Prediction(**joined)
 
 
 def _stack_poses(dps: list, drs: list, Ps: list, Rs: list):
@@ -363,7 +369,12 @@ def crop_lstm_rollout(model, encoding: dict, actions: torch.Tensor) -> Predictio
     h_pos = cells.outputs(0)
     P = actions.new_zeros(n, 3)
     R = torch.eye(3, dtype=actions.dtype, device=actions.device).expand(n, 3, 3)
-    dps, drs, Ps, Rs, uvs = [], [], [], [], []
+    dps: list[torch.Tensor] = []
+    drs: list[torch.Tensor] = []
+    Ps: list[torch.Tensor] = []
+    Rs: list[torch.Tensor] = []
+    uvs: list[torch.Tensor] = []
+    c_state: torch.Tensor
     for h in range(H):
         if h == 0:
             # All n sequences start at the robot's own pose: one crop, one hidden state.
@@ -394,6 +405,7 @@ def badgr_rollout(model, encoding: dict, actions: torch.Tensor) -> Prediction:
     cells.x[:H, hid:hid + ea] = _action_embedding(model, actions)
     h0 = torch.stack([encoding[f"h_{k}"][0] for k in names])
     c0 = torch.stack([encoding[f"c_{k}"][0] for k in names])
+    c_state: torch.Tensor
     for h in range(H):
         c_state = cells.first_step(ea, h0.new_empty(0), h0, c0) if h == 0 else cells.step(h, c_state)
     w1, b1, w2, b2 = _pose_heads(model)
