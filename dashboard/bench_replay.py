@@ -233,14 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         session.wait_series()
         print(f"whole-log series (background after open): {time.perf_counter() - t1:.1f} s")
         # the same log as a killed recorder leaves it: no summary, the last chunk cut
-        from mcap.reader import make_reader
-
-        with open(path, "rb") as f:
-            summary_start = make_reader(f).get_summary() and _summary_start(path)
-        if summary_start:
+        spans = session.reader.chunk_spans if session.reader.indexed else []
+        if spans:
             cut = path.with_name(path.stem + "_truncated.mcap")
             with open(path, "rb") as src, open(cut, "wb") as dst:
-                left = summary_start - 5000
+                left = sum(spans[-1]) - 5000
                 while left > 0:
                     block = src.read(min(left, 1 << 24))
                     dst.write(block)
@@ -256,19 +253,6 @@ def main(argv: list[str] | None = None) -> int:
         if tmp is not None:
             tmp.cleanup()
     return 0
-
-
-def _summary_start(path: Path) -> int:
-    """The summary section's offset, from the footer (0 when there is none)."""
-    import struct
-
-    with open(path, "rb") as f:
-        f.seek(-8 - 29, os.SEEK_END)  # footer record (opcode, length, 20 bytes) + magic
-        footer = f.read(29)
-    if footer[0] != 0x02:
-        return 0
-    (start,) = struct.unpack_from("<Q", footer, 9)
-    return start
 
 
 def _browser_bench(path: Path, seeks: int) -> None:

@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("robot_agent.agent_main", "run the onboard agent (simulator by default)"),
     "dashboard": ("dashboard.server", "serve the browser dashboard"),
     "collect": ("robot_agent.collect", "headless random-command data collection in the simulator"),
-    "dataset": ("planner.dataset", "build a labelled dataset from recorded episodes"),
+    "dataset": ("robot_agent.dataset", "build a labelled dataset from recorded episodes"),
     "train": ("planner.train", "train Crop-LSTM or a baseline"),
     "replay": ("dashboard.replay", "open a log in the dashboard's replay view"),
 }

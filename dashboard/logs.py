@@ -2,16 +2,16 @@
 
 :class:`LogLibrary` lists the ``*.mcap`` files under a folder (the agent's
 episodes and ``cropnav collect``'s ``episodes/``) with their metadata, read
-from each file's summary and metadata records only: no message is scanned.
+from each file's summary and metadata records only (``robot_agent.wire.read_head``):
+no message is scanned.
 
-:class:`LogSession` opens one log. On open it builds, per topic, the sorted
-array of log times and where each message lies (chunk, offset in the
-decompressed chunk), from the MCAP summary's chunk indexes and the message
-index records after each chunk: nothing is decompressed and no message is
-decoded. Payloads are read lazily on a seek: the chunk holding the message is
-decompressed (a small LRU cache keeps the last few) and the message decoded.
-A log without a usable index (truncated, or written without chunks) is read
-once by streaming, up to its last good record, and kept in memory.
+:class:`LogSession` opens one log through ``robot_agent.wire.LogReader``, the
+one reader of logs: its per-topic time index (from the MCAP summary's chunk
+indexes and the message indexes after each chunk: nothing decompressed) says
+which message is current at ``t``; payloads are read on a seek (the reader
+decompresses the chunk holding the message and keeps the last few). A log
+without a summary (truncated) is scanned by the reader once up to its last
+complete chunk and reads the same way.
 
 The whole-log series (odometry track, IMU z acceleration, status, plan cost)
 need every chunk decompressed, which for a 10-minute log takes seconds, so a
@@ -33,7 +33,6 @@ import json
 import logging
 import math
 import os
-import struct
 import threading
 import time
 from pathlib import Path
@@ -43,7 +42,7 @@ import numpy as np
 
 from planner.geometry import quat_to_matrix
 from planner.labels import window_variance
-from robot_agent.wire import LogError, LogReader, TOPICS, deserialize, stamp_seconds
+from robot_agent.wire import TOPICS, LogError, LogReader, TopicIndex, deserialize, read_head, stamp_seconds
 
 __all__ = ["LogInfo", "LogLibrary", "LogSession", "LogError", "ROLES"]
 
@@ -62,14 +61,6 @@ ROLES: dict[str, tuple[str, tuple[str, ...]]] = {
     "status": (TOPICS.STATUS.name, (TOPICS.STATUS.typename,)),
 }
 BUMP_WINDOW = 1.0  # s of IMU per bumpiness value (the paper's, planner.labels')
-CHUNK_CACHE = 24
-_OP_CHUNK, _OP_MESSAGE_INDEX, _OP_MESSAGE = 0x06, 0x07, 0x05
-
-
-def _normalise_type(name: str) -> str:
-    # a ROS 1 style 'pkg/Type' from another tool -> 'pkg/msg/Type'
-    parts = name.split("/")
-    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
 # --- the library ----------------------------------------------------------------------
@@ -102,44 +93,16 @@ class LogInfo:
 
 def _quick_info(path: Path, root: Path) -> LogInfo:
     """Metadata from the summary and metadata records only (no message scan)."""
-    from mcap.reader import make_reader
-    from mcap.records import Metadata
-    from mcap.stream_reader import StreamReader
-
     st = path.stat()
     info = LogInfo(name=path.relative_to(root).as_posix(), path=str(path), size=st.st_size, mtime=st.st_mtime)
-    meta: dict[str, dict[str, str]] = {}
     try:
-        with open(path, "rb") as f:
-            if f.read(8) != b"\x89MCAP0\r\n":
-                raise LogError("not an MCAP file")
-            f.seek(0)
-            try:
-                reader = make_reader(f)
-                summary = reader.get_summary()
-                if summary is None:
-                    raise ValueError("no summary")
-                stats = summary.statistics
-                if stats is not None:
-                    info.messages = int(stats.message_count)
-                    info.duration = max(0.0, (stats.message_end_time - stats.message_start_time) * 1e-9)
-                meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            except Exception:  # noqa: BLE001 - no index: the metadata is at the head of the file
-                info.indexed = False
-                f.seek(0)
-                try:
-                    for i, record in enumerate(StreamReader(f, skip_magic=False, emit_chunks=True).records):
-                        if isinstance(record, Metadata):
-                            meta[record.name] = dict(record.metadata)
-                        if i > 64 or "cropnav.episode" in meta:
-                            break
-                except Exception as exc:  # noqa: BLE001
-                    info.error = f"unreadable: {exc}"
-                if not info.error:
-                    info.error = "truncated (no index): opens up to its last complete chunk"
+        head = read_head(path)
     except (OSError, LogError) as exc:
         info.error = str(exc)
         return info
+    meta = head.metadata
+    info.indexed, info.error = head.indexed, head.error
+    info.messages, info.duration = head.message_count, head.duration
     ep = meta.get("cropnav.episode", {})
     end = meta.get("cropnav.episode_end", {})
     info.date = ep.get("started_at", "") or time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(st.st_mtime))
@@ -236,129 +199,19 @@ class LogLibrary:
 # --- an open log ----------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class TopicIndex:
-    topic: str
-    typename: str
-    times: np.ndarray  # (N,) float64 log time, seconds, sorted
-    chunk: np.ndarray  # (N,) int32 chunk number (-1: in memory)
-    offset: np.ndarray  # (N,) int64 offset in the decompressed chunk (or index into memory)
-
-
-class _Chunks:
-    """Reads and decompresses chunks by number; keeps the last few."""
-
-    def __init__(self, path: Path, chunk_indexes: list[Any]):
-        self.path = path
-        self.indexes = chunk_indexes
-        self.cache: collections.OrderedDict[int, bytes] = collections.OrderedDict()
-        self.lock = threading.Lock()
-        self.reads = 0
-        self.bad: dict[int, str] = {}
-
-    def get(self, i: int) -> bytes:
-        with self.lock:
-            data = self.cache.get(i)
-            if data is not None:
-                self.cache.move_to_end(i)
-                return data
-        if i in self.bad:
-            raise LogError(f"chunk {i} of {self.path.name} is damaged: {self.bad[i]}")
-        ci = self.indexes[i]
-        with open(self.path, "rb") as f:
-            f.seek(ci.chunk_start_offset)
-            raw = f.read(ci.chunk_length)
-        try:
-            data = _decompress_chunk_record(raw)
-        except Exception as exc:  # noqa: BLE001 - remember it: the next read fails fast
-            self.bad[i] = f"{type(exc).__name__}: {exc}"
-            raise LogError(f"chunk {i} of {self.path.name} is damaged: {self.bad[i]}") from None
-        with self.lock:
-            self.reads += 1
-            self.cache[i] = data
-            while len(self.cache) > CHUNK_CACHE:
-                self.cache.popitem(last=False)
-        return data
-
-
-def _decompress_chunk_record(raw: bytes) -> bytes:
-    # Chunk record: opcode u8, length u64, start u64, end u64, uncompressed size u64,
-    # crc u32, compression (u32 length + str), records (u64 length + bytes)
-    if raw[0] != _OP_CHUNK:
-        raise LogError(f"expected a chunk record, found opcode {raw[0]:#x}")
-    pos = 9 + 8 + 8
-    (usize,) = struct.unpack_from("<Q", raw, pos)
-    pos += 8 + 4
-    (clen,) = struct.unpack_from("<I", raw, pos)
-    pos += 4
-    compression = raw[pos : pos + clen].decode()
-    pos += clen
-    (rlen,) = struct.unpack_from("<Q", raw, pos)
-    pos += 8
-    body = raw[pos : pos + rlen]
-    if compression == "":
-        return bytes(body)
-    if compression == "zstd":
-        from mcap.stream_reader import zstandard
-
-        if zstandard is None:
-            raise LogError("the log is zstd-compressed and no zstd module is installed")
-        return zstandard.decompress(body, usize)
-    if compression == "lz4":
-        from mcap.stream_reader import lz4
-
-        if lz4 is None:
-            raise LogError("the log is lz4-compressed and no lz4 module is installed")
-        return lz4.decompress(body)
-    raise LogError(f"unsupported chunk compression {compression!r}")
-
-
-def _message_at(data: bytes, offset: int) -> tuple[int, float, bytes]:
-    """(channel id, log time s, payload) of the Message record at ``offset``."""
-    if data[offset] != _OP_MESSAGE:
-        raise LogError(f"no message record at offset {offset}")
-    (length,) = struct.unpack_from("<Q", data, offset + 1)
-    channel, _seq, log_time, _pub = struct.unpack_from("<HIQQ", data, offset + 9)
-    start = offset + 9 + 22
-    return channel, log_time * 1e-9, data[start : offset + 9 + length]
-
-
 class LogSession:
     """One open log: a time index per topic, decoded lazily."""
 
     def __init__(self, path: str | os.PathLike, *, background: bool = True):
         t0 = time.perf_counter()
         self.path = Path(path)
-        self._memory: list[bytes] = []
-        self._chunks: _Chunks | None = None
+        self.reader = LogReader(self.path)  # LogError for an unreadable file
+        self.truncated = self.reader.truncated
+        self.damage = self.reader.damage
+        self.metadata = self.reader.metadata
+        self.end_metadata = self.reader.end_metadata
         self.roles: dict[str, TopicIndex] = {}
-        self.topics: dict[str, TopicIndex] = {}
-        if not self.path.is_file():
-            raise LogError(f"{self.path}: no such log file")
-        with open(self.path, "rb") as f:
-            if f.read(8) != b"\x89MCAP0\r\n":
-                raise LogError(f"{self.path}: not an MCAP file")
-            f.seek(0)
-            try:
-                from mcap.reader import make_reader
-
-                has_summary = make_reader(f).get_summary() is not None
-            except Exception:  # noqa: BLE001 - no usable summary
-                has_summary = False
-        self.reader: LogReader | None = None
-        if has_summary or not self._index_by_walking():
-            # LogReader: the summary, or (no message indexes to walk) one streaming read
-            self.reader = LogReader(self.path)  # LogError for an unreadable file
-            self.truncated = self.reader.truncated
-            self.damage = self.reader.damage
-            self.metadata = self.reader.metadata
-            self.end_metadata = self.reader.end_metadata
-            summary = self.reader._summary
-            self.topics = {}
-            if summary is not None and summary.chunk_indexes and any(ci.message_index_length for ci in summary.chunk_indexes):
-                self._index_from_summary(summary)
-            else:
-                self._index_in_memory()
+        self.topics: dict[str, TopicIndex] = self.reader.index
         if not self.topics:
             raise LogError(f"{self.path.name}: no messages in the log")
         for role, (suffix, types) in ROLES.items():
@@ -386,182 +239,6 @@ class LogSession:
             self._thread = threading.Thread(target=self._build_series, name="replay-series", daemon=True)
             self._thread.start()
 
-    # --- the index ---------------------------------------------------------
-
-    def _index_from_summary(self, summary: Any) -> None:
-        channels = summary.channels
-        schemas = summary.schemas
-        chunk_indexes = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        self._chunks = _Chunks(self.path, chunk_indexes)
-        per: dict[int, list[np.ndarray]] = collections.defaultdict(list)
-        with open(self.path, "rb") as f:
-            for ci_num, ci in enumerate(chunk_indexes):
-                if not ci.message_index_offsets:
-                    continue
-                first = min(ci.message_index_offsets.values())
-                end = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
-                f.seek(first)
-                buf = f.read(end - first)
-                pos = 0
-                while pos + 9 <= len(buf):
-                    op = buf[pos]
-                    (length,) = struct.unpack_from("<Q", buf, pos + 1)
-                    if op == _OP_MESSAGE_INDEX:
-                        (cid,) = struct.unpack_from("<H", buf, pos + 9)
-                        (n,) = struct.unpack_from("<I", buf, pos + 11)
-                        if n:
-                            pairs = np.frombuffer(buf, dtype="<u8", count=n // 8, offset=pos + 15).reshape(-1, 2)
-                            arr = np.empty((len(pairs), 3), dtype=np.int64)
-                            arr[:, 0] = pairs[:, 0].astype(np.int64)
-                            arr[:, 1] = ci_num
-                            arr[:, 2] = pairs[:, 1].astype(np.int64)
-                            per[cid].append(arr)
-                    pos += 9 + length
-        self._fill_topics(per, channels, schemas)
-
-    def _index_by_walking(self) -> bool:
-        """A file without a summary (a killed recorder): walk its records' headers,
-        seeking past chunk bodies, and read the message index records that follow
-        each complete chunk. Stops at the first incomplete or unknown record.
-        Returns False when the file has no message indexes to use."""
-        import types
-
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Metadata, Schema
-
-        size = self.path.stat().st_size
-        chunks: list[Any] = []
-        per: dict[int, list[np.ndarray]] = collections.defaultdict(list)
-        channels: dict[int, Any] = {}
-        schemas: dict[int, Any] = {}
-        meta: dict[str, dict[str, str]] = {}
-        readers = {0x03: (Schema, schemas), 0x04: (Channel, channels)}
-        with open(self.path, "rb") as f:
-            pos = 8
-            f.seek(pos)
-            while pos + 9 <= size:
-                head = f.read(9)
-                op = head[0]
-                (length,) = struct.unpack_from("<Q", head, 1)
-                end = pos + 9 + length
-                if not 0x01 <= op <= 0x10 or end > size or op in (0x02, 0x0F):  # unknown, cut, footer, data end
-                    break
-                if op == _OP_CHUNK:
-                    chunks.append(types.SimpleNamespace(chunk_start_offset=pos, chunk_length=9 + length))
-                    f.seek(end)
-                elif op == _OP_MESSAGE_INDEX and chunks:
-                    body = f.read(length)
-                    (cid,) = struct.unpack_from("<H", body, 0)
-                    (n,) = struct.unpack_from("<I", body, 2)
-                    if n and 6 + n <= len(body):
-                        pairs = np.frombuffer(body, dtype="<u8", count=n // 8, offset=6).reshape(-1, 2)
-                        arr = np.empty((len(pairs), 3), dtype=np.int64)
-                        arr[:, 0] = pairs[:, 0].astype(np.int64)
-                        arr[:, 1] = len(chunks) - 1
-                        arr[:, 2] = pairs[:, 1].astype(np.int64)
-                        per[cid].append(arr)
-                elif op in readers or op == 0x0C:
-                    stream = ReadDataStream(io.BytesIO(f.read(length)))
-                    if op == 0x0C:
-                        m = Metadata.read(stream)
-                        meta[m.name] = dict(m.metadata)
-                    else:
-                        cls, into = readers[op]
-                        r = cls.read(stream)
-                        into[r.id] = r
-                else:
-                    f.seek(end)
-                pos = end
-        if not chunks:
-            return False
-        self._chunks = _Chunks(self.path, chunks)
-        # the last complete chunk may have lost its message indexes to the cut:
-        # index it from its own records instead
-        last = len(chunks) - 1
-        for cid in list(per):
-            per[cid] = [a[a[:, 1] != last] for a in per[cid]]
-        try:
-            data = self._chunks.get(last)
-            q, rows = 0, collections.defaultdict(list)
-            while q + 9 <= len(data):
-                op = data[q]
-                (length,) = struct.unpack_from("<Q", data, q + 1)
-                if op == _OP_MESSAGE and q + 9 + 14 <= len(data):
-                    cid, _seq, log_time = struct.unpack_from("<HIQ", data, q + 9)
-                    rows[cid].append((log_time, last, q))
-                q += 9 + length
-            for cid, r in rows.items():
-                per[cid].append(np.array(r, dtype=np.int64).reshape(-1, 3))
-        except LogError:
-            pass  # a damaged last chunk: up to the one before
-        if not any(len(a) for parts in per.values() for a in parts):
-            return False
-        # schemas and channels are written inside the chunks: read chunks from the
-        # start until every channel that has messages is known
-        for i in range(len(chunks)):
-            if all(cid in channels and channels[cid].schema_id in schemas for cid in per):
-                break
-            try:
-                data = self._chunks.get(i)
-            except LogError:
-                continue
-            p = 0
-            while p + 9 <= len(data):
-                op = data[p]
-                (length,) = struct.unpack_from("<Q", data, p + 1)
-                if op in readers:
-                    cls, into = readers[op]
-                    r = cls.read(ReadDataStream(io.BytesIO(data[p + 9 : p + 9 + length])))
-                    into[r.id] = r
-                p += 9 + length
-        self._fill_topics(per, channels, schemas)
-        if not self.topics:
-            self._chunks = None
-            return False
-        from robot_agent.wire import EpisodeMetadata
-
-        self.truncated = True
-        self.damage = f"no summary: read {len(chunks)} complete chunks, stopped at byte {pos} of {size}"
-        record = meta.get("cropnav.episode")
-        self.metadata = EpisodeMetadata.from_record(record) if record else None
-        self.end_metadata = dict(meta.get("cropnav.episode_end", {}))
-        log.warning("%s has no index: %s", self.path, self.damage)
-        return True
-
-    def _fill_topics(self, per: dict[int, list[np.ndarray]], channels: dict, schemas: dict) -> None:
-        for cid, parts in per.items():
-            ch = channels.get(cid)
-            if ch is None:
-                continue
-            schema = schemas.get(ch.schema_id)
-            allrows = np.concatenate(parts)
-            if not len(allrows):
-                continue
-            allrows = allrows[np.argsort(allrows[:, 0], kind="stable")]
-            self.topics[ch.topic] = TopicIndex(
-                topic=ch.topic,
-                typename=_normalise_type(schema.name if schema else ""),
-                times=allrows[:, 0] * 1e-9,
-                chunk=allrows[:, 1].astype(np.int32),
-                offset=allrows[:, 2],
-            )
-
-    def _index_in_memory(self) -> None:
-        rows: dict[str, list[tuple[float, int]]] = collections.defaultdict(list)
-        types: dict[str, str] = {}
-        assert self.reader is not None
-        for m in self.reader.messages():
-            rows[m.topic].append((m.log_time, len(self._memory)))
-            self._memory.append(m.data)
-            types[m.topic] = _normalise_type(m.typename)
-        for topic, r in rows.items():
-            arr = np.array(r, dtype=np.float64)
-            order = np.argsort(arr[:, 0], kind="stable")
-            arr = arr[order]
-            self.topics[topic] = TopicIndex(
-                topic=topic, typename=types[topic], times=arr[:, 0], chunk=np.full(len(arr), -1, np.int32), offset=arr[:, 1].astype(np.int64)
-            )
-
     # --- reading -------------------------------------------------------------
 
     @property
@@ -577,13 +254,8 @@ class LogSession:
         return np.zeros(0) if ti is None else ti.times
 
     def raw(self, role: str, i: int) -> bytes:
-        ti = self.roles[role]
-        c = int(ti.chunk[i])
-        if c < 0:
-            return self._memory[int(ti.offset[i])]
-        assert self._chunks is not None
-        _, _, payload = _message_at(self._chunks.get(c), int(ti.offset[i]))
-        return payload
+        """The CDR bytes of message ``i`` of ``role``; LogError when its chunk is damaged."""
+        return self.reader.read(self.roles[role].topic, i).data
 
     def decode(self, role: str, i: int) -> Any:
         key = (role, int(i))
@@ -602,9 +274,7 @@ class LogSession:
     def index_at(self, role: str, t: float) -> int:
         """The last message of ``role`` logged at or before ``t`` (-1: none yet)."""
         ti = self.roles.get(role)
-        if ti is None:
-            return -1
-        return int(np.searchsorted(ti.times, t + 1e-9, side="right")) - 1
+        return -1 if ti is None else ti.at(t)
 
     def state_at(self, t: float, roles: tuple[str, ...] | None = None) -> dict[str, tuple[int, float, Any]]:
         """{role: (index, log time, decoded message)}: the latest message of every
@@ -620,12 +290,9 @@ class LogSession:
         """Every topic of the file (also those without a role): {topic: (log time, message)}."""
         out = {}
         for topic, ti in self.topics.items():
-            i = int(np.searchsorted(ti.times, t + 1e-9, side="right")) - 1
-            if i < 0:
-                continue
-            c = int(ti.chunk[i])
-            data = self._memory[int(ti.offset[i])] if c < 0 else _message_at(self._chunks.get(c), int(ti.offset[i]))[2]
-            out[topic] = (float(ti.times[i]), deserialize(data, ti.typename))
+            i = ti.at(t)
+            if i >= 0:
+                out[topic] = (float(ti.times[i]), self.reader.read(topic, i).decode())
         return out
 
     def frame_time(self, i: int) -> float:
@@ -638,9 +305,7 @@ class LogSession:
         ti = self.roles.get("odom")
         if ti is None:
             return _empty_odom()
-        lo = int(np.searchsorted(ti.times, t0 - 1e-9, side="left"))
-        hi = int(np.searchsorted(ti.times, t1 + 1e-9, side="right"))
-        return _odom_arrays([self.decode_cheap("odom", i) for i in range(lo, hi)])
+        return _odom_arrays([self.decode_cheap("odom", i) for i in ti.between(t0, t1)])
 
     def decode_cheap(self, role: str, i: int) -> Any:
         """Decode without filling the seek cache (for windows of small messages)."""
@@ -693,10 +358,8 @@ class LogSession:
         ti = self.roles.get("imu")
         if ti is None:
             return np.zeros(0), np.zeros(0)
-        lo = int(np.searchsorted(ti.times, t0 - 1e-9, side="left"))
-        hi = int(np.searchsorted(ti.times, t1 + 1e-9, side="right"))
         st, z = [], []
-        for i in range(lo, hi):
+        for i in ti.between(t0, t1):
             m = self.decode_cheap("imu", i)
             st.append(stamp_seconds(m.header.stamp))
             z.append(m.linear_acceleration.z)
@@ -725,11 +388,11 @@ class LogSession:
         for ri, role in enumerate(roles):
             ti = self.roles[role]
             n = len(ti.times)
-            rows.append(np.stack([np.full(n, ri), np.arange(n), ti.chunk.astype(np.int64), ti.offset], axis=1))
+            rows.append(np.stack([np.full(n, ri), np.arange(n), ti.chunk.astype(np.int64), ti.rank], axis=1))
         if not rows:
             return
         items = np.concatenate(rows)
-        items = items[np.lexsort((items[:, 3], items[:, 2]))]
+        items = items[np.lexsort((items[:, 3], items[:, 0], items[:, 2]))]
         for ri, i, _, _ in items.tolist():
             role = roles[ri]
             try:
@@ -817,9 +480,7 @@ class LogSession:
         return buf.getvalue()
 
     def close(self) -> None:
-        self._memory = []
-        if self._chunks is not None:
-            self._chunks.cache.clear()
+        self.reader.clear_cache()
 
     def summary(self) -> dict[str, Any]:
         md = self.metadata
@@ -835,7 +496,7 @@ class LogSession:
             "roles": {r: ti.topic for r, ti in self.roles.items()},
             "truncated": self.truncated,
             "damage": self.damage,
-            "indexed": self._chunks is not None,
+            "indexed": self.reader.chunk_count > 0,
             "metadata": dataclasses.asdict(md) if md else {},
             "end_metadata": self.end_metadata,
             "open_seconds": round(self.open_seconds, 4),

@@ -15,7 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from planner.data import ShardDataset, split_indices
-from planner.dataset import (
+from robot_agent.dataset import (
     DEFAULT_HEIGHT,
     DEFAULT_WIDTH,
     BuildConfig,
@@ -418,14 +418,17 @@ def test_default_resolution_is_the_models():
     assert (DEFAULT_WIDTH, DEFAULT_HEIGHT) == (cfg.image_width, cfg.image_height)
 
 
-def test_planner_does_not_import_the_upper_layers():
+def test_the_builder_reads_logs_through_the_one_reader():
+    # the robot layer builds data sets; it reads logs only through robot_agent.wire's LogReader
     import ast
 
-    src = Path(__file__).resolve().parents[1] / "planner" / "dataset.py"
+    src = Path(__file__).resolve().parents[1] / "robot_agent" / "dataset.py"
+    names = set()
     for node in ast.walk(ast.parse(src.read_text())):
         if isinstance(node, (ast.Import, ast.ImportFrom)):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
-            assert not any(n.split(".")[0] in ("robot_agent", "dashboard") for n in names), names
+            names |= {a.name for a in node.names} if isinstance(node, ast.Import) else {node.module or ""}
+    assert "robot_agent.wire" in names
+    assert not any(n.split(".")[0] in ("mcap", "mcap_ros2", "dashboard") for n in names), names
 
 
 def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
@@ -446,7 +449,7 @@ def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
 @pytest.mark.parametrize("ended_by, damaged, extra", [("stuck", "", True), ("collision", "", True),
                                                       ("time_limit", "", False), ("stuck", "cut at byte 9", False)])
 def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended_by, damaged, extra):
-    from planner.dataset import BuildConfig, Streams, episode_samples
+    from robot_agent.dataset import BuildConfig, Streams, episode_samples
 
     es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
     st = Streams(origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged=damaged)

@@ -68,7 +68,8 @@ def test_library_lists_every_log_with_its_metadata(folder):
 @pytest.mark.parametrize("t", [T0, T0 + 0.05, T0 + 1.234, T0 + 2.5, T0 + 5.99, T0 + 3.0])
 def test_state_at_is_the_latest_message_of_every_topic(folder, t):
     s = LogSession(folder / "agent_ep.mcap", background=False)
-    assert s._chunks is not None  # indexed: read from the summary, not by scanning
+    # indexed: read from the summary and message indexes, nothing decompressed or scanned
+    assert s.reader.indexed and s.reader.chunk_count > 0 and s.reader.chunk_reads == 0
     got = s.topic_state_at(t)
     want = brute_latest(folder / "agent_ep.mcap", t)
     assert set(got) == set(want)
@@ -115,8 +116,9 @@ def test_a_truncated_log_opens_up_to_its_last_good_chunk(folder):
     assert s.truncated and s.damage
     # indexed by walking the record headers (no payload kept in memory), and it
     # holds every message a full streaming read finds
-    assert s._chunks is not None and not s._memory
-    assert s.reader is None  # no full streaming read either
+    assert s.reader.chunk_count > 0 and s.reader.in_memory == 0
+    # no full streaming read either: only the last chunk (its indexes may be cut) and the first (channels)
+    assert s.reader.chunk_reads <= 2
     assert sum(len(ti.times) for ti in s.topics.values()) == LogReader(folder / "truncated.mcap").message_count
     assert s.metadata.world_seed == 7 and s.metadata.mode == "navigate" and s.end_metadata == {}
     n = s.count("color")

@@ -22,18 +22,70 @@ from pathlib import Path
 
 import numpy as np
 
-from dashboard.logs import LogSession
-from robot_agent.wire import plan_view
+from planner.geometry import quat_to_matrix
+from planner.labels import window_variance
+from robot_agent.wire import TOPICS, LogReader, plan_view, stamp_seconds
+
+BUMP_WINDOW = 1.0  # s of IMU per bumpiness value (planner.labels')
+
+
+def _streams(reader: LogReader):
+    """Odometry (log time, header stamp, position, quaternion), IMU (stamp, z) and the plans, in one pass."""
+    topics = reader.topics
+    want = {name: next((t for t, typ in topics.items() if t.strip("/").endswith(topic.name) and typ == topic.typename), None)
+            for name, topic in (("odom", TOPICS.ODOM), ("imu", TOPICS.IMU), ("plan", TOPICS.PLAN))}
+    odom, imu, plans = [], [], []
+    for m in reader.messages(topics=[t for t in want.values() if t]):
+        msg = m.decode()
+        if m.topic == want["odom"]:
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            odom.append((m.log_time, stamp_seconds(msg.header.stamp), p.x, p.y, p.z, q.x, q.y, q.z, q.w))
+        elif m.topic == want["imu"]:
+            imu.append((stamp_seconds(msg.header.stamp), msg.linear_acceleration.z))
+        else:
+            plans.append(msg)
+    odom_a = np.array(odom, float).reshape(-1, 9)
+    imu_a = np.array(imu, float).reshape(-1, 2)
+    return odom_a, imu_a[np.argsort(imu_a[:, 0], kind="stable")], plans
+
+
+def future_at_steps(odom: np.ndarray, t: float, dt: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The actual base_link position (at the pose of the latest odometry logged by t) at
+    t_ref + dt*h, h = 1..steps, interpolated between odometry samples, and validity."""
+    out, valid = np.full((steps, 3), np.nan), np.zeros(steps, bool)
+    i = int(np.searchsorted(odom[:, 0], t + 1e-9, side="right")) - 1
+    if i < 0:
+        return out, valid
+    t_ref, p0, R = odom[i, 1], odom[i, 2:5], quat_to_matrix(odom[i, 5:9])
+    keep = (odom[:, 1] > t_ref) & (odom[:, 1] <= t_ref + dt * steps + 1e-6)
+    times = np.concatenate([[0.0], odom[keep, 1] - t_ref])
+    pts = np.concatenate([np.zeros((1, 3)), (odom[keep, 2:5] - p0) @ R])  # R^T (p - p0) for each row
+    if len(times) >= 2:
+        for h in range(steps):
+            th = dt * (h + 1)
+            if th <= times[-1] + 1e-6:
+                out[h] = [np.interp(th, times, pts[:, j]) for j in range(3)]
+                valid[h] = True
+    return out, valid
+
+
+def actual_bumpiness(imu: np.ndarray, t: float, dt: float, steps: int) -> np.ndarray:
+    """Variance of the IMU's z acceleration over the second before t + dt*h; NaN where the log has too little."""
+    ends = t + dt * np.arange(1, steps + 1)
+    if len(imu) == 0:
+        return np.full(steps, np.nan)
+    var, n = window_variance(imu[:, 0], imu[:, 1], ends, BUMP_WINDOW)
+    return np.where((n >= 3) & (ends <= imu[-1, 0] + 0.02), var, np.nan)
 
 
 def plan_rows(path: Path):
-    s = LogSession(path, background=False)
-    for i in range(s.count("plan")):
-        view = plan_view(s.decode("plan", i))
+    odom, imu, plans = _streams(LogReader(path))
+    for msg in plans:
+        view = plan_view(msg)
         k, H = int(view.chosen), int(view.positions.shape[1])
         dt = float(view.dt) or 0.3
-        actual, valid = s.future_at_steps(view.stamp, dt, H)
-        _, bump = s.actual_bumpiness(view.stamp, dt, H)
+        actual, valid = future_at_steps(odom, view.stamp, dt, H)
+        bump = actual_bumpiness(imu, view.stamp, dt, H)
         pb = view.bumpiness.mean(axis=1)
         if valid.sum() < H or not np.isfinite(bump).all():
             continue  # the log ends within the horizon

@@ -6,7 +6,20 @@ of them builds a Zenoh config or touches message bytes themselves.
 
 from ._bus import Bus, Publisher, Reply, Server, Subscription
 from ._config import DEFAULT_ENDPOINT, config_dict, open_session, zenoh_config
-from ._log import BusRecorder, EpisodeMetadata, LogError, LogMessage, LogReader, Recorder, software_version
+from ._images import as_logged
+from ._log import (
+    BusRecorder,
+    EpisodeMetadata,
+    LogError,
+    LogHead,
+    LogMessage,
+    LogReader,
+    Recorder,
+    TopicIndex,
+    normalise_type,
+    read_head,
+    software_version,
+)
 from ._messages import (
     BASE_FRAME,
     ODOM_FRAME,

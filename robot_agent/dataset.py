@@ -8,18 +8,18 @@
 ``build`` takes MCAP files and folders of them (searched recursively, e.g. a
 ``cropnav collect`` output folder), and for every episode
 
-1. reads the log with ``mcap`` and mcap-ros2-support's decoder, using the
-   schemas stored in the file (so logs written by other tools with the same
-   topics and types work too). A file without a summary (a recorder that was
-   killed) is stream-read up to its last good chunk; a file that is not an
-   MCAP log at all is skipped with a message naming it;
+1. reads the log with :class:`robot_agent.wire.LogReader`, the one reader of
+   logs (so logs written by other tools with the same topics and types work
+   too). A file without a summary (a recorder that was killed) is read up to
+   its last good chunk; a file that is not an MCAP log at all is skipped with
+   a message naming it;
 2. decodes the low-rate streams (odometry, IMU, applied commands, image
    stamps) and labels them with :func:`planner.labels.make_samples`
    (H = 10 steps of 0.3 s by default), then drops every sample whose window
    spans a gap in the odometry or IMU stream, or runs past the end of the good
    part of a damaged log (see :func:`filter_samples`);
 3. reads the log again, decodes only the images it needs (jpeg with
-   ``cv2.imdecode``, 16UC1 depth with numpy), resizes them to model
+   the wire's ``decode_color``, 16UC1 depth with ``decode_depth``), resizes them to model
    resolution with :func:`planner.data.resize_rgbd` and appends the samples
    to a :class:`planner.data.ShardWriter` in time order.
 
@@ -28,9 +28,9 @@ a time. The camera model comes from the logs' camera_info + tf_static and must
 be the same in every episode. docs/DATASET.md describes the data set, the
 split and the figures measured.
 
-This module is in the bottom layer: it never imports robot_agent or
-dashboard; it knows the topic names and message types, not the code that
-writes them.
+Building a data set from robot logs is the robot layer's job: this module
+reads the logs through the wire interface and produces the planner's shards
+(:mod:`planner.data`) and labels (:mod:`planner.labels`).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ import numpy as np
 
 from planner.geometry import CameraModel, camera_from_dict, quat_to_matrix
 from planner.labels import EpisodeStreams, LabelConfig, Samples, hold_after_termination, make_samples
+from robot_agent.wire import TOPICS, LogError, LogMessage, LogReader, decode_color, decode_depth
 
 __all__ = [
     "DEFAULT_HEIGHT",
@@ -57,7 +58,6 @@ __all__ = [
     "BuildConfig",
     "EpisodeError",
     "EpisodeReport",
-    "LogFile",
     "Streams",
     "TOPIC_NAMES",
     "build",
@@ -67,32 +67,24 @@ __all__ = [
     "filter_samples",
     "main",
     "iter_frames",
+    "open_log",
     "read_streams",
     "scan_camera",
     "topic_candidates",
 ]
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-# Topics relative to the robot (the wire interface's names; /ROBOT/NAME in a log).
-TOPIC_NAMES = {
-    "color": "camera/color/compressed",  # sensor_msgs/msg/CompressedImage (jpeg or png)
-    "depth": "camera/depth/image",  # sensor_msgs/msg/Image, 16UC1 mm (or 32FC1 m)
-    "camera_info": "camera/camera_info",  # sensor_msgs/msg/CameraInfo
-    "tf_static": "tf_static",  # tf2_msgs/msg/TFMessage, base_link -> camera optical frame
-    "imu": "imu",  # sensor_msgs/msg/Imu
-    "odom": "odom",  # nav_msgs/msg/Odometry, pose in odom, twist in base_link
-    "cmd": "cmd/applied",  # ackermann_msgs/msg/AckermannDriveStamped
+# The streams a sample needs: the wire's topics (relative to the robot; /ROBOT/NAME in a log).
+_STREAMS = {
+    "color": TOPICS.COLOR,  # sensor_msgs/msg/CompressedImage (jpeg or png)
+    "depth": TOPICS.DEPTH,  # sensor_msgs/msg/Image, 16UC1 mm (or 32FC1 m)
+    "camera_info": TOPICS.CAMERA_INFO,  # sensor_msgs/msg/CameraInfo
+    "tf_static": TOPICS.TF_STATIC,  # tf2_msgs/msg/TFMessage, base_link -> camera optical frame
+    "imu": TOPICS.IMU,  # sensor_msgs/msg/Imu
+    "odom": TOPICS.ODOM,  # nav_msgs/msg/Odometry, pose in odom, twist in base_link
+    "cmd": TOPICS.CMD_APPLIED,  # ackermann_msgs/msg/AckermannDriveStamped
 }
-EXPECTED_TYPES = {
-    "color": "sensor_msgs/msg/CompressedImage",
-    "depth": "sensor_msgs/msg/Image",
-    "camera_info": "sensor_msgs/msg/CameraInfo",
-    "tf_static": "tf2_msgs/msg/TFMessage",
-    "imu": "sensor_msgs/msg/Imu",
-    "odom": "nav_msgs/msg/Odometry",
-    "cmd": "ackermann_msgs/msg/AckermannDriveStamped",
-}
+TOPIC_NAMES = {k: t.name for k, t in _STREAMS.items()}
+EXPECTED_TYPES = {k: t.typename for k, t in _STREAMS.items()}
 REQUIRED = ("color", "depth", "camera_info", "tf_static", "imu", "odom", "cmd")
 EPISODE_METADATA = "cropnav.episode"
 EPISODE_END_METADATA = "cropnav.episode_end"
@@ -133,133 +125,27 @@ class EpisodeError(Exception):
 # --------------------------------------------------------------------------------------------
 
 
-class LogFile:
-    """One MCAP file, read with the schemas it stores.
+def open_log(path: str | os.PathLike) -> LogReader:
+    """The episode's log through the one reader; EpisodeError (without the file's
+    name: the caller names it) for a file that is not a readable MCAP log."""
+    try:
+        return LogReader(path)
+    except (OSError, LogError) as exc:
+        raise EpisodeError(str(exc).removeprefix(f"{path}: ")) from None
 
-    ``messages(topics)`` yields ``(topic, log_time_ns, decoded)`` and never
-    raises once the file has been opened: a read or decode error ends the
-    iteration and is kept in :attr:`damage` ("" while everything read fine).
-    An indexed file (with a summary) is read in log-time order; one without a
-    summary, or with a broken one, is stream-read in file order up to the
-    first bad record.
-    """
 
-    def __init__(self, path: str | os.PathLike):
-        from mcap.reader import make_reader
-
-        self.path = Path(path)
+def _decoded(log: LogReader, topics: Iterable[str]) -> Iterator[tuple[str, int, Any]]:
+    """(topic, log time ns, message) in log-time order; a message that does not
+    decode ends the reading there, like a damaged chunk (``log.damage`` says where)."""
+    m: LogMessage
+    for m in log.messages(topics=topics):
         try:
-            with open(self.path, "rb") as f:
-                head = f.read(len(MCAP_MAGIC))
-        except OSError as exc:
-            raise EpisodeError(f"cannot open: {exc}") from None
-        if head != MCAP_MAGIC:
-            raise EpisodeError(f"not an MCAP file (starts with {head[:8]!r})")
-        self.size = self.path.stat().st_size
-        self.damage = ""
-        self.indexed = False
-        self._summary = None
-        self.metadata: dict[str, dict[str, str]] = {}
-        try:
-            with open(self.path, "rb") as f:
-                reader = make_reader(f)
-                self._summary = reader.get_summary()
-                if self._summary is not None:
-                    self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except Exception as exc:  # noqa: BLE001 - no usable summary: stream the file instead
-            self._summary = None
-            self.damage = f"no summary/footer ({type(exc).__name__})"
-        self.indexed = self._summary is not None
-        self.topic_types: dict[str, str] = {}
-        if self.indexed:
-            schemas = self._summary.schemas
-            for ch in self._summary.channels.values():
-                s = schemas.get(ch.schema_id)
-                self.topic_types[ch.topic] = s.name if s is not None else ""
-
-    @property
-    def truncated(self) -> bool:
-        """Whether only part of the file could be read."""
-        return bool(self.damage)
-
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
-        wanted = None if topics is None else set(topics)
-        if self.indexed:
-            yield from self._indexed(wanted)
-        else:
-            yield from self._stream(wanted)
-
-    def _indexed(self, wanted: set[str] | None) -> Iterator[tuple[str, int, Any]]:
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
-
-        topics = None if wanted is None else [t for t in self.topic_types if t in wanted]
-        if topics is not None and not topics:
+            decoded = m.decode()
+        except Exception as exc:  # noqa: BLE001 - everything before it is good
+            log.damage = (log.damage + "; " if log.damage else "") + (
+                f"{m.topic} at {m.log_time:.3f} s does not decode ({type(exc).__name__}: {exc})")
             return
-        with open(self.path, "rb") as f:
-            it = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                topics=topics, log_time_order=True
-            )
-            while True:
-                try:
-                    _, channel, message, decoded = next(it)
-                except StopIteration:
-                    return
-                except Exception as exc:  # noqa: BLE001 - a damaged chunk: keep what came before
-                    self._mark(f"read error at {f.tell()} of {self.size} bytes ({type(exc).__name__}: {exc})")
-                    return
-                yield channel.topic, message.log_time, decoded
-
-    def _stream(self, wanted: set[str] | None) -> Iterator[tuple[str, int, Any]]:
-        from mcap.records import Channel, Message, Metadata, Schema
-        from mcap.stream_reader import StreamReader
-        from mcap_ros2.decoder import DecoderFactory
-
-        factory = DecoderFactory()
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
-        decoders: dict[int, Any] = {}
-        with open(self.path, "rb") as f:
-            records = StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True).records
-            good = 0  # where the last complete record ends
-            while True:
-                try:
-                    record = next(records)
-                    good = f.tell()
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                        continue
-                    if isinstance(record, Channel):
-                        channels[record.id] = record
-                        s = schemas.get(record.schema_id)
-                        self.topic_types[record.topic] = s.name if s is not None else ""
-                        continue
-                    if isinstance(record, Metadata):
-                        self.metadata[record.name] = dict(record.metadata)
-                        continue
-                    if not isinstance(record, Message):
-                        continue
-                    channel = channels.get(record.channel_id)
-                    if channel is None or (wanted is not None and channel.topic not in wanted):
-                        continue
-                    decode = decoders.get(channel.id)
-                    if decode is None:
-                        decode = factory.decoder_for(channel.message_encoding, schemas.get(channel.schema_id))
-                        if decode is None:
-                            raise EpisodeError(f"{channel.topic}: no ROS 2 (ros2msg + cdr) schema")
-                        decoders[channel.id] = decode
-                    decoded = decode(record.data)
-                except StopIteration:
-                    return
-                except Exception as exc:  # noqa: BLE001 - the damage: everything before it is good
-                    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                    self._mark(f"read up to byte {good} of {self.size} ({detail})")
-                    return
-                yield channel.topic, record.log_time, decoded
-
-    def _mark(self, what: str) -> None:
-        if what not in self.damage:
-            self.damage = f"{self.damage}; {what}" if self.damage else what
+        yield m.topic, m.log_time_ns, decoded
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -277,10 +163,10 @@ def topic_candidates(robot: str) -> dict[str, str]:
     return out
 
 
-def _robot(log: LogFile, cfg: BuildConfig) -> str:
+def _robot(log: LogReader, cfg: BuildConfig) -> str:
     if cfg.robot:
         return cfg.robot
-    return log.metadata.get(EPISODE_METADATA, {}).get("robot") or "raicart"
+    return log.all_metadata.get(EPISODE_METADATA, {}).get("robot") or "raicart"
 
 
 # --------------------------------------------------------------------------------------------
@@ -343,17 +229,14 @@ def camera_difference(a: CameraModel, b: CameraModel, *, tol: float = 1e-6) -> s
     return ", ".join(diffs)
 
 
-def scan_camera(log: LogFile, cfg: BuildConfig) -> tuple[CameraModel, str]:
+def scan_camera(log: LogReader, cfg: BuildConfig) -> tuple[CameraModel, str]:
     """The episode's camera (its first camera_info, placed by the tf_static messages up to it)
     and the robot name its topics are under. Reads only the start of the file."""
     info, tfs = None, []
     robot = _robot(log, cfg)
-    # A stream-read file may name its robot in metadata only once that record has been read: no topic filter.
-    wanted = topic_candidates(robot) if log.indexed else None
-    for topic, _, msg in log.messages(None if wanted is None else list(wanted)):
-        if wanted is None:
-            robot = _robot(log, cfg)
-        key = topic_candidates(robot).get(topic)
+    wanted = topic_candidates(robot)
+    for topic, _, msg in _decoded(log, list(wanted)):
+        key = wanted.get(topic)
         if key == "camera_info":
             info = info or msg
         elif key == "tf_static":
@@ -415,14 +298,15 @@ def _sorted_unique(ns: list[int], *cols: list) -> tuple[np.ndarray, ...]:
     return tuple(out)
 
 
-def _check_types(log: LogFile, robot: str) -> None:
+def _check_types(log: LogReader, robot: str) -> None:
+    types = log.topics
     for topic, key in topic_candidates(robot).items():
-        got = log.topic_types.get(topic, "")
+        got = types.get(topic, "")
         if got and got != EXPECTED_TYPES[key]:
             raise EpisodeError(f"{topic} is {got}, expected {EXPECTED_TYPES[key]}")
 
 
-def read_streams(log: LogFile, robot: str, cfg: BuildConfig) -> Streams:
+def read_streams(log: LogReader, robot: str, cfg: BuildConfig) -> Streams:
     """Pass 1: the low-rate streams and the image stamps (images are not decoded here)."""
     inv = topic_candidates(robot)
     _check_types(log, robot)
@@ -433,9 +317,10 @@ def read_streams(log: LogFile, robot: str, cfg: BuildConfig) -> Streams:
     first_color = first_depth = info0 = None
     camera_changes = 0
     wanted = [t for t, k in inv.items() if k != "tf_static"]
-    for topic, log_ns, m in log.messages(wanted):
+    types = log.topics
+    for topic, log_ns, m in _decoded(log, wanted):
         key = inv[topic]
-        got = log.topic_types.get(topic, "")
+        got = types.get(topic, "")
         if got and got != EXPECTED_TYPES[key]:
             raise EpisodeError(f"{topic} is {got}, expected {EXPECTED_TYPES[key]}")
         if key == "odom":
@@ -600,31 +485,6 @@ def episode_samples(streams: Streams, label: LabelConfig, cfg: BuildConfig, *, e
 # --------------------------------------------------------------------------------------------
 
 
-def decode_color(msg: Any) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from a jpeg/png CompressedImage."""
-    import cv2
-
-    bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"undecodable {msg.format!r} image")
-    return bgr[:, :, ::-1]
-
-
-def decode_depth(msg: Any) -> np.ndarray:
-    """(H, W) float32 metres (0 = no return) from a 16UC1/mono16 (mm) or 32FC1 (m) Image."""
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
-    if msg.encoding in ("16UC1", "mono16"):
-        rows = data[: h * step].reshape(h, step)[:, : w * 2]
-        dtype = ">u2" if msg.is_bigendian else "<u2"
-        return np.ascontiguousarray(rows).view(dtype).reshape(h, w).astype(np.float32) / 1000.0
-    if msg.encoding == "32FC1":
-        rows = data[: h * step].reshape(h, step)[:, : w * 4]
-        dtype = ">f4" if msg.is_bigendian else "<f4"
-        return np.nan_to_num(np.ascontiguousarray(rows).view(dtype).reshape(h, w).astype(np.float32))
-    raise ValueError(f"unsupported depth encoding {msg.encoding!r}")
-
-
 def _check_images(streams: Streams, camera: CameraModel) -> None:
     try:
         rgb = decode_color(streams.first_color)
@@ -639,7 +499,7 @@ def _check_images(streams: Streams, camera: CameraModel) -> None:
         )
 
 
-def iter_frames(log: LogFile, robot: str, streams: Streams, frames: np.ndarray, cfg: BuildConfig,
+def iter_frames(log: LogReader, robot: str, streams: Streams, frames: np.ndarray, cfg: BuildConfig,
                 bad: set[int], *, shape: tuple[int, int]) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """Pass 2: (frame index, rgb, depth_mm) at model resolution for each of ``frames``, in frame order.
 
@@ -659,7 +519,7 @@ def iter_frames(log: LogFile, robot: str, streams: Streams, frames: np.ndarray, 
     ready: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     done: set[int] = set()
     inv = {t: k for t, k in topic_candidates(robot).items() if k in ("color", "depth")}
-    for topic, log_ns, m in log.messages(list(inv)):
+    for topic, log_ns, m in _decoded(log, list(inv)):
         is_color = inv[topic] == "color"
         ns = log_ns if (fallback_color if is_color else fallback_depth) else _stamp_ns(m)
         i = (by_color if is_color else by_depth).get(ns)
@@ -833,7 +693,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
 
     # Scan: open every file, find its topics and camera; check the cameras agree before writing anything.
     reports: list[EpisodeReport] = []
-    logs: dict[int, tuple[LogFile, str, CameraModel]] = {}
+    logs: dict[int, tuple[LogReader, str, CameraModel]] = {}
     camera: CameraModel | None = None
     camera_src = None
     for i, path in enumerate(files):
@@ -841,13 +701,13 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         reports.append(rep)
         try:
             rep.bytes = path.stat().st_size
-            log = LogFile(path)
+            log = open_log(path)
             cam, robot = scan_camera(log, cfg)
         except EpisodeError as exc:
             rep.status, rep.reason = "skipped", str(exc)
             continue
-        rep.episode = dict(log.metadata.get(EPISODE_METADATA, {}))
-        rep.episode_end = dict(log.metadata.get(EPISODE_END_METADATA, {}))
+        rep.episode = dict(log.all_metadata.get(EPISODE_METADATA, {}))
+        rep.episode_end = dict(log.all_metadata.get(EPISODE_END_METADATA, {}))
         rep.world_seed = _world_seed(rep.episode)
         if camera is None:
             camera, camera_src = cam, path
@@ -864,7 +724,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         raise ValueError("no usable episode: " + "; ".join(f"{r.file}: {r.reason}" for r in reports))
 
     metadata = {
-        "builder": "planner.dataset",
+        "builder": "robot_agent.dataset",
         "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "inputs": [str(p) for p in inputs],
         "labels": dataclasses.asdict(label),
