@@ -17,11 +17,9 @@ import asyncio
 import bisect
 import collections
 import dataclasses
-import json
 import logging
 import math
 import os
-import struct
 import threading
 import time
 from pathlib import Path
@@ -41,7 +39,8 @@ from robot_agent.wire import (
     stamp_seconds,
 )
 
-from .overlay import camera_json, motion_between, motion_json, plan_payload
+from .frames import decode_frame_header, encode_frame, frame_header
+from .overlay import camera_json, frame_overlay, goal_pixel, motion_between, plan_payload
 
 __all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload", "depth_view_jpeg"]
 
@@ -53,17 +52,6 @@ PATH_MAX = 20000
 PATH_STEP = 0.05  # m between path points
 ODOM_HISTORY = 300  # odometry samples kept (10 s at 30 Hz) to find the pose at a plan's time
 DEPTH_VIEW_MAX = 12.0  # m at the end of the depth colour map
-
-
-def encode_frame(header: dict[str, Any], jpeg: bytes) -> bytes:
-    """A binary WebSocket message: uint32 LE header length, JSON header, JPEG."""
-    h = json.dumps(header, separators=(",", ":")).encode()
-    return struct.pack("<I", len(h)) + h + jpeg
-
-
-def decode_frame_header(data: bytes) -> tuple[dict[str, Any], bytes]:
-    (n,) = struct.unpack_from("<I", data)
-    return json.loads(data[4 : 4 + n]), data[4 + n :]
 
 
 # --- fan-out to browsers ------------------------------------------------------------
@@ -308,17 +296,7 @@ class LiveState:
             self.counts["color"] += 1
             if self.collection.recording:
                 self.collection.frames += 1
-            header = {
-                "type": "frame",
-                "kind": "color",
-                "seq": self.seq,
-                "stamp": t,
-                "recv": time.time(),
-                "format": str(msg.format),
-                "speed": round(self.odom_speed, 3),
-                "goal_px": self._goal_pixel(),
-                "motion": self._frame_motion(t),
-            }
+            header = self._frame_header(kind="color", stamp=t, image_format=msg.format)
             self.frame_jpeg, self.frame_header = jpeg, header
             self.frame_time = time.monotonic()
         self.hub.post("frame", encode_frame(header, jpeg), depth=False)
@@ -358,18 +336,7 @@ class LiveState:
         if jpeg is None:
             return None
         with self.lock:
-            header = {
-                "type": "frame",
-                "kind": "depth",
-                "seq": self.seq,
-                "stamp": self.depth_stamp,
-                "recv": time.time(),
-                "format": "jpeg",
-                "speed": round(self.odom_speed, 3),
-                "goal_px": self._goal_pixel(),
-                "motion": self._frame_motion(self.depth_stamp),
-                "depth_max": DEPTH_VIEW_MAX,
-            }
+            header = self._frame_header(kind="depth", stamp=self.depth_stamp, image_format="jpeg", depth_max=DEPTH_VIEW_MAX)
         return encode_frame(header, jpeg)
 
     def _on_info(self, msg: Any) -> None:
@@ -524,11 +491,12 @@ class LiveState:
         best = min((j for j in (i - 1, i) if 0 <= j < len(h)), key=lambda j: abs(h[j][0] - t))
         return (h[best][1], h[best][2]) if abs(h[best][0] - t) <= 0.2 else None
 
-    def _frame_motion(self, t: float) -> list[float] | None:
-        """The base_link motion from the plan's time to a frame at t (lock held)."""
-        if self.plan is None or t is None:
-            return None
-        return motion_json(motion_between(self.plan_pose, self._pose_at(t)))
+    def _frame_header(self, *, kind: str, stamp: float | None, image_format: str, depth_max: float | None = None) -> dict[str, Any]:
+        """A frame's header, with the plan re-projected from the car's pose at ``stamp`` (lock held)."""
+        motion = None if self.plan is None or stamp is None else motion_between(self.plan_pose, self._pose_at(stamp))
+        return frame_header(kind=kind, seq=self.seq, stamp=stamp, image_format=image_format, speed=self.odom_speed,
+                            goal_px=self._goal_pixel(), motion=motion, overlay=frame_overlay(self.plan, self.camera, motion),
+                            depth_max=depth_max)
 
     def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         """base_link in odom: (R 3x3, t 3), from odometry, else the status."""
@@ -555,15 +523,7 @@ class LiveState:
         s, cam = self.status, self.camera
         if s is None or cam is None or not s.has_goal:
             return None
-        pose = self.pose()
-        if pose is None:
-            return None
-        R, t = pose
-        g_base = R.T @ (np.array([s.goal.x, s.goal.y, s.goal.z]) - t)
-        uv, ok = cam.project_base(g_base.reshape(1, 3))
-        if not ok[0] or not np.all(np.isfinite(uv)):
-            return None
-        return np.round(np.clip(uv[0], -1e4, 1e4), 1).tolist()
+        return goal_pixel(cam, np.array([s.goal.x, s.goal.y, s.goal.z]), self.pose())
 
     def pixel_to_goal(self, u: float, v: float) -> tuple[np.ndarray, np.ndarray, float]:
         """The odom point seen at colour pixel (u, v), from the latest depth:

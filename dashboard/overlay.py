@@ -1,34 +1,40 @@
-"""The plan, seen through the camera: trajectories as pixel polylines and colours.
+"""The plan, seen through the camera: the one place trajectories become pixels.
 
-The page draws the overlay on a <canvas> (so that it knows which trajectory is
-under the cursor); this module turns a Plan into what it draws: every sampled
-trajectory projected into the image with :meth:`CameraModel.project_base`
-(positions are in base_link at plan time, which is the frame the plan gives),
-its total and sub-costs, the chosen index and the goal's pixel.
+Every trajectory drawn over the camera image, by the page (live and replay) or
+into an exported clip, is projected here, by :func:`project_trajectories`
+(:meth:`CameraModel.project_base`, then the same rounding and the same split
+into runs); the page only draws the pixels it is sent, and a clip draws the
+same :class:`Pixels` with cv2.
 
-The car moves between a plan and the frames drawn under it (2 Hz plans, 10 Hz
-frames, up to ~0.9 m at 1.5 m/s). Each frame therefore carries the motion of
-base_link from the plan's time to the frame's (:func:`motion_between`, from
-odometry), and the page re-projects the plan's positions with it, so the
-trajectories stay on the ground they were planned over; the plan message
-carries the positions and the camera message the extrinsics for that. The colour map
-(viridis, low cost dark, high cost yellow) is shared with the page (static/app.js
-has the same stops) and the 3D scene.
+The plan message carries its trajectories' pixels at the plan's time. The car
+moves on between a plan and the frames drawn under it (2 Hz plans, 10 Hz
+frames, up to ~0.9 m at 1.5 m/s), so each frame taken after the car moved
+carries the plan re-projected from where the car is then
+(:func:`frame_overlay`, with :func:`motion_between` from odometry): the
+trajectories stay on the ground they were planned over. Pixels travel packed
+(:meth:`Pixels.packed`: int16 counts of 0.1 px, base64) so that a frame header
+with K = 1024 trajectories stays near 55 kB. The colour map (viridis, low cost
+dark, high cost yellow) is shared with the page (static/app.js has the same
+stops) and the 3D scene.
 """
 
 from __future__ import annotations
 
+import base64
+import dataclasses
 import math
 from typing import Any
 
+import cv2
 import numpy as np
 
 from planner.geometry import CameraModel
 from robot_agent.wire import PlanView
 
 __all__ = [
-    "VIRIDIS", "CHOSEN_RGB", "GOAL_RGB", "cost_colors", "cost_range", "plan_payload", "project_polyline",
-    "plan_polylines", "motion_between", "motion_json", "camera_json",
+    "VIRIDIS", "CHOSEN_RGB", "GOAL_RGB", "PIXEL_COUNTS", "PIXEL_LIMIT", "Pixels", "cost_colors", "cost_range",
+    "project_trajectories", "project_polyline", "point_pixel", "goal_pixel", "plan_payload", "frame_overlay",
+    "draw_plan", "draw_runs", "motion_between", "motion_json", "camera_json",
 ]
 
 # matplotlib's viridis at 17 evenly spaced stops; static/app.js holds the same.
@@ -44,8 +50,11 @@ VIRIDIS = np.array(
 )
 CHOSEN_RGB = (255, 0, 170)  # the executed sequence: magenta, outside viridis
 GOAL_RGB = (255, 64, 32)
+FUTURE_BGR = (255, 255, 0)  # the path actually driven (replay): cyan
 
-_MAX_PIXEL = 1e4  # points far outside the image are clamped (canvas clips the rest)
+PIXEL_COUNTS = 10  # pixels are kept in whole tenths (int16 counts when packed); u = count / 10 here and in the page
+_NOT_DRAWN = -32768  # the packed count of a point behind the camera (or not finite)
+PIXEL_LIMIT = 32767 / PIXEL_COUNTS  # px: farther points are clamped (~10 image widths out; the canvas clips the rest)
 
 
 def cost_range(total: np.ndarray) -> tuple[float, float]:
@@ -73,22 +82,102 @@ def cost_colors(total: np.ndarray, lo: float | None = None, hi: float | None = N
     return np.round(rgb).astype(np.uint8)
 
 
+# --- the projection ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Pixels:
+    """K trajectories of N points each, seen by the camera.
+
+    ``counts`` (K, N, 2) int16 are u, v in tenths of a pixel (pixel-index
+    convention, u right, v down), ``-32768`` where a point is not drawn
+    (behind the camera, or not finite). A trajectory is drawn as its runs: the
+    stretches of consecutive drawn points.
+    """
+
+    counts: np.ndarray
+
+    @property
+    def drawn(self) -> np.ndarray:
+        return self.counts[..., 0] != _NOT_DRAWN
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(K, N, 2) float pixels, NaN where not drawn."""
+        return np.where(self.drawn[..., None], self.counts / PIXEL_COUNTS, np.nan)
+
+    def runs(self) -> list[list[list[list[float]]]]:
+        """runs[k]: trajectory k's runs, each a list of [u, v] (what the page and a clip draw)."""
+        uv, drawn = (self.counts / PIXEL_COUNTS).tolist(), self.drawn.tolist()
+        whole = self.drawn.all(axis=1).tolist()
+        out = []
+        for pts, ok, all_drawn in zip(uv, drawn, whole):
+            if all_drawn:  # the common case: one run, no walk
+                out.append([pts])
+                continue
+            runs, run = [], []
+            for p, d in zip(pts, ok):
+                if d:
+                    run.append(p)
+                elif run:
+                    runs.append(run)
+                    run = []
+            if run:
+                runs.append(run)
+            out.append(runs)
+        return out
+
+    def packed(self) -> dict[str, Any]:
+        """The wire form: {k, n, px}, px the counts as little-endian int16 in
+        base64 (k, n, u-v order). static/app.js ``unpackRuns`` reads it."""
+        K, N = self.counts.shape[:2]
+        return {"k": K, "n": N, "px": base64.b64encode(self.counts.astype("<i2").tobytes()).decode("ascii")}
+
+    @classmethod
+    def from_packed(cls, packed: dict[str, Any]) -> Pixels:
+        raw = np.frombuffer(base64.b64decode(packed["px"]), dtype="<i2")
+        return cls(raw.reshape(int(packed["k"]), int(packed["n"]), 2).astype(np.int16))
+
+
+def project_trajectories(camera: CameraModel, positions: np.ndarray, *, motion: np.ndarray | None = None) -> Pixels:
+    """Project (K, N, 3) base_link points (or (N, 3): K = 1); ``motion`` (4x4,
+    :func:`motion_between`) first moves them into a later base_link."""
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim == 2:
+        pos = pos[None]
+    K, N = pos.shape[:2]
+    flat = pos.reshape(-1, 3)
+    if motion is not None:
+        flat = flat @ motion[:3, :3].T + motion[:3, 3]
+    uv, in_front = camera.project_base(flat)
+    ok = in_front & np.all(np.isfinite(uv), axis=1)
+    counts = np.round(np.clip(np.where(ok[:, None], uv, 0.0), -PIXEL_LIMIT, PIXEL_LIMIT) * PIXEL_COUNTS)
+    counts = np.where(ok[:, None], counts, _NOT_DRAWN).astype(np.int16)
+    return Pixels(counts.reshape(K, N, 2))
+
+
 def project_polyline(camera: CameraModel, points_base: np.ndarray) -> list[list[list[float]]]:
-    """Project (N, 3) base_link points; return the runs of consecutive points in
-    front of the camera, each a list of [u, v] (rounded to 0.1 px)."""
-    uv, in_front = camera.project_base(points_base)
-    uv = np.clip(uv, -_MAX_PIXEL, _MAX_PIXEL)
-    runs: list[list[list[float]]] = []
-    run: list[list[float]] = []
-    for (u, v), ok in zip(uv.tolist(), in_front.tolist()):
-        if ok and math.isfinite(u) and math.isfinite(v):
-            run.append([round(u, 1), round(v, 1)])
-        elif run:
-            runs.append(run)
-            run = []
-    if run:
-        runs.append(run)
-    return runs
+    """One polyline of (N, 3) base_link points: its runs of [u, v] in front of the camera."""
+    if len(points_base) == 0:
+        return []
+    return project_trajectories(camera, np.asarray(points_base).reshape(-1, 3)).runs()[0]
+
+
+def point_pixel(camera: CameraModel, point_base: np.ndarray) -> list[float] | None:
+    """[u, v] of one base_link point, or None behind the camera."""
+    p = project_trajectories(camera, np.asarray(point_base, dtype=np.float64).reshape(1, 3))
+    return p.uv[0, 0].tolist() if p.drawn[0, 0] else None
+
+
+def goal_pixel(camera: CameraModel | None, goal_odom: np.ndarray, pose: tuple[np.ndarray, np.ndarray] | None) -> list[float] | None:
+    """[u, v] of an odom point seen from base_link at ``pose`` (R, p in odom)."""
+    if camera is None or pose is None:
+        return None
+    R, p = pose
+    return point_pixel(camera, R.T @ (np.asarray(goal_odom, dtype=np.float64) - p))
+
+
+# --- the car's motion since the plan ---------------------------------------------------
 
 
 def motion_between(plan_pose, frame_pose, *, min_shift: float = 1e-3, min_turn: float = 1e-3) -> np.ndarray | None:
@@ -108,12 +197,25 @@ def motion_between(plan_pose, frame_pose, *, min_shift: float = 1e-3, min_turn: 
 
 
 def motion_json(M: np.ndarray | None) -> list[float] | None:
-    """The rows of M's upper 3x4 (what the page applies to plan positions)."""
+    """The rows of M's upper 3x4 (the frame header's ``motion``)."""
     return None if M is None else [round(float(x), 6) for x in M[:3, :].reshape(-1)]
 
 
+def frame_overlay(view: PlanView | None, camera: CameraModel | None, motion: np.ndarray | None) -> dict[str, Any] | None:
+    """A frame header's ``overlay``: the plan's trajectories re-projected from
+    where the car is at the frame ({plan: the plan's stamp, k, n, px}); None
+    when there is nothing to re-project (no plan or camera, or the car has not
+    moved: the plan message's own pixels hold)."""
+    if view is None or camera is None or motion is None or view.positions.shape[0] == 0:
+        return None
+    return {"plan": view.stamp, **project_trajectories(camera, view.positions, motion=motion).packed()}
+
+
+# --- messages ----------------------------------------------------------------------------
+
+
 def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
-    """The page's camera message: intrinsics, and the extrinsics it projects plan positions with."""
+    """The page's camera message: image size, intrinsics and extrinsics."""
     if cam is None:
         return None
     return {
@@ -129,21 +231,6 @@ def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
     }
 
 
-def plan_polylines(positions: np.ndarray, camera: CameraModel, motion: np.ndarray | None = None) -> list:
-    """polylines[k]: runs of [u, v] pixels of trajectory k; ``motion`` (4x4,
-    :func:`motion_between`) first moves the plan-time positions into the frame's base_link."""
-    pos = np.asarray(positions, dtype=np.float64)
-    K = pos.shape[0]
-    flat = pos.reshape(-1, 3)
-    if motion is not None:
-        flat = flat @ motion[:3, :3].T + motion[:3, 3]
-    uv, in_front = camera.project_base(flat)
-    uv = np.round(np.clip(uv, -_MAX_PIXEL, _MAX_PIXEL), 1).reshape(K, -1, 2)
-    in_front = in_front.reshape(K, -1)
-    flat = flat.reshape(K, -1, 3)
-    return [[uv[k].tolist()] if in_front[k].all() else project_polyline(camera, flat[k]) for k in range(K)]
-
-
 def _finite(values: np.ndarray, digits: int = 4) -> list:
     arr = np.asarray(values, dtype=np.float64)
     out = np.round(np.where(np.isfinite(arr), arr, np.nan), digits)
@@ -155,20 +242,13 @@ def _finite(values: np.ndarray, digits: int = 4) -> list:
 def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
     """The JSON message the page draws: {type: 'plan', ...}.
 
-    ``polylines[k]`` is a list of runs of [u, v] pixels (empty when the camera
-    model is not known yet or the trajectory is behind the camera).
+    ``pixels`` (:meth:`Pixels.packed`) are the trajectories at the plan's
+    pose; null while the camera model is not known.
     """
     K = int(view.positions.shape[0])
     lo, hi = cost_range(view.total_cost)
-    polylines: list[list[list[list[float]]]] = []
-    goal_px = None
-    if camera is not None:
-        polylines = plan_polylines(view.positions, camera)
-        g_uv, g_ok = camera.project_base(view.goal.reshape(1, 3))
-        if bool(g_ok[0]) and np.all(np.isfinite(g_uv)):
-            goal_px = np.round(np.clip(g_uv[0], -_MAX_PIXEL, _MAX_PIXEL), 1).tolist()
-    else:
-        polylines = [[] for _ in range(K)]
+    pixels = None if camera is None else project_trajectories(camera, view.positions).packed()
+    goal_px = None if camera is None else point_pixel(camera, view.goal)
     bump = view.bumpiness if view.bumpiness.size else np.zeros((K, 1))
     return {
         "type": "plan",
@@ -186,8 +266,31 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
         "latency": view.latency,
         "bump_max": _finite(bump.max(axis=1) if bump.ndim == 2 and bump.shape[1] else np.zeros(K)),
         "command0": _finite(view.commands[:, 0, :], 3) if view.commands.size else [],
-        "polylines": polylines,  # at plan time; the page re-projects ``positions`` with each frame's motion
-        "positions": _finite(view.positions, 3),  # (K, H, 3) base_link at plan time, null where not finite
+        "pixels": pixels,  # at plan time; frames after the car moved carry their own (frame_overlay)
         "goal_px": goal_px,
         "goal_base": _finite(view.goal),
     }
+
+
+# --- drawing into an image (clips) ---------------------------------------------------------
+
+
+def draw_runs(img: np.ndarray, runs: list, bgr: tuple[int, int, int], width: int, *, scale: int, outline: int = 0) -> None:
+    """Stroke runs of [u, v] image pixels on ``img`` (``scale`` times the image), under a black outline when asked."""
+    for run in runs:
+        if len(run) >= 2:
+            pts = (np.asarray(run) * scale).astype(np.int32)
+            if outline:
+                cv2.polylines(img, [pts], False, (0, 0, 0), outline, cv2.LINE_AA)
+            cv2.polylines(img, [pts], False, tuple(int(c) for c in bgr), width, cv2.LINE_AA)
+
+
+def draw_plan(img: np.ndarray, pixels: Pixels, colors: np.ndarray, chosen: int, *, scale: int) -> None:
+    """A plan as the page draws it, into a BGR image: every trajectory in its
+    cost colour (``colors``, (K, 3) RGB), the chosen one magenta over a black outline."""
+    runs = pixels.runs()
+    for k, r in enumerate(runs):
+        if k != chosen:
+            draw_runs(img, r, colors[k][::-1], 1, scale=scale)
+    if 0 <= chosen < len(runs):
+        draw_runs(img, runs[chosen], CHOSEN_RGB[::-1], 3, scale=scale, outline=6)

@@ -40,9 +40,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from planner.geometry import CameraModel
 from robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
 
-from .live import DEPTH_VIEW_MAX, depth_view_jpeg, encode_frame, status_payload
+from .frames import encode_frame, frame_header
+from .live import DEPTH_VIEW_MAX, depth_view_jpeg, status_payload
 from .logs import LogError, LogLibrary, LogSession
-from .overlay import CHOSEN_RGB, camera_json, cost_colors, motion_between, motion_json, plan_payload, plan_polylines, project_polyline
+from .overlay import (FUTURE_BGR, camera_json, cost_colors, draw_plan, draw_runs, frame_overlay, goal_pixel, motion_between,
+                      plan_payload, project_polyline, project_trajectories)
 from .requests import valid_client
 from .http_guard import ConnectionLimits, add_entrance_args, allowed_hosts_for, entrance_from_args, guard, is_loopback, run_server
 from .server import STATIC_DIR
@@ -262,37 +264,21 @@ class Replay:
                 extras["truth"] = None
                 extras["truth_error"] = f"{type(exc).__name__}: {exc}"
         goal_px = None
-        if status is not None and status.has_goal and cam is not None and pose is not None:
-            R, p, _ = pose
-            g = R.T @ (np.array([status.goal.x, status.goal.y, status.goal.z]) - p)
-            uv, ok = cam.project_base(g.reshape(1, 3))
-            if ok[0] and np.all(np.isfinite(uv)):
-                goal_px = np.round(np.clip(uv[0], -1e4, 1e4), 1).tolist()
-        header = {
-            "type": "frame",
-            "kind": "depth" if depth else "color",
-            "seq": int(seq),
-            "stamp": stamp_seconds(color.header.stamp),
-            "recv": time.time(),
-            "format": str(color.format),
-            "speed": round(speed, 3),
-            "goal_px": goal_px,
-            "motion": motion_json(self.plan_motion(view, pose)),
-            "replay": extras,
-        }
+        if status is not None and status.has_goal:
+            goal_px = goal_pixel(cam, np.array([status.goal.x, status.goal.y, status.goal.z]), None if pose is None else pose[:2])
+        depth_jpeg = None
         if depth:
             di = s.index_at("depth", t_frame)
-            jpeg = self.depth_jpeg(di) if di >= 0 else None
-            if jpeg is None:
-                header["kind"] = "color"
-                jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
-            else:
-                header["depth_max"] = DEPTH_VIEW_MAX
-        else:
-            jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
+            depth_jpeg = self.depth_jpeg(di) if di >= 0 else None  # none logged: the colour frame
+        color_jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
+        motion = self.plan_motion(view, pose)
+        header = frame_header(kind="color" if depth_jpeg is None else "depth", seq=seq, stamp=stamp_seconds(color.header.stamp),
+                              image_format=color.format, speed=speed, goal_px=goal_px, motion=motion,
+                              overlay=frame_overlay(view, cam, motion), depth_max=None if depth_jpeg is None else DEPTH_VIEW_MAX,
+                              replay=extras)
         if self.scene_enabled:
-            self.view.update(t, fi, jpeg if not depth else np.asarray(color.data, dtype=np.uint8).tobytes(), cam, pose, view, status)
-        return encode_frame(_sanitize_header(header), jpeg)
+            self.view.update(t, fi, color_jpeg, cam, pose, view, status)
+        return encode_frame(header, color_jpeg if depth_jpeg is None else depth_jpeg)
 
     def depth_jpeg(self, di: int) -> bytes | None:
         return depth_view_jpeg(decode_depth(self.session.decode("depth", di)))
@@ -412,7 +398,7 @@ class Replay:
         if valid.any():
             d = np.linalg.norm(P[:, valid, :2] - actual[None, valid, :2], axis=2)
             ade, fde = d.mean(axis=1), d[:, -1]
-        polylines = [project_polyline(cam, P[k]) for k in range(K)]
+        polylines = project_trajectories(cam, P).runs()
         best = int(np.nanargmin(ade)) if np.isfinite(ade).any() else -1
         return {
             "t": body.t,
@@ -462,27 +448,12 @@ class Replay:
         cam = self.camera_at(t)
         _, view, payload = self.plan_at(t, cam)
         if payload is not None and cam is not None:
+            # the pixels the page is sent for this frame: the plan's own, or re-projected (frame_overlay)
             colors = cost_colors(np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"])
-            motion = self.plan_motion(view, self.session.pose_at(t))
-            polylines = payload["polylines"] if motion is None else plan_polylines(view.positions, cam, motion)
-            for k, runs in enumerate(polylines):
-                if k == payload["chosen"]:
-                    continue
-                for run in runs:
-                    if len(run) >= 2:
-                        pts = (np.asarray(run) * scale).astype(np.int32)
-                        cv2.polylines(img, [pts], False, tuple(int(c) for c in colors[k][::-1]), 1, cv2.LINE_AA)
-            for run in polylines[payload["chosen"]] if 0 <= payload["chosen"] < len(polylines) else []:
-                if len(run) >= 2:
-                    pts = (np.asarray(run) * scale).astype(np.int32)
-                    cv2.polylines(img, [pts], False, (0, 0, 0), 6, cv2.LINE_AA)
-                    cv2.polylines(img, [pts], False, CHOSEN_RGB[::-1], 3, cv2.LINE_AA)
+            pixels = project_trajectories(cam, view.positions, motion=self.plan_motion(view, self.session.pose_at(t)))
+            draw_plan(img, pixels, colors, payload["chosen"], scale=scale)
         if future and cam is not None:
-            for run in self.future_json(t, cam)["runs"]:
-                if len(run) >= 2:
-                    pts = (np.asarray(run) * scale).astype(np.int32)
-                    cv2.polylines(img, [pts], False, (0, 0, 0), 6, cv2.LINE_AA)
-                    cv2.polylines(img, [pts], False, (255, 255, 0), 3, cv2.LINE_AA)
+            draw_runs(img, self.future_json(t, cam)["runs"], FUTURE_BGR, 3, scale=scale, outline=6)
         text = f"t {t - s.start_time:7.2f} s  frame {fi}"
         cv2.putText(img, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(img, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
@@ -527,16 +498,6 @@ class Replay:
 
 def _same_camera(a: CameraModel, b: CameraModel) -> bool:
     return a.width == b.width and a.height == b.height and np.allclose(a.K, b.K) and np.allclose(a.T_base_camera, b.T_base_camera)
-
-
-def _sanitize_header(h: Any) -> Any:
-    if isinstance(h, float):
-        return h if math.isfinite(h) else None
-    if isinstance(h, dict):
-        return {k: _sanitize_header(v) for k, v in h.items()}
-    if isinstance(h, (list, tuple)):
-        return [_sanitize_header(v) for v in h]
-    return h
 
 
 def _typed_sequences(commands: Any, H: int) -> list[np.ndarray]:

@@ -153,6 +153,7 @@
       if (state.bitmap) state.bitmap.close();
       state.bitmap = bmp;
       state.header = header;
+      applyOverlay(header);
       state.seq = header.seq;
       state.frames++;
       noteFrame(header);
@@ -171,6 +172,7 @@
         resizeCanvas();
         break;
       case "plan":
+        m.polylines = m.planPolylines = m.pixels ? unpackRuns(m.pixels) : null;
         state.plan = m;
         if (state.pinned >= m.K) state.pinned = -1;
         state.hover = -1;
@@ -287,48 +289,43 @@
     }
   }
 
-  // A plan's positions are in base_link at its time; each frame carries the
-  // car's motion since then (header.motion: the rows of a 3x4 transform, from
-  // odometry), and the trajectories are re-projected with it so that they stay
-  // on the ground they were planned over while the car drives on.
-  function projectRuns(traj, m, cam) {
-    const T = cam.T_camera_base, runs = [];
-    let run = [];
-    const lim = (x) => Math.max(-1e4, Math.min(1e4, x));
-    for (const q of traj) {
-      const ok = q && q[0] !== null && q[1] !== null && q[2] !== null;
-      let z = -1, u = 0, v = 0;
-      if (ok) {
-        const x = m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3];
-        const y = m[4] * q[0] + m[5] * q[1] + m[6] * q[2] + m[7];
-        const w = m[8] * q[0] + m[9] * q[1] + m[10] * q[2] + m[11];
-        const xc = T[0] * x + T[1] * y + T[2] * w + T[3];
-        const yc = T[4] * x + T[5] * y + T[6] * w + T[7];
-        z = T[8] * x + T[9] * y + T[10] * w + T[11];
-        u = lim((cam.fx * xc) / z + cam.cx);
-        v = lim((cam.fy * yc) / z + cam.cy);
+  // The page projects nothing: the server does (dashboard/overlay.py). A plan
+  // message carries its trajectories' pixels at the plan's time; a frame taken
+  // after the car moved carries them re-projected from where the car is then
+  // (header.overlay, for the plan whose stamp it names), so that they stay on
+  // the ground they were planned over. Both come packed: {k, n, px}, px the
+  // base64 of k * n * 2 little-endian int16 counts of 0.1 px (u, v), -32768
+  // where a point is not drawn (behind the camera); a trajectory is drawn as
+  // its runs of consecutive drawn points (Pixels.runs in overlay.py).
+  function unpackRuns(o) {
+    const bin = atob(o.px), bytes = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+    const d = new DataView(bytes.buffer), out = [];
+    for (let k = 0, i = 0; k < o.k; k++) {
+      const runs = [];
+      let run = [];
+      for (let j = 0; j < o.n; j++, i += 4) {
+        const u = d.getInt16(i, true), v = d.getInt16(i + 2, true);
+        if (u !== -32768) run.push([u / 10, v / 10]);
+        else if (run.length) { runs.push(run); run = []; }
       }
-      if (z > 1e-6) run.push([u, v]);
-      else if (run.length) { runs.push(run); run = []; }
+      if (run.length) runs.push(run);
+      out.push(runs);
     }
-    if (run.length) runs.push(run);
-    return runs;
+    return out;
   }
-  function reproject() {
-    const p = state.plan, cam = state.camera;
-    if (!p || !p.positions || !cam || !cam.T_camera_base) return;
-    if (!p.polylines0) p.polylines0 = p.polylines;
-    const m = state.header ? state.header.motion : null;
-    const key = m ? m.join(",") : "";
-    if (p.motionKey === key) return;
-    p.motionKey = key;
-    p.polylines = m ? p.positions.map((traj) => projectRuns(traj, m, cam)) : p.polylines0;
+  function applyOverlay(header) {
+    const p = state.plan;
+    if (!p) return;
+    const o = header.overlay;
+    p.polylines = o && o.plan === p.stamp ? unpackRuns(o) : p.planPolylines;
   }
 
   function drawPlan() {
-    reproject();
     const p = state.plan;
     if (!p || !p.polylines) return;
+    // what was drawn, for tests: the frame it was drawn on and every trajectory's runs
+    state.drawn = { seq: state.header ? state.header.seq : null, plan: p.stamp, polylines: p.polylines };
     const span = p.hi - p.lo || 1;
     ctx.lineJoin = "round";
     ctx.lineCap = "round";

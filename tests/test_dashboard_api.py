@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dashboard.live import ClientSlot, decode_frame_header
-from dashboard.overlay import cost_colors, plan_payload
+from dashboard.overlay import Pixels, cost_colors, plan_payload
 from dashboard.synthetic import ground_depth
 from robot_agent.wire import plan_view
 
@@ -231,7 +231,7 @@ def test_plan_payload_is_the_plan_projected(stack):
     payload = plan_payload(view, agent.camera)
     uv, ok = agent.camera.project_base(view.positions[view.chosen])
     assert ok.all()
-    assert np.allclose(np.array(payload["polylines"][view.chosen][0]), uv, atol=0.06)
+    assert np.allclose(np.array(Pixels.from_packed(payload["pixels"]).runs()[view.chosen][0]), uv, atol=0.06)
     assert payload["chosen"] == view.chosen and payload["K"] == view.positions.shape[0]
     assert payload["total"] == pytest.approx(view.total_cost.tolist(), rel=1e-4)
     assert payload["costs"][0] == pytest.approx(view.costs[0].tolist(), rel=1e-3, abs=1e-4)
