@@ -340,9 +340,10 @@ def test_make_sample_frame_reproduces_the_shipped_one(tmp_path, frame):
     r = _run("make_sample_frame.py", "--out", str(out))
     assert r.returncode == 0, r.stderr
     new = planner.load_frame(out)
-    # lockstep physics: the same state and goal; the render may differ by a renderer's rounding
-    np.testing.assert_allclose(new.state.linear_velocity, frame.state.linear_velocity, atol=1e-6)
-    np.testing.assert_allclose(new.goal, frame.goal, atol=1e-6)
+    # lockstep physics: the same state and goal (bit for bit on one machine; another CPU's floating
+    # point may drift a little over 2 s of contacts); the render may differ by a renderer's rounding
+    np.testing.assert_allclose(new.state.linear_velocity, frame.state.linear_velocity, atol=1e-3)
+    np.testing.assert_allclose(new.goal, frame.goal, atol=1e-3)
     assert np.abs(new.rgb.astype(int) - frame.rgb.astype(int)).mean() < 2.0
     assert np.median(np.abs(new.depth - frame.depth)) < 0.05
 
