@@ -41,9 +41,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from planner import distributed
+from planner.distributed import Rank
 from planner.models import DynamicsModel, MODELS, build_model, model_from_dict, model_to_dict, save_model
 
 __all__ = ["TrainConfig", "resolve_device", "eq1_loss", "evaluate", "train", "main"]
@@ -223,18 +226,29 @@ def _plot(path: Path, history: list[dict]) -> None:
 
 
 def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, config: TrainConfig,
-          resume: str | Path | None = None) -> list[dict]:
+          resume: str | Path | None = None, rank: Rank | None = None) -> list[dict]:
     """Train ``model`` and write the run folder (see the module docstring). Returns the history.
 
     With ``resume`` (a checkpoint path) the model weights, optimiser, RNG and
     history are restored and training continues after the saved epoch; the
     per-epoch shuffling is seeded by (seed, epoch), so a resumed run follows
     the same batches as an uninterrupted one.
+
+    Under torchrun (``rank``, default from the environment: see
+    planner.distributed) every process steps its share of each global batch
+    through DistributedDataParallel and rank 0 alone writes the run folder.
     """
+    rank = rank or distributed.from_env()
     out = Path(out_dir)
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    device = resolve_device(config.device)
+    if rank.main:
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    device = distributed.start(rank, resolve_device(config.device))
     model.to(device)
+    net: torch.nn.Module = model
+    if rank.distributed:
+        if device.type == "cuda":  # one set of batch statistics across GPUs (gloo on CPU has no SyncBatchNorm)
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch, history, best_val = 0, [], math.inf
     if resume is not None:
@@ -243,29 +257,37 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
         optimizer.load_state_dict(ck["optimizer"])
         start_epoch, history, best_val = int(ck["epoch"]), list(ck["history"]), float(ck["best_val"])
         _set_rng_state(ck["rng"])
-    (out / "train_config.json").write_text(json.dumps({"model": model.name, **config.to_dict()}, indent=1))
+    if rank.main:
+        (out / "train_config.json").write_text(json.dumps({"model": model.name, **config.to_dict()}, indent=1))
 
     # Wall-clock budget: seconds of training (steps + validation) in this call and,
     # when resuming, the ones the history already spent.
     spent = sum(float(h.get("epoch_seconds", 0.0)) for h in history)
     t_start = time.perf_counter()
-    out_of_time = lambda: (config.time_budget_s is not None  # noqa: E731
-                           and spent + time.perf_counter() - t_start >= config.time_budget_s)
+    def out_of_time() -> bool:  # every process takes the decision together, or one would wait forever
+        if config.time_budget_s is None:
+            return False
+        return distributed.any_true(spent + time.perf_counter() - t_start >= config.time_budget_s, device)
+
     for epoch in range(start_epoch, config.epochs):
         if out_of_time():
-            print(f"time budget of {config.time_budget_s:.0f} s spent: stopping before epoch {epoch + 1}", file=sys.stderr)
+            if rank.main:
+                print(f"time budget of {config.time_budget_s:.0f} s spent: stopping before epoch {epoch + 1}",
+                      file=sys.stderr)
             break
         model.train()
         gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
-        loader = DataLoader(
-            train_set, batch_size=config.batch_size, shuffle=True, generator=gen, num_workers=config.num_workers,
-            drop_last=len(train_set) > config.batch_size,  # BatchNorm needs > 1 sample
-            pin_memory=device.type == "cuda",
-        )
+        drop_last = len(train_set) > config.batch_size  # BatchNorm needs > 1 sample
+        # the seeded global batches, each process its share (one process: all of it)
+        shares = distributed.ShardedBatches(len(train_set), batch_size=config.batch_size, generator=gen,
+                                            drop_last=drop_last, rank=rank)
+        loader = DataLoader(train_set, batch_sampler=shares, num_workers=config.num_workers,
+                            pin_memory=device.type == "cuda")
         sums = {k: 0.0 for k in ("loss", *EVENTS)}
         n, t0 = 0, time.perf_counter()
         steps = len(loader) if config.max_steps_per_epoch is None else min(len(loader), config.max_steps_per_epoch)
-        bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not config.progress, leave=False)
+        bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not (config.progress and rank.main), leave=False)
         partial, done = False, 0
         for step, batch in enumerate(bar):
             if step >= steps:
@@ -274,7 +296,7 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
                 partial = True
                 break
             b = _to(batch, device)  # sample (s_t, a_{t:t+H}, e_{t:t+H}) from D
-            pred = model(b["image"], b["state"], b["actions"])  # Algorithm 1: crop, infer, integrate for h = 1..H
+            pred = net(b["image"], b["state"], b["actions"])  # Algorithm 1: crop, infer, integrate for h = 1..H
             loss, mse = eq1_loss(pred, b, model=model, alpha=config.alpha, normalise=config.normalise_loss)  # Eq. 1
             optimizer.zero_grad(set_to_none=True)
             loss.backward()  # update theta
@@ -290,6 +312,13 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             bar.set_postfix(loss=f"{sums['loss'] / n:.4g}")
         bar.close()
         train_time = time.perf_counter() - t0
+        if rank.distributed:  # the epoch's figures over every process's share
+            tot = distributed.all_sum({**sums, "n": n}, device)
+            n, sums = int(tot.pop("n")), tot
+        if not rank.main:
+            if partial:
+                break
+            continue
         val = evaluate(model, val_set, batch_size=config.batch_size, device=device, alpha=config.alpha,
                        normalise=config.normalise_loss, num_workers=config.num_workers) if len(val_set) else {}
         row: dict[str, float] = {"epoch": epoch + 1}
@@ -325,6 +354,8 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             print(f"time budget of {config.time_budget_s:.0f} s spent during epoch {epoch + 1} "
                   f"({done} of {steps} steps): stopping", file=sys.stderr)
             break
+    if rank.distributed:
+        torch.distributed.barrier()  # the run folder is complete before any process returns
     return history
 
 
@@ -436,13 +467,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     fit_sets = dict(sets)  # what training reads: maybe subsets of the split
     for key, cap in (("train", args.max_train_samples), ("val", args.max_val_samples)):
         fit_sets[key] = data.subset(subsample(split[key], cap, seed=args.seed))
-    (out).mkdir(parents=True, exist_ok=True)
-    (out / "split.json").write_text(json.dumps({
+    rank = distributed.from_env()
+    if rank.distributed and args.batch_size % rank.world:
+        return usage_error("cropnav train", f"--batch-size {args.batch_size} does not split into {rank.world} processes")
+    if rank.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "split.json").write_text(json.dumps({
         "test_episodes": list(test_eps), **{k: len(v) for k, v in split.items()},
-        "seed": args.seed, "val_fraction": args.val_fraction,
-        "max_train_samples": args.max_train_samples, "max_val_samples": args.max_val_samples,
-        "used_train": len(fit_sets["train"]), "used_val": len(fit_sets["val"]),
-    }))
+            "seed": args.seed, "val_fraction": args.val_fraction,
+            "max_train_samples": args.max_train_samples, "max_val_samples": args.max_val_samples,
+            "used_train": len(fit_sets["train"]), "used_val": len(fit_sets["val"]),
+            "processes": rank.world,
+        }))
 
     config = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
@@ -467,13 +503,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             if overrides.setdefault(key, val) != val:
                 return usage_error("cropnav train", f"--set {key}={overrides[key]} does not match the data set ({val})")
         model = build_model(args.model, camera=data.camera, normalization=data.normalization, **overrides)
-    print(
-        f"{model.name}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; "
-        f"train {len(sets['train'])}, val {len(sets['val'])}, test {len(sets['test'])} samples; "
-        f"device {resolve_device(config.device)}",
-        file=sys.stderr,
-    )
-    train(model=model, train_set=fit_sets["train"], val_set=fit_sets["val"], out_dir=out, config=config, resume=resume)
+    if rank.main:
+        print(
+            f"{model.name}: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; "
+            f"train {len(sets['train'])}, val {len(sets['val'])}, test {len(sets['test'])} samples; "
+            f"device {resolve_device(config.device)}"
+            + (f"; {rank.world} processes (DistributedDataParallel)" if rank.distributed else ""),
+            file=sys.stderr,
+        )
+    try:
+        train(model=model, train_set=fit_sets["train"], val_set=fit_sets["val"], out_dir=out, config=config,
+              resume=resume, rank=rank)
+    finally:
+        distributed.stop()
+    if not rank.main:  # rank 0 evaluates and reports
+        return 0
     if not (out / "model.pt").exists():  # --epochs 0: evaluate the untrained model
         save_model(out / "model.pt", model, metadata={"epoch": 0})
 
