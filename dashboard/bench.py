@@ -1,9 +1,11 @@
 """`cropnav bench dashboard`: from a frame's publication to its paint in the
 browser, with several browsers watching, and the dashboard's CPU use.
 
-Three processes, so that each one's CPU is its own: an agent (the synthetic
-one by default, publishing 10 Hz RGB-D like the real one; or ``--agent
-external`` to measure against an agent that already runs), the dashboard
+Three processes, so that each one's CPU is its own: an agent (by default
+``cropnav agent --driver synthetic``: the real agent on the light synthetic
+driver, 10 Hz RGB-D paced by the wall clock and stamped with it, kept
+navigating so that its bicycle planner's plans flow; or ``--agent external``
+to measure against an agent that already runs), the dashboard
 (``python -m dashboard.server``), and this one, which subscribes to the camera
 topic itself (the reference: when each frame was on the bus) and drives N
 headless Chromium pages. Each page records, for every frame it paints, the
@@ -26,13 +28,14 @@ import threading
 import time
 from pathlib import Path
 
-from robot_agent.wire import DEFAULT_ENDPOINT, TOPICS, Bus, stamp_seconds
+from robot_agent.wire import DEFAULT_ENDPOINT, SERVICES, TOPICS, Bus, goal_request, set_mode_request, stamp_seconds
 
 from .headless import CHROMIUM_ARGS, free_port
 
 __all__ = ["main", "percentile", "latency_verdict"]
 
 MIN_PAINTS = 20  # paints timed (all browsers) before the latency target is judged
+GOAL_AHEAD = 40.0  # m: the synthetic agent's goal, ahead of the car (within its 50 m limit)
 
 
 def latency_verdict(p50_ms: float, *, paints: int, clients: int, seconds: float) -> tuple[str, bool | None]:
@@ -71,6 +74,19 @@ def _wait_http(url: str, timeout: float) -> None:
     raise RuntimeError(f"the dashboard at {url} did not get camera frames within {timeout:g} s")
 
 
+def _keep_navigating(bus: Bus, stop: threading.Event) -> None:
+    """Keep the agent in navigate (plans at 2 Hz, as on a mission): a goal
+    GOAL_AHEAD m ahead of the car whenever it is idle (at the start, after arriving)."""
+    status = bus.subscribe(TOPICS.STATUS)
+    while not stop.wait(0.5):
+        s = status.latest
+        if s is None or s.mode != "idle":
+            continue
+        reply = bus.request(SERVICES.GOAL, goal_request(GOAL_AHEAD, 0.0, frame_id="base_link"))
+        if reply.ok:
+            bus.request(SERVICES.SET_MODE, set_mode_request("navigate"))
+
+
 def main(argv: list[str] | None = None) -> int:
     import httpx
 
@@ -80,9 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=positive_int, default=3, help="browser pages watching (default 3)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="measured seconds (default 20)")
     p.add_argument("--warmup", type=nonnegative_float, default=3.0, help="seconds watched before measuring (default 3)")
-    p.add_argument("--agent", choices=["synthetic", "external"], default="synthetic", help="synthetic: start dashboard.synthetic (default); external: one already listens on --endpoint")
+    p.add_argument("--agent", choices=["synthetic", "external"], default="synthetic", help="synthetic: start `cropnav agent --driver synthetic`, navigating (default); external: one already listens on --endpoint")
     p.add_argument("--endpoint", type=endpoint, default=None, help=f"Zenoh endpoint of the agent (default: a free port for synthetic, {DEFAULT_ENDPOINT} for external)")
-    p.add_argument("--samples", type=positive_int, default=256, help="plan samples K of the synthetic agent (default 256)")
+    p.add_argument("--samples", type=positive_int, default=256, help="plan samples K of the synthetic agent's planner (default 256)")
     p.add_argument("--no-scene", action="store_true", help="run the dashboard without its 3D scene (viser)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
@@ -99,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.agent == "synthetic":
             procs.append(
                 subprocess.Popen(
-                    [sys.executable, "-m", "dashboard.synthetic", "--listen", endpoint, "--samples", str(args.samples), "--episode-dir", str(logdir)],
+                    [sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", endpoint,
+                     "--model", "bicycle", "--samples", str(args.samples), "--threads", "1", "--record-dir", str(logdir)],
                     env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "agent.err", "w"),  # noqa: SIM115
                 )
             )
@@ -109,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd += ["--no-scene"] if args.no_scene else ["--viser-port", "0"]
         procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "dashboard.err", "w")))  # noqa: SIM115
         base = f"http://127.0.0.1:{port}"
-        _wait_http(base, 30)
+        _wait_http(base, 60)  # the agent imports torch (its planner) before its first frame
 
         # the reference clock: when each frame was on the bus
         on_bus: dict[float, float] = {}
@@ -121,6 +138,10 @@ def main(argv: list[str] | None = None) -> int:
 
         bus = Bus(connect=[endpoint])
         bus.subscribe(TOPICS.COLOR, seen)
+        navigating = threading.Event()
+        keeper = threading.Thread(target=_keep_navigating, args=(bus, navigating), daemon=True)
+        if args.agent == "synthetic":
+            keeper.start()
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
             pages = []
@@ -138,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
             t_end = time.time()
             paints = [page.evaluate(f"__paints.filter(p => p.t / 1000 >= {t_start} && p.t / 1000 <= {t_end})") for page in pages]
             browser.close()
+        navigating.set()
+        if keeper.is_alive():
+            keeper.join(5)
         bus.close()
         with lock:
             reference = dict(on_bus)

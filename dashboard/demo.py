@@ -3,8 +3,9 @@
 Starts the agent as a child process (``python -m robot_agent.agent_main``,
 the MuJoCo simulator, listening on tcp/127.0.0.1:7447, navigating with the
 shipped Crop-LSTM unless ``--agent-args`` names another ``--model``; or, with ``--agent
-synthetic``, the lightweight :mod:`dashboard.synthetic` stand-in), then serves
-the dashboard in this process and prints its URL. Ctrl-C stops both.
+synthetic``, the same agent on the light synthetic driver, ``--driver synthetic``: a flat
+course drawn without a simulator, navigating with the kinematic bicycle), then serves the
+dashboard in this process and prints its URL. Ctrl-C stops both.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ __all__ = ["main", "agent_command"]
 
 
 DEMO_MODEL = "crop_lstm"  # the shipped weights, so that the demo navigates out of the box
+SYNTHETIC_MODEL = "bicycle"  # --agent synthetic: the flat course needs no terrain model
 
 
 def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
@@ -33,12 +35,24 @@ def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
         cmd = [sys.executable, "-m", "robot_agent.agent_main"]
         if endpoint != DEFAULT_ENDPOINT:
             cmd += ["--listen", endpoint]
-        if not any(a == "--model" or a.startswith("--model=") for a in extra):
+        if not _given("--model", extra):
             cmd += ["--model", DEMO_MODEL]
         return cmd + extra
     if kind == "synthetic":
-        return [sys.executable, "-m", "dashboard.synthetic", "--listen", endpoint, "--episode-dir", tempfile.mkdtemp(prefix="cropnav-demo-")] + extra
+        # the same agent on the light synthetic driver; the terrain-blind bicycle plans (no MuJoCo, no weights)
+        cmd = [sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic"]
+        if endpoint != DEFAULT_ENDPOINT:
+            cmd += ["--listen", endpoint]
+        if not _given("--model", extra):
+            cmd += ["--model", SYNTHETIC_MODEL]
+        if not _given("--record-dir", extra):
+            cmd += ["--record-dir", tempfile.mkdtemp(prefix="cropnav-demo-")]
+        return cmd + extra
     raise ValueError(f"unknown agent kind {kind!r}")
+
+
+def _given(option: str, args: list[str]) -> bool:
+    return any(a == option or a.startswith(option + "=") for a in args)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 6.0) -> int | None:
@@ -61,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser("cropnav demo", connect=False)
     parser.description = "Start the simulated agent and the dashboard on 127.0.0.1; print the URL. Ctrl-C stops both."
-    parser.add_argument("--agent", choices=["sim", "synthetic"], default="sim", help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: a light stand-in without a simulator")
+    parser.add_argument("--agent", choices=["sim", "synthetic"], default="sim", help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: the same agent on a light synthetic driver, without a simulator")
     parser.add_argument("--endpoint", type=endpoint, default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})")
     parser.add_argument("--agent-args", default="", help="extra arguments for the agent, as one quoted string")
     parser.add_argument("--no-agent", action="store_true", help="do not start an agent (one already runs)")

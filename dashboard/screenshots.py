@@ -1,6 +1,7 @@
 """`python -m dashboard.screenshots`: the screenshots in docs/screenshots/.
 
-Starts the synthetic agent (``dashboard.synthetic``) and the dashboard with
+Starts the agent on the synthetic driver (``cropnav agent --driver synthetic``,
+planning with the kinematic bicycle) and the dashboard with
 its 3D scene on free loopback ports, drives to a goal so that there is a path
 and a plan, and photographs each view in Debian's headless Chromium (WebGL
 through SwiftShader for the 3D scene), on a desktop window and on a phone
@@ -166,7 +167,6 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
     from .server import create_app
-    from .synthetic import SyntheticAgent
 
     from planner.cli_args import ArgumentParser, positive_int
 
@@ -183,9 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.sim:
         _sim_shots(args, out)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    import subprocess
+    import sys
     import tempfile
 
-    agent = SyntheticAgent(endpoint, num_samples=args.samples, start_pose=(0.0, 0.4, 0.15), episode_dir=tempfile.mkdtemp(prefix="cropnav-shots-")).start()
+    agent = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", endpoint,
+                              "--model", "bicycle", "--samples", str(args.samples), "--log-level", "WARNING",
+                              "--record-dir", tempfile.mkdtemp(prefix="cropnav-shots-")])
     app = create_app(connect=endpoint, viser_port=0)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -193,9 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     thread.start()
     base = f"http://127.0.0.1:{port}"
     try:
-        while not server.started:
-            time.sleep(0.05)
-        time.sleep(1.5)
+        deadline = time.monotonic() + 60  # the agent imports torch (its planner) before its first frame
+        while time.monotonic() < deadline and not (server.started and app.state.live.seq > 3):
+            time.sleep(0.1)
         http = httpx.Client(base_url=base, timeout=5)
         H = _take_control(http)
         http.post("/api/recording", json={"start": True, "label": "screenshot"}, headers=H)
@@ -203,11 +207,12 @@ def main(argv: list[str] | None = None) -> int:
             browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1500, "height": 1000})
             page.goto(base + "/")
-            page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan", timeout=15000)
+            page.wait_for_function("window.__dash && __dash.frames > 3", timeout=15000)
             page.wait_for_timeout(3000)  # the 3D scene loads, plots fill
             H = _take_control(http, H)
             http.post("/api/goal", json={"x": 30.0, "y": -0.5}, headers=H).raise_for_status()
             http.post("/api/mode", json={"mode": "navigate"}, headers=H).raise_for_status()
+            page.wait_for_function("__dash.plan", timeout=15000)  # the agent plans while it navigates
             page.wait_for_timeout(4000)  # a path behind the robot
             if args.only == "mobile":
                 page.close()
@@ -239,12 +244,14 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.should_exit = True
         thread.join(10)
-        agent.close()
+        agent.terminate()
+        agent.wait(15)
 
 
 def _done(agent, app, http, H, out: Path) -> int:
     live = app.state.live
-    print(f"agent published {agent.frames_published} frames, the dashboard got {live.seq}; agent mode {agent.mode}; requests {[n for n, _ in agent.received.requests]}")
+    status = live.status
+    print(f"the dashboard got {live.seq} frames; agent mode {status.mode if status is not None else '?'}")
     http.post("/api/recording", json={"start": False}, headers=H)
     http.post("/api/mode", json={"mode": "idle"}, headers=H)
     print("\n".join(str(p) for p in sorted(out.glob("*.png"))))

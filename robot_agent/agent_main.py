@@ -25,6 +25,8 @@ from .wire import DEFAULT_ENDPOINT, Bus
 
 log = logging.getLogger("robot_agent.agent_main")
 
+DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "robot_agent.synthetic_driver:SyntheticDriver"}  # --driver's names
+
 
 def build_parser() -> argparse.ArgumentParser:
     from planner.cli_args import (ArgumentParser, endpoint, nonnegative_int, positive_float, positive_int)
@@ -60,7 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=nonnegative_int, default=2,
                    help="torch CPU threads for the planner (0: torch's default; default 2)")
     p.add_argument("--seconds", type=positive_float, default=None, help="exit after this many seconds of driving (tests)")
-    p.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
+    p.add_argument("--driver", default="sim", metavar="sim|synthetic|MODULE:CLASS",
+                   help="the robot: sim (MuJoCo, the default), synthetic (a flat course drawn without a simulator, "
+                        "robot_agent.synthetic_driver: light, for the dashboard), or a Driver class")
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -87,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"cropnav agent: error: cannot load the model {args.model}: {one_line(exc)}", file=sys.stderr)
             return 1
     try:
-        driver = _resolve(args.driver)(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
+        driver = _resolve(DRIVERS.get(args.driver, args.driver))(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
     except Exception as exc:  # noqa: BLE001 - say why there is no robot
         print(f"cropnav agent: error: cannot start the driver {args.driver}: {one_line(exc)}", file=sys.stderr)
         return 1

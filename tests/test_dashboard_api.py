@@ -14,7 +14,7 @@ import pytest
 
 from dashboard.live import ClientSlot, decode_frame_header
 from dashboard.overlay import Pixels, cost_colors, plan_payload
-from dashboard.synthetic import ground_depth
+from robot_agent.synthetic_driver import ground_depth
 from robot_agent.wire import plan_view
 
 from fake_agent import FakeAgent, running_dashboard
@@ -135,10 +135,10 @@ def test_agent_refusals_pass_through_as_409(env):
     H = take(http)
     r = post(http, "/api/goal", {"x": 500.0, "y": 0.0}, headers=H)
     assert r.status_code == 409
-    assert "limit is 50 m" in r.json()["detail"]
-    agent.refuse["srv/reset"] = "the simulator is busy"
+    assert "limit of 50 m" in r.json()["detail"]
+    agent.driver.reset_error = "the simulator is busy"
     r = post(http, "/api/reset", {"world_seed": 7}, headers=H)
-    assert r.status_code == 409 and r.json()["detail"] == "the simulator is busy"
+    assert r.status_code == 409 and r.json()["detail"] == "reset failed: the simulator is busy"
 
 
 def test_no_agent_is_503():
@@ -180,7 +180,7 @@ def test_estop_keeps_control_with_its_holder_and_sends_a_zero_first(env):
     H = take(http)
     assert post(http, "/api/teleop", {"seq": 10, "speed": 1.2, "steering": 0.0}, headers=H).status_code == 200
     r = post(http, "/api/estop", headers=B)  # any browser may press it
-    assert r.status_code == 200 and r.json()["message"] == "e-stop engaged"
+    assert r.status_code == 200 and r.json()["message"] == "e-stop latched (was teleop): release to go back to idle"
     agent.wait_request("srv/estop")
     assert agent.teleops()[-1].drive.speed == 0.0
     assert agent.mode == "estop"
@@ -195,12 +195,13 @@ def test_estop_keeps_control_with_its_holder_and_sends_a_zero_first(env):
 
 
 def test_collection_starts_and_stops_collect_mode(env):
-    agent, http, _ = env
+    agent, http, app = env
     H = take(http)
     agent.received.requests.clear()
     r = post(http, "/api/collection", {"start": True}, headers=H)
     assert r.status_code == 200, r.text
-    assert agent.mode == "collect" and agent.recording  # collect mode records its own episodes
+    assert agent.mode == "collect"
+    assert wait_for(lambda: agent.recording, 2)  # collect mode records its own episodes (from its next tick)
     (mode,) = agent.requests("srv/set_mode")
     assert mode.mode == "collect"
     r = post(http, "/api/recording", {"start": True}, headers=H)
@@ -208,10 +209,11 @@ def test_collection_starts_and_stops_collect_mode(env):
     r = post(http, "/api/collection", {"start": False}, headers=H)
     assert r.status_code == 200, r.text
     assert agent.mode == "idle" and not agent.recording
-    assert agent.episodes >= 1
-    agent.refuse["srv/set_mode"] = "collect needs a record directory"
-    r = post(http, "/api/collection", {"start": True}, headers=H)
-    assert r.status_code == 409 and r.json()["detail"] == "collect needs a record directory"
+    assert len(agent.episodes) >= 1
+    agent.clear(record_dir=None)  # an agent started without --record-dir
+    app.state.control.set(None)
+    r = post(http, "/api/collection", {"start": True}, headers=take(http))
+    assert r.status_code == 409 and r.json()["detail"] == "cannot collect: no record directory is configured (--record-dir)"
 
 
 def test_recording_start_and_stop(env):

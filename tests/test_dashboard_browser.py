@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dashboard.overlay import cost_colors
-from dashboard.synthetic import ground_depth
+from robot_agent.synthetic_driver import ground_depth
 from robot_agent.wire import plan_view
 
 from browser import chromium, eventually, offline_page, require_chromium
@@ -165,7 +165,7 @@ def test_a_bad_typed_goal_shows_the_servers_message_and_changes_nothing(env):
     page.fill("#goal-x", "300")
     page.click("#goal-send")
     page.wait_for_function("document.querySelectorAll('#notices li.error').length >= 2", timeout=10000)
-    assert "limit is 50 m" in page.locator("#notices li.error").first.inner_text()  # the agent's refusal
+    assert "limit of 50 m" in page.locator("#notices li.error").first.inner_text()  # the agent's refusal
     assert agent.goal is None
     page.fill("#goal-x", "4")
     page.fill("#goal-y", "1")
@@ -315,17 +315,13 @@ def test_the_on_screen_stick_drives_and_its_release_stops(env):
 def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):
     agent, open_page, _ = env
     page = open_page()
-    plan_hz = agent.plan_hz
     try:
-        agent.plan_hz = 0.0  # no new plan: the last one must move with the car
-        time.sleep(0.3)
-        view = plan_view(agent.last_plan)
+        view = plan_view(agent.fresh_plan())  # then the agent idles: no new plan, the last one must move with the car
         page.wait_for_function(f"Math.abs(__dash.plan.stamp - {view.stamp!r}) < 1e-6", timeout=10000)
         k = view.chosen
         before = page.evaluate(f"__dash.plan.polylines[{k}]")
-        with agent.lock:  # the car drives 0.8 m straight on
-            agent.x += 0.8 * np.cos(agent.yaw)
-            agent.y += 0.8 * np.sin(agent.yaw)
+        x, y, yaw = agent.start_pose  # the car drives 0.8 m straight on
+        agent.driver.place(x=x + 0.8 * np.cos(yaw), y=y + 0.8 * np.sin(yaw), yaw=yaw)
         # seen from 0.8 m further on, every planned point is 0.8 m nearer
         expected, ok = agent.camera.project_base(view.positions[k] - np.array([0.8, 0.0, 0.0]))
         assert ok[-3:].all() and ok[ok.argmax():].all()  # the first points may now lie behind the camera
@@ -343,6 +339,5 @@ def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):
         assert inside
         eventually(lambda: _close(pixel(page, *expected[inside[len(inside) // 2]]), np.array([255, 0, 170]), 40))
     finally:
-        agent.plan_hz = plan_hz
-        with agent.lock:
-            agent.x, agent.y, agent.yaw = agent.start_pose
+        x, y, yaw = agent.start_pose
+        agent.driver.place(x=x, y=y, yaw=yaw)

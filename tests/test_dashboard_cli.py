@@ -37,7 +37,13 @@ def test_demo_starts_the_agent_command():
     assert cmd[1:] == ["-m", "robot_agent.agent_main", "--listen", "tcp/127.0.0.1:9999", "--model", "crop_lstm", "--world-seed", "3"]
     cmd = agent_command("sim", "tcp/127.0.0.1:7447", ["--model", "oracle"])  # the user's model wins
     assert cmd[1:] == ["-m", "robot_agent.agent_main", "--model", "oracle"]
-    assert "dashboard.synthetic" in agent_command("synthetic", "tcp/127.0.0.1:9999", [])
+    # --agent synthetic: the same agent, on the synthetic driver, planning with the bicycle
+    cmd = agent_command("synthetic", "tcp/127.0.0.1:9999", [])
+    assert cmd[1:9] == ["-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", "tcp/127.0.0.1:9999",
+                        "--model", "bicycle"]
+    assert cmd[9] == "--record-dir" and len(cmd) == 11
+    cmd = agent_command("synthetic", "tcp/127.0.0.1:7447", ["--model", "oracle", "--record-dir", "/tmp/x"])
+    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--driver", "synthetic", "--model", "oracle", "--record-dir", "/tmp/x"]
 
 
 def test_demo_serves_and_stops_on_ctrl_c():

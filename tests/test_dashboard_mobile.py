@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from dashboard.bench_replay import make_log
-from dashboard.synthetic import ground_depth
+from robot_agent.synthetic_driver import ground_depth
 
 from browser import eventually, offline_page
 from test_dashboard_browser import canvas_point, stack  # noqa: F401 - stack: the fake agent, the dashboard, Chromium
@@ -236,7 +236,7 @@ def test_a_finger_on_the_stick_drives_a_second_changes_nothing_and_lifting_stops
     assert time.monotonic() - lifted < agent.deadman_s  # (about 30 ms here under load)
     lift = page.evaluate("window.__lift")  # the last command the page had sent when the lift's event was handled
     assert (lift["speed"], lift["steering"]) == (0, 0), lift
-    assert agent.command.speed == 0.0
+    assert wait_for(lambda: agent.command.speed == 0.0, 1.5)  # the agent obeys: its command slews to 0 at 2 m/s^2
     # and it stays stopped: a few repeated zeros, then silence
     time.sleep(0.8)
     n = len(agent.teleops())
@@ -279,8 +279,7 @@ def test_a_tap_on_the_image_sets_a_goal_only_once_confirmed(touch, viewport):
     got = np.array([goal.point.x, goal.point.y, goal.point.z])
     assert goal.header.frame_id == "odom" and np.linalg.norm(got - expected) < 0.05, (got, expected)
     assert confirm.is_hidden()
-    page.locator("#notices li.ok").first.wait_for(timeout=10000)
-    assert "goal set" in page.locator("#notices li.ok").first.inner_text()
+    page.locator("#notices li.ok", has_text="goal set").first.wait_for(timeout=10000)  # the agent's reply, shown
 
 
 def test_a_drag_or_a_pinch_in_the_3d_scene_does_not_move_the_page_and_zoomed_the_estop_stays(touch):

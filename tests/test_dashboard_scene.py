@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dashboard.scene import FOLLOW_OFFSET, SCENE_FOLDER, depth_points
-from dashboard.synthetic import ground_depth, synthetic_camera
+from robot_agent.synthetic_driver import ground_depth, synthetic_camera
 
 from browser import chromium, eventually, offline_page
 from fake_agent import FakeAgent, running_dashboard
