@@ -11,8 +11,10 @@ paper reports 1.745x on its hardware) and, with ``--train-batch``, one
 training step (forward, backward, AdamW) per model. ``--budget`` runs
 anytime planning instead: whole plan steps with a time budget, beside plans
 at a fixed K, under 0, 1 and 2 busy-loop processes, and prints the K that
-fitted. Weights are random unless ``--weights`` is given: timing does not
-depend on them.
+fitted. ``--step`` times whole plan steps instead (sampling, encoder,
+rollout, cost, argmin, update: :func:`planner.planning.plan_step`) per model
+and K, ``bicycle`` among the models allowed. Weights are random unless
+``--weights`` is given: timing does not depend on them.
 """
 
 from __future__ import annotations
@@ -25,15 +27,19 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
+from planner.bicycle import KinematicBicycle
 from planner.geometry import CameraModel, mount_transform
 from planner.models import MODELS, DynamicsModel, build_model, load_model
-from planner.planning import torch_threads
+from planner.planning import SampleBudget, plan_step, torch_threads
+from planner.sampler import SamplerConfig, make_sampler
 
-__all__ = ["time_plan", "time_parts", "time_train_step", "time_budget", "busy_loops", "main", "default_camera"]
+__all__ = ["time_plan", "time_plan_step", "time_parts", "time_train_step", "time_budget", "busy_loops", "main",
+           "default_camera"]
 
 
 def default_camera() -> CameraModel:
@@ -226,9 +232,6 @@ def time_budget(model, *, budget: float, max_samples: int = 1024, plans: int = 1
     """Whole plan steps (planner.planning.plan_step, MPPI) with a :class:`SampleBudget`, after
     ``plans`` at a fixed K = ``max_samples`` on the reference rollout (the planner before
     planner.models.fast: encode and rollout on every thread) and as many on the planner's path."""
-    from planner.planning import SampleBudget, plan_step
-    from planner.sampler import SamplerConfig, make_sampler
-
     model.eval()
     c = model.config
     image = torch.randn(1, 4, c.image_height, c.image_width, generator=torch.Generator().manual_seed(0))
@@ -292,9 +295,46 @@ def time_train_step(model, *, batch: int, horizon: int = 10, repeats: int = 3) -
     return _timed(step, repeats=repeats, slow=30.0)[0]
 
 
+def time_plan_step(model: Any, *, ks: Sequence[int], horizon: int = 10, repeats: int = 5,
+                   sampler: str = "mppi", image: torch.Tensor | None = None) -> list[dict]:
+    """Median and min seconds of :func:`planner.planning.plan_step` (after a warm-up) for each K."""
+    rows = []
+    c = getattr(model, "config", None)
+    if image is None and getattr(model, "needs_image", True):
+        image = torch.randn(1, 4, c.image_height, c.image_width, generator=torch.Generator().manual_seed(0))
+    state = np.zeros(8, np.float32)
+    state[0] = 1.0
+    goal = np.array([15.0, 2.0, 0.0])
+    for k in ks:
+        smp = make_sampler(sampler, SamplerConfig(num_samples=int(k), horizon=horizon))
+        plan_step(model, image=image, state=state, goal=goal, sampler=smp)  # warm-up (and MPPI's first draw)
+        outs = [plan_step(model, image=image, state=state, goal=goal, sampler=smp) for _ in range(repeats)]
+        lat = [o.latency for o in outs]
+        parts = {key: statistics.median(o.timings[key] for o in outs) for key in outs[0].timings}
+        rows.append({"K": int(k), "median_ms": statistics.median(lat) * 1e3, "min_ms": min(lat) * 1e3,
+                     **{f"{key}_ms": v * 1e3 for key, v in parts.items()}})
+    return rows
+
+
+def _main_step(args, models) -> int:
+    print(f"{torch.get_num_threads()} threads, H={args.horizon}, sampler {args.sampler}")
+    print(f"{'model':28s} {'K':>6s} {'median ms':>10s} {'min ms':>8s} {'sample':>7s} {'encode':>7s} "
+          f"{'rollout':>8s} {'cost':>6s}")
+    results = {"steps": []}
+    for label, model in models:
+        model.eval()
+        for r in time_plan_step(model, ks=args.ks, horizon=args.horizon, repeats=args.repeats, sampler=args.sampler):
+            results["steps"].append({"model": label, **r})
+            print(f"{label[-28:]:28s} {r['K']:6d} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['sample_ms']:7.1f} "
+                  f"{r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} {r['cost_ms']:6.1f}", flush=True)
+    _write(args.json, results)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cropnav bench plan", description=__doc__.split("\n\n")[0])
-    p.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
+    p.add_argument("--models", nargs="+", default=list(MODELS), choices=[*MODELS, "bicycle"],
+                   help="models to time (bicycle: the kinematic bicycle, with --step only)")
     p.add_argument("--weights", nargs="*", default=[], help="model files to time instead of fresh models")
     p.add_argument("--ks", type=int, nargs="+", default=[256, 1024, 4096])
     p.add_argument("--horizon", type=int, default=10)
@@ -314,8 +354,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--plans", type=int, default=12, help="plans per case with --budget")
     p.add_argument("--parts", action="store_true",
                    help="also time each part of a Crop-LSTM step, the reference's way beside planner.models.fast's")
+    p.add_argument("--step", action="store_true",
+                   help="time whole plan steps instead (sample, encode, rollout, cost, argmin, update) per model and K")
+    p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="the sampler of --step")
     p.add_argument("--json", default=None, help="write the results here too")
     args = p.parse_args(argv)
+    if "bicycle" in args.models and not args.step and not args.weights:
+        p.error("--models bicycle needs --step")
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = {}
@@ -330,12 +375,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         for name in args.models:
             torch.manual_seed(0)
+            if name == "bicycle":
+                models.append((name, KinematicBicycle()))
+                continue
             models.append((name, build_model(name, camera=default_camera(), **overrides).to(device)))
         if args.raw_channels and "crop_lstm" in args.models:
             torch.manual_seed(0)
             models.append(("crop_lstm[576ch]", build_model("crop_lstm", camera=default_camera(),
                                                            **{**overrides, "crop_channels": 576}).to(device)))
 
+    if args.step:
+        return _main_step(args, models)
     cfg = models[0][1].config
     print(f"device {device}, {torch.get_num_threads()} threads, input {cfg.image_width}x{cfg.image_height}, "
           f"H={args.horizon}, load average {_load()}")

@@ -62,11 +62,15 @@ __all__ = [
     "make_state",
     "interpolate_poses",
     "window_variance",
+    "BUMP_WINDOW",
+    "STAMP_TOLERANCE",
     "hold_after_termination",
 ]
 
 STATE_NAMES = ("vx", "vy", "vz", "wx", "wy", "wz", "roll", "pitch")
 ACTION_NAMES = ("speed", "steering")
+BUMP_WINDOW = 1.0  # s of IMU history per bumpiness value
+STAMP_TOLERANCE = 1e-6  # s: a sample this close to a window's edge counts as on it
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -91,7 +95,7 @@ class EpisodeStreams:
 class LabelConfig:
     horizon: int = 10  # H steps
     dt: float = 0.3  # seconds per step
-    bump_window: float = 1.0  # seconds of IMU history per bumpiness label
+    bump_window: float = BUMP_WINDOW  # seconds of IMU history per bumpiness label
     min_imu_samples: int = 10  # fewer in a window -> the sample is dropped
     action_mode: str = "mean"  # "mean" or "start", see module docstring
     max_odom_gap: float = 0.25  # s; an interpolation across a longer gap is invalid
@@ -179,22 +183,51 @@ def _zoh_value(stamps: np.ndarray, values: np.ndarray, times: np.ndarray) -> np.
     return values[k]
 
 
-def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float) -> tuple[np.ndarray, np.ndarray]:
-    """Population variance of x over (end - window, end] for each end, and the
-    sample counts: the bumpiness label with x = z acceleration and a 1 s window
-    (the dashboard's replay shows the measured bumpiness with this same function)."""
-    if len(x) == 0:
-        return np.zeros(len(ends)), np.zeros(len(ends), int)
-    x = x - x.mean()  # centring keeps sum-of-squares cancellation harmless
-    c1 = np.concatenate([[0.0], np.cumsum(x)])
-    c2 = np.concatenate([[0.0], np.cumsum(x * x)])
-    hi = np.searchsorted(stamps, ends, side="right")
-    lo = np.searchsorted(stamps, ends - window, side="right")
-    n = hi - lo
+def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float = BUMP_WINDOW
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Bumpiness: the population variance of ``x`` (z acceleration) over
+    (end - window, end] for each end, and how many samples each used.
+
+    The one home of bumpiness: the training labels (:func:`make_samples`),
+    the agent's measured bumpiness (its status), the oracle's predicted one
+    and the replay's all call this. The edge cases, one policy for all:
+
+    - window edges: a sample stamped within ``STAMP_TOLERANCE`` of an edge
+      counts as on it: out at the start, in at the end (10 Hz frames and a
+      100 Hz IMU put samples exactly on the edges, and float sums or
+      nanosecond stamps must not decide which side they fall on);
+    - NaN samples (a rollout after its termination) are skipped, not counted;
+    - fewer than 2 samples in a window (a short history, a gap): variance 0,
+      with the count saying so; whether such a window is usable is the
+      caller's choice (the label builder drops windows with fewer than
+      ``LabelConfig.min_imu_samples`` or not covered by the log);
+    - gaps: windows are by time, so a gap only lowers the count.
+
+    ``stamps`` (L,) increasing; ``x`` (L,) or (..., L), each row a trace on
+    those stamps (the oracle's K rollouts); ``ends`` (E,). Returns variance
+    and count of shape (..., E).
+    """
+    stamps = np.asarray(stamps, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    ends = np.asarray(ends, dtype=np.float64)
+    finite = np.isfinite(x)
+    if x.shape[-1] == 0:
+        shape = x.shape[:-1] + ends.shape
+        return np.zeros(shape), np.zeros(shape, int)
+    n_all = finite.sum(axis=-1, keepdims=True)
+    centre = np.where(finite, x, 0.0).sum(axis=-1, keepdims=True) / np.maximum(n_all, 1)
+    xc = np.where(finite, x - centre, 0.0)  # centring keeps sum-of-squares cancellation harmless
+    pad = np.zeros(x.shape[:-1] + (1,))
+    c0 = np.concatenate([pad, np.cumsum(finite, axis=-1)], axis=-1)
+    c1 = np.concatenate([pad, np.cumsum(xc, axis=-1)], axis=-1)
+    c2 = np.concatenate([pad, np.cumsum(xc * xc, axis=-1)], axis=-1)
+    hi = np.searchsorted(stamps, ends + STAMP_TOLERANCE, side="right")
+    lo = np.searchsorted(stamps, ends - window + STAMP_TOLERANCE, side="right")
+    n = (c0[..., hi] - c0[..., lo]).astype(int)
     nn = np.maximum(n, 1)
-    mean = (c1[hi] - c1[lo]) / nn
-    var = (c2[hi] - c2[lo]) / nn - mean * mean
-    return np.maximum(var, 0.0), n
+    mean = (c1[..., hi] - c1[..., lo]) / nn
+    var = (c2[..., hi] - c2[..., lo]) / nn - mean * mean
+    return np.where(n >= 2, np.maximum(var, 0.0), 0.0), n
 
 
 def _empty(H: int) -> Samples:

@@ -19,16 +19,14 @@ chosen after the encoder, from the time already spent and the recent cost
 per sample, so that a loaded machine plans with fewer samples instead of
 less often.
 
-``python -m planner.planning`` times the whole step (sampling, encoder,
-rollout, cost, argmin, update) for K = 256, 1024, 4096.
+``cropnav bench plan --step`` (:mod:`planner.bench_plan`) times the whole
+step (sampling, encoder, rollout, cost, argmin, update).
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import statistics
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -37,9 +35,9 @@ import numpy as np
 import torch
 
 from planner.cost import COST_NAMES, CostWeights, trajectory_costs
-from planner.sampler import MPPI, RandomShooting, SamplerConfig, make_sampler
+from planner.sampler import MPPI, RandomShooting
 
-__all__ = ["PlanOutput", "SampleBudget", "plan_step", "choose", "torch_threads", "time_plan_step", "main"]
+__all__ = ["PlanOutput", "SampleBudget", "plan_step", "choose", "torch_threads"]
 
 
 @dataclasses.dataclass
@@ -200,67 +198,3 @@ def plan_step(
         chosen=chosen, goal=goal_t, dt=float(getattr(sampler.config, "dt", 0.3)), latency=t4 - start,
         timings={"sample": t2 - t1, "encode": t1 - t0, "rollout": t3 - t2, "cost": t4 - t3},
     )
-
-
-# --- timing -----------------------------------------------------------------------
-
-
-def time_plan_step(model: Any, *, ks: Sequence[int], horizon: int = 10, repeats: int = 5,
-                   sampler: str = "mppi", image: torch.Tensor | None = None) -> list[dict]:
-    """Median and min seconds of :func:`plan_step` (after a warm-up) for each K."""
-    rows = []
-    c = getattr(model, "config", None)
-    if image is None and getattr(model, "needs_image", True):
-        image = torch.randn(1, 4, c.image_height, c.image_width, generator=torch.Generator().manual_seed(0))
-    state = np.zeros(8, np.float32)
-    state[0] = 1.0
-    goal = np.array([15.0, 2.0, 0.0])
-    for k in ks:
-        smp = make_sampler(sampler, SamplerConfig(num_samples=int(k), horizon=horizon))
-        plan_step(model, image=image, state=state, goal=goal, sampler=smp)  # warm-up (and MPPI's first draw)
-        outs = [plan_step(model, image=image, state=state, goal=goal, sampler=smp) for _ in range(repeats)]
-        lat = [o.latency for o in outs]
-        parts = {key: statistics.median(o.timings[key] for o in outs) for key in outs[0].timings}
-        rows.append({"K": int(k), "median_ms": statistics.median(lat) * 1e3, "min_ms": min(lat) * 1e3,
-                     **{f"{key}_ms": v * 1e3 for key, v in parts.items()}})
-    return rows
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m planner.planning",
-                                description="time one whole planning step (sample, encode, rollout, cost, argmin)")
-    p.add_argument("--model", nargs="+", default=["crop_lstm"],
-                   help="model files, registry names (random weights) or 'bicycle'")
-    p.add_argument("--ks", type=int, nargs="+", default=[256, 1024, 4096])
-    p.add_argument("--horizon", type=int, default=10)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    from planner.bicycle import KinematicBicycle
-    from planner.models import MODELS, build_model, load_model
-
-    print(f"{torch.get_num_threads()} threads, H={args.horizon}, sampler {args.sampler}")
-    print(f"{'model':28s} {'K':>6s} {'median ms':>10s} {'min ms':>8s} {'sample':>7s} {'encode':>7s} "
-          f"{'rollout':>8s} {'cost':>6s}")
-    for spec in args.model:
-        if spec == "bicycle":
-            model = KinematicBicycle()
-        elif spec in MODELS:
-            from planner.bench_plan import default_camera
-
-            torch.manual_seed(0)
-            model = build_model(spec, camera=default_camera())
-        else:
-            model = load_model(spec)
-        model.eval()
-        for r in time_plan_step(model, ks=args.ks, horizon=args.horizon, repeats=args.repeats, sampler=args.sampler):
-            print(f"{spec[-28:]:28s} {r['K']:6d} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['sample_ms']:7.1f} "
-                  f"{r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} {r['cost_ms']:6.1f}", flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

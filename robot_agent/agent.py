@@ -21,6 +21,13 @@ One :meth:`Agent.step` is one control tick of ``dt`` = 0.1 s:
 Everything the agent publishes, and every teleop command it receives, goes
 to the open episode file as well, written in-process.
 
+The parts, each in its own module: this one is the loop, the modes' side
+effects and the requests; collect mode's episodes and commands are
+:class:`~robot_agent.collection.Collector`'s, navigate mode's plans and
+endings :class:`~robot_agent.navigator.Navigator`'s, the episode files
+:class:`~robot_agent.recorder.EpisodeRecorder`'s, and the topics, services
+and request queue :class:`~robot_agent.bus_adapter.BusAdapter`'s.
+
 Threads: ``step`` and the public request methods (``set_mode``, ``estop``,
 ...) must run on one thread, the loop's. Requests that arrive over the bus
 are queued by the bus thread and answered by the loop at its next tick (a
@@ -32,11 +39,8 @@ directly, without any thread.
 from __future__ import annotations
 
 import collections
-import concurrent.futures
 import dataclasses
 import logging
-import queue
-import re
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -45,19 +49,22 @@ from typing import Any
 
 import numpy as np
 
-from planner.geometry import yaw_of_quat
+from planner.labels import BUMP_WINDOW, STAMP_TOLERANCE, window_variance
 
-from .control import STOP, CommandError, CommandShaper, validate_command
+from .bus_adapter import BusAdapter
+from .collection import Collector
+from .control import STOP, CommandShaper
 from .driver import CameraFrame, Command, Driver, ImuSample, Reading, Termination, VioPose
-from .modes import Mode, ModeMachine, NavigationResult, Observation, Planner, PlanResult, validate_goal
-from .random_commands import RandomCommandConfig, RandomCommands
+from .modes import Mode, ModeMachine, NavigationResult, Observation, Planner, validate_goal
+from .navigator import Navigator, goal_distance
+from .random_commands import RandomCommandConfig
+from .recorder import EpisodeRecorder, EpisodeSummary
 from .safety import SensorWatchdog, TeleopGate
 from .wire import (
     DEFAULT_ROBOT,
     SERVICES,
     TOPICS,
     Bus,
-    EpisodeMetadata,
     Recorder,
     Reply,
     agent_status_message,
@@ -96,43 +103,6 @@ class AgentConfig:
     robot: str = DEFAULT_ROBOT
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class EpisodeSummary:
-    """One finished episode file, as the index lists it."""
-
-    index: int
-    kind: str  # "collect" or "recording"
-    file: str
-    mode: str
-    world_seed: int
-    duration_s: float  # last minus first log time in the file
-    sim_seconds: float  # driver time the episode covered
-    frames: int  # camera frames recorded
-    messages: int
-    bytes: int
-    ended_by: str  # stuck, collision, flipped, off_map, time_limit, mode_change, estop, operator, world_reset, shutdown
-    label: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-@dataclasses.dataclass
-class _Episode:
-    index: int
-    kind: str
-    path: Path
-    mode: str
-    world_seed: int
-    start: float  # driver time
-    label: str
-    frames: int = 0
-
-
-def _safe_label(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")[:40]
-
-
 class Agent:
     """Ties a :class:`Driver`, an optional :class:`Bus`, the modes and a recorder."""
 
@@ -148,7 +118,6 @@ class Agent:
         self.driver = driver
         self.bus = bus
         self.config = cfg = config or AgentConfig()
-        self.planner = planner
         # The clock of teleop arrivals and the deadman: the driver's by default
         # (lockstep tests); the live agent passes time.monotonic.
         self.clock: Callable[[], float] = clock or (lambda: self.driver.time)
@@ -156,6 +125,13 @@ class Agent:
         self.shaper = CommandShaper(driver.limits, dt=cfg.dt)
         self.gate = TeleopGate(deadman=cfg.deadman, tick=cfg.dt)
         self.watchdog = SensorWatchdog(timeout=cfg.sensor_timeout)
+        self.files = EpisodeRecorder(record_dir=cfg.record_dir, robot=cfg.robot, dt=cfg.dt,
+                                     keep_index=cfg.write_index, index_info={"world_seed": cfg.world_seed})
+        self.collector = Collector(world_seed=cfg.world_seed, episodes_per_world=cfg.episodes_per_world,
+                                   episode_seconds=cfg.episode_seconds, commands=cfg.commands,
+                                   command_seed=cfg.command_seed, first_episode=cfg.first_episode,
+                                   episodes=cfg.collect_episodes, dt=cfg.dt)
+        self.navigator = Navigator(planner, arrival_radius=cfg.arrival_radius, time_limit=cfg.navigate_time_limit)
         self.world_seed = int(cfg.world_seed)
         self.goal: np.ndarray | None = None
         self.applied: Command = STOP
@@ -163,40 +139,18 @@ class Agent:
         self.termination: Termination | None = None
         self.last_frame: CameraFrame | None = None
         self.last_pose: VioPose | None = None
-        self._imu: collections.deque[ImuSample] = collections.deque()
-        self.recorder: Recorder | None = None
-        self._episode: _Episode | None = None
-        self.episodes: list[EpisodeSummary] = []
-        self.on_episode_end: Callable[[EpisodeSummary], None] | None = None
-        self.collect_next = int(cfg.first_episode)
-        self.collect_left: int | None = cfg.collect_episodes
-        self._random: RandomCommands | None = None
-        self._collect_yaw0: float | None = None  # heading at the episode's start (heading guard)
-        self._last_collect: int | None = None  # index of the last collect episode begun
-        self._recordings = 0
-        self._plan: PlanResult | None = None
-        self._plan_t = 0.0
-        self._plan_due = 0.0
-        self.plan_latency = 0.0
-        self.planner_errors = 0
-        self.navigation: NavigationResult | None = None  # how the last navigate run ended
-        self._nav_start = 0.0
-        self._nav_fault: str | None = None  # shown in the faults until the next mode or goal request
+        self._imu: collections.deque[ImuSample] = collections.deque()  # the last BUMP_WINDOW s
         self.steps = 0
         self._offset = 0.0
         self._sync_stamps()
         self._status_due = driver.time
         self.watchdog.reset(driver.time)
-        self._inbox: collections.deque[tuple[float, Any]] = collections.deque()
-        self._requests: queue.SimpleQueue = queue.SimpleQueue()
-        self._loop_thread: int | None = None
+        self._inbox: collections.deque[tuple[float, Any]] = collections.deque()  # (arrival, teleop message)
         self._closed = False
-        self._stopped = False
-        self._pubs: dict[str, Any] = {}
-        self._teleop_sub = None
-        self._servers: list[Any] = []
+        self._bus: BusAdapter | None = None
         if bus is not None:
-            self._open_bus(bus)
+            self._bus = BusAdapter(bus, handlers=self._handlers(), on_teleop=self._on_teleop,
+                                   request_timeout=cfg.request_timeout)
 
     # --- properties -------------------------------------------------------------------
 
@@ -205,29 +159,62 @@ class Agent:
         return self.modes.mode
 
     @property
+    def planner(self) -> Planner | None:
+        return self.navigator.planner
+
+    @property
+    def navigation(self) -> NavigationResult | None:
+        """How the last navigate run ended."""
+        return self.navigator.result
+
+    @property
+    def plan_latency(self) -> float:
+        return self.navigator.plan_latency
+
+    @property
+    def planner_errors(self) -> int:
+        return self.navigator.planner_errors
+
+    @property
+    def recorder(self) -> Recorder | None:
+        """The open episode file's writer (None: not recording)."""
+        return self.files.recorder
+
+    @property
     def recording(self) -> bool:
-        return self.recorder is not None
+        return self.files.recorder is not None
+
+    @property
+    def episodes(self) -> list[EpisodeSummary]:
+        return self.files.episodes
+
+    @property
+    def on_episode_end(self) -> Callable[[EpisodeSummary], None] | None:
+        return self.files.on_end
+
+    @on_episode_end.setter
+    def on_episode_end(self, callback: Callable[[EpisodeSummary], None] | None) -> None:
+        self.files.on_end = callback
 
     @property
     def rejected_commands(self) -> int:
-        malformed = self._teleop_sub.malformed if self._teleop_sub is not None else 0
+        malformed = self._bus.malformed_teleop if self._bus is not None else 0
         return self.gate.rejected.total + malformed
 
     @property
     def bumpiness(self) -> float:
-        """Variance of the IMU's z acceleration over the last second."""
-        if len(self._imu) < 2:
+        """The bumpiness now, as the labels define it, up to the newest IMU sample."""
+        if not self._imu:
             return 0.0
-        return float(np.var([s.linear_acceleration[2] for s in self._imu]))
+        stamps = np.array([s.stamp for s in self._imu])
+        z = np.array([s.linear_acceleration[2] for s in self._imu])
+        var, _ = window_variance(stamps, z, stamps[-1:], BUMP_WINDOW)
+        return float(var[0])
 
     # --- the bus ------------------------------------------------------------------------
 
-    def _open_bus(self, bus: Bus) -> None:
-        for topic in TOPICS.all():
-            if topic is not TOPICS.CMD_TELEOP:
-                self._pubs[topic.name] = bus.publisher(topic)
-        self._teleop_sub = bus.subscribe(TOPICS.CMD_TELEOP, self._on_teleop)
-        handlers: dict[Any, Callable[[Any], Reply]] = {
+    def _handlers(self) -> dict[Any, Callable[[Any], Reply]]:
+        return {
             SERVICES.SET_MODE: lambda req: self.set_mode(req.mode, client=req.client),
             SERVICES.ESTOP: lambda req: self.estop(),
             SERVICES.RELEASE: lambda req: self.release(),
@@ -235,8 +222,6 @@ class Agent:
             SERVICES.RESET: lambda req: self.reset_world(int(req.world_seed) if req.use_seed else None),
             SERVICES.RECORDING: lambda req: self.start_recording(req.label) if req.start else self.stop_recording(),
         }
-        for service, handler in handlers.items():
-            self._servers.append(bus.serve(service, self._queued(handler)))
 
     def _on_teleop(self, message: Any) -> None:  # bus thread
         self._inbox.append((self.clock(), message))
@@ -246,42 +231,10 @@ class Agent:
         it is judged at the next step."""
         self._inbox.append((self.clock() if now is None else now, message))
 
-    def _queued(self, handler: Callable[[Any], Reply]) -> Callable[[Any], Reply]:
-        """Queue ``handler`` for the thread that steps (the next :meth:`step` runs
-        it) and wait for its reply."""
-
-        def run(request: Any) -> Reply:
-            if self._closed or self._stopped:
-                return Reply.error("the agent is shutting down")
-            if self._loop_thread == threading.get_ident():
-                return handler(request)
-            future: concurrent.futures.Future = concurrent.futures.Future()
-            self._requests.put((handler, request, future))
-            try:
-                return future.result(timeout=self.config.request_timeout)
-            except concurrent.futures.TimeoutError:
-                return Reply.error(f"the agent did not answer within {self.config.request_timeout:g} s")
-
-        return run
-
-    def _drain_requests(self) -> None:
-        while True:
-            try:
-                handler, request, future = self._requests.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                future.set_result(handler(request))
-            except Exception as exc:  # noqa: BLE001 - report it to the asker, keep driving
-                log.exception("request failed")
-                future.set_result(Reply.error(f"internal error: {exc}"))
-
     def _emit(self, topic: Any, message: Any, stamp: float) -> None:
-        pub = self._pubs.get(topic.name)
-        if pub is not None:
-            pub.put(message)
-        if self.recorder is not None:
-            self.recorder.write(topic, message, log_time=stamp, robot=self.config.robot)
+        if self._bus is not None:
+            self._bus.publish(topic, message)
+        self.files.write(topic, message, stamp)
 
     def _stamp(self, t: float) -> float:
         return max(0.0, t + self._offset)
@@ -303,7 +256,7 @@ class Agent:
             collect_problem="no record directory is configured (--record-dir)",
         )
         if reply.ok:
-            self._nav_fault = None
+            self.navigator.fault = None
             self._mode_changed(old, client)
         log.info("set_mode %s (client %r): %s", getattr(mode, "value", mode), client, reply.message)
         return reply
@@ -331,15 +284,11 @@ class Agent:
             self.gate.revoke()
         if old is Mode.COLLECT and new is not Mode.COLLECT:
             self._end_episode("estop" if new is Mode.ESTOP else "mode_change")
-            self._random = None
-        if new is Mode.COLLECT and old is not Mode.COLLECT and self.recorder is not None:
+            self.collector.stop()
+        if new is Mode.COLLECT and old is not Mode.COLLECT and self.recording:
             self._end_episode("collect_started")
         if new is Mode.NAVIGATE and old is not Mode.NAVIGATE:
-            self._plan, self._plan_due = None, self.driver.time
-            self._nav_start, self.navigation = self.driver.time, None
-            reset = getattr(self.planner, "reset", None)
-            if callable(reset):
-                reset()
+            self.navigator.begin(self.driver.time)
         if old is Mode.NAVIGATE and new is not Mode.NAVIGATE and self.navigation is None:
             outcome = "estop" if new is Mode.ESTOP else "cancelled"
             self._finish_navigation(outcome, False, f"{outcome}: mode changed to {new.value}")
@@ -352,8 +301,8 @@ class Agent:
         goal, reply = validate_goal(point, frame_id=frame_id, pose=self.last_pose, max_distance=self.config.max_goal_distance)
         if goal is not None:
             self.goal = goal
-            self._nav_fault = None
-            self._plan_due = self.driver.time  # replan at once towards the new goal
+            self.navigator.fault = None
+            self.navigator.plan_due = self.driver.time  # replan at once towards the new goal
         log.info("goal: %s", reply.message)
         return reply
 
@@ -361,11 +310,11 @@ class Agent:
         """Reset the world (a new one for ``seed``). In collect mode this ends the
         running episode and starts the next, with its own seed."""
         if self.modes.mode is Mode.COLLECT:
-            if self._episode is not None:
+            if self.files.episode is not None:
                 self._end_episode("world_reset")
                 self._next_collect_episode()
             return Reply(True, f"collect: episode ended, next one in world {self.world_seed}")
-        recording = self._episode
+        recording = self.files.episode
         if recording is not None:
             self._end_episode("world_reset")
         try:
@@ -374,7 +323,7 @@ class Agent:
             log.exception("world reset failed")
             return Reply.error(f"reset failed: {exc}")
         if recording is not None:  # one world per file: go on recording in a new one
-            self._open_recording(kind="recording", mode=self.modes.mode.value, label=recording.label)
+            self._open_recording(kind="recording", label=recording.label)
         return Reply(True, f"world reset (seed {self.world_seed})")
 
     def start_recording(self, label: str = "") -> Reply:
@@ -385,7 +334,7 @@ class Agent:
         if self.recorder is not None:
             return Reply.error(f"already recording to {self.recorder.path}")
         try:
-            path = self._open_recording(kind="recording", mode=self.modes.mode.value, label=label)
+            path = self._open_recording(kind="recording", label=label)
         except OSError as exc:
             return Reply.error(f"cannot record: {exc}")
         return Reply(True, f"recording to {path}")
@@ -404,9 +353,9 @@ class Agent:
         if planner is None and self.modes.mode is Mode.NAVIGATE:
             self.modes.force(Mode.IDLE)
             self._mode_changed(Mode.NAVIGATE, "")
-        self.planner = planner
+        self.navigator.planner = planner
 
-    # --- episodes -------------------------------------------------------------------------
+    # --- episodes and resets ------------------------------------------------------------
 
     def _reset_driver(self, seed: int | None) -> None:
         self.driver.reset(seed=seed)
@@ -417,98 +366,30 @@ class Agent:
         self.termination = None
         self.last_frame = self.last_pose = None
         self._imu.clear()
-        self._plan, self._plan_due = None, self.driver.time
+        self.navigator.forget(self.driver.time)
         self.watchdog.reset(self.driver.time)
         self._sync_stamps()
         self._status_due = self.driver.time
 
-    def _open_recording(self, *, kind: str, mode: str, label: str, index: int | None = None) -> Path:
-        assert self.config.record_dir is not None
-        if kind == "collect":
-            assert index is not None
-            name = f"ep_{index:05d}.mcap"
-        else:
-            index = self._recordings
-            self._recordings += 1
-            tag = _safe_label(label)
-            name = f"rec_{index:03d}_{mode}{'_' + tag if tag else ''}.mcap"
-        path = Path(self.config.record_dir) / name
-        meta = EpisodeMetadata(
-            mode=mode, robot=self.config.robot, world_seed=self.world_seed, driver=self.driver.name, label=label
-        )
-        self.recorder = Recorder(path, metadata=meta)
-        self._episode = _Episode(index, kind, path, mode, self.world_seed, self.driver.time, label)
-        log.info("recording %s episode %d to %s (world %d)", kind, index, path, self.world_seed)
-        return path
+    def _open_recording(self, *, kind: str, label: str, index: int | None = None) -> Path:
+        return self.files.open(kind=kind, mode=self.modes.mode.value, label=label, world_seed=self.world_seed,
+                               driver=self.driver.name, start=self.driver.time, index=index)
 
     def _end_episode(self, ended_by: str) -> EpisodeSummary | None:
-        ep, rec = self._episode, self.recorder
-        self._episode = self.recorder = None
-        if ep is None or rec is None:
-            return None
-        sim_seconds = self.driver.time - ep.start
-        rec.close(
-            ended_by=ended_by,
-            extra={
-                "kind": ep.kind,
-                "episode_index": ep.index,
-                "frames": ep.frames,
-                "sim_seconds": f"{sim_seconds:.3f}",
-                "stamp_epoch_s": f"{self._offset:.6f}",  # log time minus driver time
-                "dt": self.config.dt,
-            },
-        )
-        summary = EpisodeSummary(
-            index=ep.index,
-            kind=ep.kind,
-            file=str(ep.path),
-            mode=ep.mode,
-            world_seed=ep.world_seed,
-            duration_s=round(rec.duration, 4),
-            sim_seconds=round(sim_seconds, 4),
-            frames=ep.frames,
-            messages=rec.messages,
-            bytes=ep.path.stat().st_size,
-            ended_by=ended_by,
-            label=ep.label,
-        )
-        self.episodes.append(summary)
-        log.info("episode %s %d ended by %s after %.1f s", ep.kind, ep.index, ended_by, sim_seconds)
-        if self.config.write_index and self.config.record_dir is not None:
-            from .collect import write_index
-
-            write_index(Path(self.config.record_dir), self.episodes, info={"world_seed": self.config.world_seed})
-        if self.on_episode_end is not None:
-            self.on_episode_end(summary)
-        return summary
-
-    def world_seed_for(self, index: int) -> int:
-        """The world of collect episode ``index``."""
-        return self.config.world_seed + index // max(1, self.config.episodes_per_world)
+        return self.files.close(ended_by, now=self.driver.time, stamp_offset=self._offset)
 
     def _begin_collect_episode(self) -> None:
-        i = self.collect_next
-        self.collect_next += 1
-        if self.collect_left is not None:
-            self.collect_left -= 1
-        seed = self.world_seed_for(i)
-        same_world = self._last_collect == i - 1 and i % max(1, self.config.episodes_per_world) != 0
+        ep = self.collector.begin(current_world=self.world_seed, limits=self.driver.limits)
         # the next episode in the same world: back to the start pose (fast, and
         # the sim draws fresh sensor noise); a new world: build it for its seed
-        self._reset_driver(None if same_world and self.world_seed == seed else seed)
-        self._last_collect = i
-        self._collect_yaw0 = None
-        cmd_seed = self.config.world_seed if self.config.command_seed is None else self.config.command_seed
-        self._random = RandomCommands(
-            self.driver.limits, self.config.commands, seed=np.random.SeedSequence([cmd_seed, i]), dt=self.config.dt
-        )
-        self._open_recording(kind="collect", mode=Mode.COLLECT.value, label=f"episode {i}", index=i)
+        self._reset_driver(None if ep.same_world else ep.world_seed)
+        self._open_recording(kind="collect", label=ep.label, index=ep.index)
 
     def _next_collect_episode(self) -> None:
-        if self.collect_left is not None and self.collect_left <= 0:
+        if self.collector.done:
             log.info("collect: all episodes done, idle")
             self.modes.force(Mode.IDLE)
-            self._random = None
+            self.collector.stop()
             self.applied = self.shaper.stop()
             self.driver.send(self.applied)
             return
@@ -519,14 +400,15 @@ class Agent:
     def step(self) -> Command:
         """One control tick; returns the command applied during it."""
         cfg = self.config
-        self._drain_requests()
+        if self._bus is not None:
+            self._bus.drain()
         now = self.clock()
         while self._inbox:
             arrived, message = self._inbox.popleft()
             self.gate.offer(message, now=arrived)
-            if self.recorder is not None and getattr(message, "__msgtype__", None) == TOPICS.CMD_TELEOP.typename:
-                self.recorder.write(TOPICS.CMD_TELEOP, message, log_time=self._stamp(self.driver.time), robot=cfg.robot)
-        if self.modes.mode is Mode.COLLECT and self._episode is None:
+            if getattr(message, "__msgtype__", None) == TOPICS.CMD_TELEOP.typename:
+                self.files.write(TOPICS.CMD_TELEOP, message, self._stamp(self.driver.time))
+        if self.modes.mode is Mode.COLLECT and self.files.episode is None:
             self._begin_collect_episode()
         t = self.driver.time
         faults: list[str] = []
@@ -543,8 +425,9 @@ class Agent:
         faults.extend(f"stale_{name}" for name in self.watchdog.stale(t, ahead=cfg.dt))
         self.faults = faults
         self._after_advance(t)
-        if self._nav_fault is not None and self._nav_fault not in faults:
-            faults.append(self._nav_fault)
+        fault = self.navigator.fault
+        if fault is not None and fault not in faults:
+            faults.append(fault)
         t = self.driver.time  # a new collect episode may have reset the world
         if t >= self._status_due - EPS:
             self._status_due = t + cfg.status_period
@@ -561,37 +444,17 @@ class Agent:
                 faults.append("deadman")
             return command
         if mode is Mode.COLLECT:
-            if self._random is None:
-                return None
-            error = None
-            if self.last_pose is not None and self._collect_yaw0 is not None:
-                error = yaw_of_quat(self.last_pose.orientation) - self._collect_yaw0
-            return self._random.next(error)
+            return self.collector.command(self.last_pose)
         if mode is Mode.NAVIGATE:
-            return self._navigate(t, faults)
+            stale = bool(self.watchdog.stale(t, ahead=self.config.dt))
+            return self.navigator.command(t, stale=stale, has_goal=self.goal is not None,
+                                          observe=lambda: self._observation(t), faults=faults,
+                                          publish=lambda message: self._publish_plan(message, t))
         return None  # idle, estop
 
-    def _navigate(self, t: float, faults: list[str]) -> Command | None:
-        if self.watchdog.stale(t, ahead=self.config.dt):
-            self._plan = None  # a plan made before the gap is not trusted after it
-            self._plan_due = t
-            return None
-        if self.planner is None or self.goal is None:
-            return None
-        if t >= self._plan_due - EPS:
-            self._plan_due = t + float(getattr(self.planner, "period", 0.5))
-            self._replan(t, faults)
-        if self._plan is None:
-            return None
-        k = int(np.floor((t - self._plan_t) / self._plan.command_dt + EPS))
-        if k >= len(self._plan.commands):
-            faults.append("plan_exhausted")
-            return None
-        return self._plan.commands[k]
-
-    def _replan(self, t: float, faults: list[str]) -> None:
-        assert self.planner is not None and self.goal is not None
-        obs = Observation(
+    def _observation(self, t: float) -> Observation:
+        assert self.goal is not None
+        return Observation(
             stamp=t,
             frame=self.last_frame,
             pose=self.last_pose,
@@ -601,36 +464,15 @@ class Agent:
             limits=self.driver.limits,
             camera=self.driver.camera,
         )
-        t0 = time.perf_counter()
-        try:
-            result = self.planner.plan(obs)
-            if not isinstance(result, PlanResult):
-                result = PlanResult(commands=list(result))
-            commands = [validate_command(c.speed, c.steering) for c in result.commands]
-        except (CommandError, AttributeError, TypeError) as exc:
-            self.planner_errors += 1
-            log.error("planner returned bad commands: %s", exc)
-            faults.append("planner_error")
-            self._plan = None
-            return
-        except Exception:  # noqa: BLE001 - a failing planner stops the car, not the agent
-            self.planner_errors += 1
-            log.exception("planner failed")
-            faults.append("planner_error")
-            self._plan = None
-            return
-        self.plan_latency = time.perf_counter() - t0
-        self._plan = dataclasses.replace(result, commands=commands)
-        self._plan_t = t
-        if result.message is not None:
-            message = result.message
-            h = getattr(message, "header", None)
-            if h is not None and self._offset:  # the planner stamps driver time; the wire carries ours
-                message = dataclasses.replace(message, header=header(self._stamp(t), h.frame_id))
-            self._emit(TOPICS.PLAN, message, self._stamp(t))
+
+    def _publish_plan(self, message: Any, t: float) -> None:
+        h = getattr(message, "header", None)
+        if h is not None and self._offset:  # the planner stamps driver time; the wire carries ours
+            message = dataclasses.replace(message, header=header(self._stamp(t), h.frame_id))
+        self._emit(TOPICS.PLAN, message, self._stamp(t))
 
     def _ingest(self, readings: list[Reading]) -> None:
-        if self._pubs or self.recorder is not None:  # nobody listens otherwise (lockstep evaluation)
+        if self._bus is not None or self.recording:  # nobody listens otherwise (lockstep evaluation)
             shifted = [dataclasses.replace(r, stamp=self._stamp(r.stamp)) for r in readings] if self._offset else readings
             for topic, message in reading_messages(shifted, self.driver.camera):
                 self._emit(topic, message, _msg_stamp(message))
@@ -638,53 +480,35 @@ class Agent:
             if isinstance(r, CameraFrame):
                 self.last_frame = r
                 self.watchdog.saw("camera", r.stamp)
-                if self._episode is not None:
-                    self._episode.frames += 1
+                self.files.saw_frame()
             elif isinstance(r, ImuSample):
                 self._imu.append(r)
             elif isinstance(r, VioPose):
                 self.last_pose = r
                 self.watchdog.saw("odom", r.stamp)
-                if self._collect_yaw0 is None and self._random is not None:
-                    self._collect_yaw0 = yaw_of_quat(r.orientation)
-        if self._imu:
-            newest = self._imu[-1].stamp
-            while self._imu and self._imu[0].stamp <= newest - 1.0 + EPS:  # the window (t - 1 s, t]
+                self.collector.saw_pose(r)
+        if self._imu:  # keep the bumpiness window (planner.labels.window_variance's edge rule)
+            start = self._imu[-1].stamp - BUMP_WINDOW + STAMP_TOLERANCE
+            while self._imu and self._imu[0].stamp <= start:
                 self._imu.popleft()
 
     def _after_advance(self, t: float) -> None:
         mode = self.modes.mode
-        if mode is Mode.COLLECT and self._episode is not None:
-            ended = None
-            if self.termination is not None:
-                ended = self.termination.value
-            elif t - self._episode.start >= self.config.episode_seconds - EPS:
-                ended = "time_limit"
+        if mode is Mode.COLLECT and self.files.episode is not None:
+            ended = self.collector.ended_by(termination=self.termination, elapsed=t - self.files.episode.start)
             if ended is not None:
                 self._end_episode(ended)
                 self._next_collect_episode()
         elif mode is Mode.NAVIGATE:
-            limit = self.config.navigate_time_limit
-            if self.termination is not None:
-                self._end_navigation(self.termination.value, False, f"termination: {self.termination.value}")
-            elif self.goal is not None and self.last_pose is not None and (
-                    self._goal_distance() <= self.config.arrival_radius):
-                d = self._goal_distance()
-                self._end_navigation("arrived", True, f"arrived: {d:.2f} m from the goal")
-                self.goal = None
-            elif limit is not None and t - self._nav_start >= limit - EPS:
-                self._end_navigation("timeout", False, f"timeout: goal not reached within {limit:g} s "
-                                                       f"({self._goal_distance():.1f} m left)")
-
-    def _goal_distance(self) -> float:
-        if self.goal is None or self.last_pose is None:
-            return float("nan")
-        return float(np.hypot(*(np.asarray(self.last_pose.position[:2]) - self.goal[:2])))
+            end = self.navigator.ended(t, termination=self.termination, goal=self.goal, pose=self.last_pose)
+            if end is not None:
+                self._end_navigation(*end)
+                if end[1]:
+                    self.goal = None
 
     def _finish_navigation(self, outcome: str, success: bool, reason: str) -> None:
-        self.navigation = NavigationResult(outcome=outcome, success=success, reason=reason,
-                                           seconds=self.driver.time - self._nav_start,
-                                           distance_to_goal=self._goal_distance())
+        self.navigator.finish(outcome, success, reason, t=self.driver.time,
+                              distance=goal_distance(self.goal, self.last_pose))
         # an operator's (or the evaluation's) mode change is no failure: it is not warned about
         (log.info if success or outcome == "cancelled" else log.warning)("navigate ended: %s", reason)
 
@@ -694,9 +518,9 @@ class Agent:
         self.modes.force(Mode.IDLE)
         self._mode_changed(Mode.NAVIGATE, "")
         if not success:
-            self._nav_fault = f"navigate_failed:{outcome}"
-            if self._nav_fault not in self.faults:
-                self.faults.append(self._nav_fault)
+            self.navigator.fault = f"navigate_failed:{outcome}"
+            if self.navigator.fault not in self.faults:
+                self.faults.append(self.navigator.fault)
 
     # --- running ------------------------------------------------------------------------
 
@@ -712,8 +536,9 @@ class Agent:
         itself); otherwise ticks run as fast as possible."""
         stop = stop or threading.Event()
         dt = self.config.dt
-        self._loop_thread = threading.get_ident()
-        self._stopped = False
+        if self._bus is not None:
+            self._bus.loop_thread = threading.get_ident()
+            self._bus.accepting = not self._closed
         start_steps = self.steps
         deadline = time.monotonic()
         try:
@@ -729,36 +554,26 @@ class Agent:
                     elif lag < -1.0:  # far behind (a slow reset): do not try to catch up
                         deadline = time.monotonic()
         finally:
-            self._stopped = True  # later requests get an error, not a race with close()
-            self._loop_thread = None
-            self._drain_requests()
+            if self._bus is not None:
+                self._bus.accepting = False  # later requests get an error, not a race with close()
+                self._bus.loop_thread = None
+                self._bus.drain()
 
     def close(self) -> None:
         """Stop the car, close the episode file, withdraw from the bus."""
         if self._closed:
             return
         self._closed = True
+        if self._bus is not None:
+            self._bus.accepting = False
         try:
             self.applied = self.shaper.stop()
             self.driver.send(self.applied)
         except Exception:  # noqa: BLE001 - a dead driver must not keep the file open
             log.exception("could not stop the driver")
         self._end_episode("shutdown")
-        while True:
-            try:
-                _, _, future = self._requests.get_nowait()
-            except queue.Empty:
-                break
-            future.set_result(Reply.error("the agent is shutting down"))
-        for item in [*self._servers, self._teleop_sub]:
-            if item is not None:
-                item.close()
-        for pub in self._pubs.values():
-            try:
-                pub._publisher.undeclare()
-            except Exception:  # noqa: BLE001 - the bus may be closed already
-                pass
-        self._servers, self._teleop_sub, self._pubs = [], None, {}
+        if self._bus is not None:
+            self._bus.close()
 
 
 def _msg_stamp(message: Any) -> float:
@@ -771,7 +586,7 @@ def _msg_stamp(message: Any) -> float:
 def status_message(agent: Agent, t: float) -> Any:
     """The cropnav_msgs/msg/AgentStatus of ``agent`` at stamp ``t``."""
     pose = agent.last_pose
-    ep = agent._episode
+    ep = agent.files.episode
     return agent_status_message(
         t=t,
         robot=agent.config.robot,
@@ -781,7 +596,7 @@ def status_message(agent: Agent, t: float) -> Any:
         orientation=(0.0, 0.0, 0.0, 1.0) if pose is None else pose.orientation,
         command=agent.applied,
         faults=list(agent.faults),
-        recording=agent.recorder is not None,
+        recording=agent.recording,
         episode="" if ep is None else str(ep.path),
         rejected_commands=int(agent.rejected_commands),
         controller=agent.gate.controller,

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from .agent import Agent, AgentConfig
 from .collect import DEFAULT_DRIVER, _resolve
@@ -160,12 +161,31 @@ def _load_model(args: argparse.Namespace):
     return None if args.model == "oracle" else load_dynamics_model(args.model)
 
 
+def build_planner(spec: str, *, config=None, driver: Any = None, weights_dir: str | Path | None = None,
+                  wheelbase: float | None = None):
+    """A navigation planner by name (see ``--model``): ``oracle`` needs the SimDriver
+    (``driver``); ``bicycle`` takes the wheelbase from ``driver.car_params`` when given."""
+    # torch is imported only when a planner is wanted
+    from .navigation import PLANNER_NAMES, NavigationPlanner, load_dynamics_model
+    from .oracle import OraclePlanner
+
+    if wheelbase is None:
+        wheelbase = float(getattr(getattr(driver, "car_params", None), "wheelbase", 0.5))
+    if spec == "oracle":
+        if driver is None:
+            raise ValueError("the oracle planner needs the simulator (driver=SimDriver)")
+        return OraclePlanner(driver, config=config)
+    model = load_dynamics_model(spec, weights_dir=weights_dir, wheelbase=wheelbase)
+    name = spec if spec in PLANNER_NAMES else str(getattr(model, "name", Path(spec).stem))
+    return NavigationPlanner(model, config=config, name=name)
+
+
 def _make_planner(args: argparse.Namespace, model, driver):
     import dataclasses
 
     from planner.cost import CostWeights
 
-    from .navigation import NavigationConfig, NavigationPlanner, build_planner
+    from .navigation import NavigationConfig, NavigationPlanner
 
     config = NavigationConfig(sampler=args.sampler, weights=CostWeights.parse(args.cost_weights),
                               message_samples=args.plan_samples)

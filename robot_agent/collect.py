@@ -22,69 +22,28 @@ described in :mod:`robot_agent.random_commands`.
 from __future__ import annotations
 
 import argparse
-import collections
-import csv
 import dataclasses
-import datetime
 import importlib
-import json
 import logging
 import os
 import queue
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .agent import Agent, AgentConfig, EpisodeSummary
+from .agent import Agent, AgentConfig
 from .modes import Mode
 from .random_commands import RandomCommandConfig
-from .wire import software_version
+from .recorder import EpisodeSummary, write_index
 
-__all__ = ["collect", "main", "write_index", "DEFAULT_DRIVER"]
+__all__ = ["collect", "main", "DEFAULT_DRIVER"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_DRIVER = "robot_agent.sim:SimDriver"
-INDEX_FORMAT = "cropnav-episodes"
-CSV_FIELDS = ("file", "index", "kind", "world_seed", "duration_s", "sim_seconds", "frames", "messages", "bytes", "ended_by")
-
-
-def write_index(root: Path, episodes: Iterable[EpisodeSummary | dict], *, info: dict[str, Any] | None = None) -> dict:
-    """Write ``root/index.json`` and ``root/index.csv`` for ``episodes``
-    (file paths made relative to ``root``); returns the index."""
-    root = Path(root)
-    rows = []
-    for ep in episodes:
-        d = ep.to_dict() if isinstance(ep, EpisodeSummary) else dict(ep)
-        d["file"] = Path(os.path.relpath(os.path.abspath(d["file"]), os.path.abspath(root))).as_posix()
-        rows.append(d)
-    rows.sort(key=lambda d: (d.get("kind", ""), d["index"]))
-    ended = collections.Counter(d["ended_by"] for d in rows)
-    index = {
-        "format": INDEX_FORMAT,
-        "version": 1,
-        "software_version": software_version(),
-        "written_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        **(info or {}),
-        "count": len(rows),
-        "total_seconds": round(sum(d["duration_s"] for d in rows), 3),
-        "frames": sum(d["frames"] for d in rows),
-        "ended_by": dict(sorted(ended.items())),
-        "episodes": rows,
-    }
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = root / ".index.json.tmp"
-    tmp.write_text(json.dumps(index, indent=1))
-    os.replace(tmp, root / "index.json")
-    with open(root / ".index.csv.tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(root / ".index.csv.tmp", root / "index.csv")
-    return index
 
 
 def _resolve(factory: str | Callable[..., Any]) -> Callable[..., Any]:
@@ -104,7 +63,7 @@ def _run_episode(agent: Agent, index: int, report: Callable[[float, float], None
     """One collect episode (index ``index``) on ``agent``, stepping in lockstep.
     ``report(simulated, credit)``: seconds simulated since the last report, and
     the unused budget of an episode that ended early (for the progress bar)."""
-    agent.collect_next, agent.collect_left = index, 1
+    agent.collector.schedule(index, count=1)
     reply = agent.set_mode(Mode.COLLECT)
     if not reply.ok:
         raise RuntimeError(f"cannot collect: {reply.message}")

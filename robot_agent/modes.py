@@ -33,8 +33,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from planner.geometry import quat_to_matrix
+
 from .driver import CameraFrame, CameraModel, Command, CommandLimits, ImuSample, VioPose
-from .wire import Reply
+from .reply import Reply
 
 __all__ = ["Mode", "ModeMachine", "NavigationResult", "Observation", "PlanResult", "Planner", "validate_goal"]
 
@@ -133,8 +135,6 @@ def validate_goal(
     if frame == "base_link":
         if pose is None:
             return None, Reply.error("a goal in base_link needs a pose, and none has arrived yet")
-        from planner.geometry import quat_to_matrix
-
         p = here + quat_to_matrix(np.asarray(pose.orientation, dtype=np.float64)) @ p
     elif frame != "odom":
         return None, Reply.error(f"goal frame {frame_id!r} not supported: use odom or base_link")

@@ -8,7 +8,7 @@ Each :meth:`~NavigationPlanner.plan` (the agent calls it every ``period`` =
    (Algorithm 2 line 2; the goal's height is dropped: goals are points on
    the ground, and the robot's own tilt must not lift them off it);
 2. builds the model input exactly as in training: ``model.prepare_image``
-   on the camera frame and :func:`planner.labels.make_state` from the VIO
+   on the camera frame as the logs keep it and :func:`planner.labels.make_state` from the VIO
    twist and attitude;
 3. runs :func:`planner.planning.plan_step`: K sampled sequences (MPPI
    shifted by the time since the last plan, or random shooting), one
@@ -27,14 +27,19 @@ Each :meth:`~NavigationPlanner.plan` (the agent calls it every ``period`` =
    alone (what the evaluation applies as a delay).
 
 Arrival (1 m), terminations and the time limit are the agent's
-(:class:`robot_agent.agent.Agent`, ``AgentConfig.arrival_radius`` and
-``navigate_time_limit``); goals are validated by ``modes.validate_goal``.
+(:class:`robot_agent.navigator.Navigator`, ``AgentConfig.arrival_radius``
+and ``navigate_time_limit``); goals are validated by ``modes.validate_goal``.
 
-:func:`build_planner` makes one from a name: a model file, a shipped model
-(``crop_lstm``, ``badgr_modified``, ... resolve to
-``planner/weights/NAME.pt``), ``bicycle`` (the terrain-blind kinematic
-floor) or ``oracle`` (rolls the samples out in the simulator itself,
-:mod:`robot_agent.oracle`).
+The model input is built from the frame as the logs keep it
+(:func:`robot_agent.wire.as_logged`: JPEG colour, millimetre depth), so the
+planner sees exactly the pixels training saw.
+
+:func:`load_dynamics_model` loads a model by name: a model file, a shipped
+model (``crop_lstm``, ``badgr_modified``, ... resolve to
+``planner/weights/NAME.pt``) or ``bicycle`` (the terrain-blind kinematic
+floor); :func:`robot_agent.agent_main.build_planner` makes a whole planner
+from a name, ``oracle`` included (:mod:`robot_agent.oracle`, which
+rolls the samples out in the simulator itself).
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.cost import COST_NAMES, CostWeights
+from planner.cost import CostWeights
 from planner.geometry import quat_to_matrix
 from planner.labels import make_state
 from planner.planning import PlanOutput, SampleBudget, plan_step
@@ -56,7 +61,7 @@ from planner.sampler import SamplerConfig, make_sampler
 
 from .driver import Command, VioPose
 from .modes import Observation, PlanResult
-from .wire import plan_message
+from .wire import as_logged, plan_message
 
 __all__ = [
     "NavigationConfig",
@@ -64,8 +69,8 @@ __all__ = [
     "goal_in_base",
     "weights_path",
     "load_dynamics_model",
-    "build_planner",
     "SHIPPED_WEIGHTS",
+    "PLANNER_NAMES",
 ]
 
 log = logging.getLogger(__name__)
@@ -138,7 +143,8 @@ class NavigationPlanner:
         """(image, state) as in training."""
         image = None
         if self.needs_image:
-            image = self.model.prepare_image(obs.frame.rgb, obs.frame.depth)
+            frame = as_logged(obs.frame)  # the pixels training read from the logs, not the raw render
+            image = self.model.prepare_image(frame.rgb, frame.depth)
         pose = obs.pose
         state = make_state(linear_velocity=pose.linear_velocity, angular_velocity=pose.angular_velocity,
                            quat=pose.orientation)
@@ -235,20 +241,3 @@ def load_dynamics_model(spec: str, *, weights_dir: str | Path | None = None, whe
     from planner.models import load_model
 
     return load_model(path, map_location=map_location)
-
-
-def build_planner(spec: str, *, config: NavigationConfig | None = None, driver: Any = None,
-                  weights_dir: str | Path | None = None, wheelbase: float | None = None) -> NavigationPlanner:
-    """A navigation planner by name: ``oracle`` needs the SimDriver (``driver``);
-    ``bicycle`` takes the wheelbase from ``driver.car_params`` when given."""
-    if wheelbase is None:
-        wheelbase = float(getattr(getattr(driver, "car_params", None), "wheelbase", 0.5))
-    if spec == "oracle":
-        from .oracle import OraclePlanner
-
-        if driver is None:
-            raise ValueError("the oracle planner needs the simulator (driver=SimDriver)")
-        return OraclePlanner(driver, config=config)
-    model = load_dynamics_model(spec, weights_dir=weights_dir, wheelbase=wheelbase)
-    name = spec if spec in PLANNER_NAMES else str(getattr(model, "name", Path(spec).stem))
-    return NavigationPlanner(model, config=config, name=name)

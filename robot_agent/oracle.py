@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from planner.geometry import matrix_to_rotvec, quat_to_matrix
+from planner.labels import window_variance
 from planner.models.common import Prediction
 
 from .modes import Observation
@@ -78,6 +79,17 @@ class SimRollout:
     def set_history(self, imu: Any) -> None:
         self.imu_history = [(float(s.stamp), float(s.linear_acceleration[2])) for s in imu]
 
+    def bumpiness(self, t0: float, stamps: np.ndarray, acc_z: np.ndarray, horizon: int) -> np.ndarray:
+        """(K, horizon) bumpiness at the end of each step after ``t0``, as the labels define it
+        (planner.labels.window_variance): the measured IMU before the plan (:meth:`set_history`),
+        each sample's z acceleration ``acc_z`` (K, L) on ``stamps`` (L,) after (NaN past its termination)."""
+        past_t = np.array([st for st, _ in self.imu_history], np.float64)
+        past_z = np.array([z for _, z in self.imu_history], np.float64)
+        acc_z = np.asarray(acc_z, np.float64)
+        full = np.concatenate([np.broadcast_to(past_z, (acc_z.shape[0], len(past_z))), acc_z], axis=1)
+        ends = t0 + self.dt * np.arange(1, horizon + 1)
+        return window_variance(np.concatenate([past_t, stamps]), full, ends, self.bump_window)[0]
+
     def encode(self, image: Any, state: Any) -> dict[str, Any]:
         drv = self.driver
         gt = drv.ground_truth()
@@ -98,18 +110,7 @@ class SimRollout:
         ends = np.arange(n - 1, H * n, n)  # the tick that ends each step
         P = np.einsum("ij,khj->khi", R0.T, res.positions[:, ends] - p0)
         R = np.einsum("ij,khjl->khil", R0.T, res.rotations[:, ends])
-        # bumpiness: variance of z acceleration over the last bump_window s (measured before, true after)
-        t0 = float(encoding["t0"])
-        past = [z for st, z in self.imu_history if st > t0 - self.bump_window + 1e-9]
-        per_tick = res.acc_z.shape[1] // res.positions.shape[1]
-        win = int(round(self.bump_window / (self.tick / per_tick)))
-        full = np.concatenate([np.broadcast_to(np.array(past, np.float64), (k, len(past))), res.acc_z], axis=1)
-        B = np.zeros((k, H))
-        for h in range(H):
-            e = len(past) + (h + 1) * n * per_tick
-            w = full[:, max(0, e - win):e]
-            cnt = np.sum(~np.isnan(w), axis=1)
-            B[:, h] = np.where(cnt > 1, np.nanvar(np.where(cnt[:, None] > 1, w, 0.0), axis=1), 0.0)
+        B = self.bumpiness(float(encoding["t0"]), res.imu_stamps, res.acc_z, H)
         stopped = res.termination >= 0
         if stopped.any():
             hs = np.minimum(res.termination_tick // n, H - 1)

@@ -258,7 +258,7 @@ def test_navigate_stops_on_termination_and_bad_plans():
         assert agent.step().speed == 0.0  # a NaN plan is refused
     assert agent.planner_errors >= 1
     agent.attach_planner(ConstPlanner(speed=1.0))
-    agent._plan_due = driver.time
+    agent.navigator.plan_due = driver.time  # plan at once with the new planner
     while agent.mode is Mode.NAVIGATE:
         agent.step()
         assert driver.time < 5

@@ -178,3 +178,43 @@ def test_an_episode_held_after_its_termination_yields_windows_that_run_into_it()
     assert (held.actions[i, :, 0] == 1.0).all()  # the last command goes on (the car is commanded, and does not move)
     assert held.bump[i, -1] < 1e-6 < held.bump[i, 0]  # the shaking stops with the car
     assert hold_after_termination(s, 0.0) is s
+
+
+# --- bumpiness: one function, one edge-case policy ------------------------------------------
+
+
+def test_bumpiness_windows_are_half_open_even_with_float_noise_on_the_edges():
+    from planner.labels import window_variance
+
+    stamps = np.arange(0, 301) / 100.0  # 100 Hz, 0..3 s
+    z = np.where(np.arange(301) % 2 == 0, 1.0, -1.0)
+    for noise in (0.0, 4e-10, -4e-10):  # a sample on an edge stays on it whatever the rounding
+        var, n = window_variance(stamps + noise, z, np.array([1.0, 2.0, 3.0]), 1.0)
+        assert n.tolist() == [100, 100, 100]  # (e - 1, e]: the sample at e - 1 out, the one at e in
+    var, n = window_variance(stamps, z, np.array([1.0]), 1.0)
+    assert var[0] == pytest.approx(1.0)
+
+
+def test_bumpiness_skips_nan_and_is_zero_below_two_samples():
+    from planner.labels import window_variance
+
+    stamps = np.arange(10) * 0.1
+    z = np.array([0.0, 2.0, np.nan, 0.0, 2.0, np.nan, np.nan, np.nan, np.nan, 5.0])
+    var, n = window_variance(stamps, z, np.array([0.45, 0.85]), 0.5)
+    assert n.tolist() == [4, 1]  # NaN not counted
+    assert var.tolist() == pytest.approx([1.0, 0.0])  # one sample: no spread, 0
+    var, n = window_variance(stamps, z, np.array([0.95]), 0.6)  # 2.0 and 5.0 around the NaN
+    assert n.tolist() == [2] and var.tolist() == pytest.approx([2.25])
+    var, n = window_variance(stamps, z, np.array([0.85]), 0.3)  # only NaN in (0.55, 0.85]
+    assert n.tolist() == [0] and var.tolist() == [0.0]
+    # a gap only lowers the count: the window is by time
+    gap = np.concatenate([np.arange(0, 50), np.arange(80, 100)]) / 100.0
+    var, n = window_variance(gap, np.sin(gap * 40), np.array([0.99]), 0.5)
+    assert n[0] == 20 + np.sum(gap[:50] > 0.49 + 1e-6)
+    # rows are traces on the same stamps (the oracle's K rollouts), each its own
+    rows = np.stack([np.sin(stamps * 9), np.cos(stamps * 3), np.full(10, np.nan)])
+    var, n = window_variance(stamps, rows, np.array([0.9]), 1.0)
+    assert var[:2, 0] == pytest.approx([np.var(rows[0]), np.var(rows[1])]) and var[2, 0] == 0.0
+    assert n[:, 0].tolist() == [10, 10, 0]
+    var, n = window_variance(np.zeros(0), np.zeros(0), np.array([1.0, 2.0]), 1.0)
+    assert var.tolist() == [0.0, 0.0] and n.tolist() == [0, 0]

@@ -11,10 +11,11 @@ import torch
 from planner.bicycle import KinematicBicycle
 from planner.sampler import SamplerConfig
 from robot_agent.agent import Agent, AgentConfig, status_message
+from robot_agent.agent_main import build_planner
 from robot_agent.driver import Command, VioPose
 from robot_agent.eval_nav import DelayedDriver
 from robot_agent.modes import Mode, Observation, PlanResult
-from robot_agent.navigation import NavigationConfig, NavigationPlanner, build_planner, goal_in_base, weights_path
+from robot_agent.navigation import NavigationConfig, NavigationPlanner, goal_in_base, weights_path
 from robot_agent.wire import TOPICS, Bus, LogReader, plan_view
 
 from fake_driver import LIMITS, FakeDriver, small_camera

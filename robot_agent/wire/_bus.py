@@ -7,7 +7,6 @@ dropped: one bad sender never stops a subscriber.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
@@ -16,6 +15,7 @@ from typing import Any
 
 import zenoh
 
+from ..reply import Reply  # below the mode rules that decide replies and this bus that carries them
 from ._config import open_session
 from ._topics import DEFAULT_ROBOT, Service, Topic
 from ._types import deserialize, msg_type, serialize
@@ -25,18 +25,6 @@ __all__ = ["Bus", "Publisher", "Subscription", "Reply", "Server"]
 log = logging.getLogger(__name__)
 
 REPLY_TYPE = "cropnav_msgs/msg/Reply"
-
-
-@dataclasses.dataclass(frozen=True)
-class Reply:
-    """The answer to a request."""
-
-    ok: bool
-    message: str = ""
-
-    @classmethod
-    def error(cls, message: str) -> Reply:
-        return cls(False, message)
 
 
 class Publisher:
