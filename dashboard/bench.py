@@ -28,7 +28,15 @@ import threading
 import time
 from pathlib import Path
 
-from robot_agent.wire import DEFAULT_ENDPOINT, SERVICES, TOPICS, Bus, goal_request, set_mode_request, stamp_seconds
+from cropnav.robot_agent.wire import (
+    DEFAULT_ENDPOINT,
+    SERVICES,
+    TOPICS,
+    Bus,
+    goal_request,
+    set_mode_request,
+    stamp_seconds,
+)
 
 from .headless import CHROMIUM_ARGS, free_port
 
@@ -49,6 +57,7 @@ def latency_verdict(p50_ms: float, *, paints: int, clients: int, seconds: float)
     met = bool(p50_ms < 100.0)
     note = "; the target is for 3 browsers" if clients < 3 else ""
     return f"{head}: {'met' if met else 'NOT met'} (p50 {p50_ms:g} ms {measured}{note})", met
+
 
 def percentile(values: list[float], q: float) -> float:
     if not values:
@@ -90,21 +99,45 @@ def _keep_navigating(bus: Bus, stop: threading.Event) -> None:
 def main(argv: list[str] | None = None) -> int:
     import httpx
 
-    from planner.cli_args import ArgumentParser, endpoint, nonnegative_float, positive_float, positive_int, usage_error
+    from cropnav.planner.cli_args import (
+        ArgumentParser,
+        endpoint,
+        nonnegative_float,
+        positive_float,
+        positive_int,
+        usage_error,
+    )
 
     p = ArgumentParser(prog="cropnav bench dashboard", description=__doc__.split("\n\n")[0])
     p.add_argument("--clients", type=positive_int, default=3, help="browser pages watching (default 3)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="measured seconds (default 20)")
     p.add_argument("--warmup", type=nonnegative_float, default=3.0, help="seconds watched before measuring (default 3)")
-    p.add_argument("--agent", choices=["synthetic", "external"], default="synthetic", help="synthetic: start `cropnav agent --driver synthetic`, navigating (default); external: one already listens on --endpoint")
-    p.add_argument("--endpoint", type=endpoint, default=None, help=f"Zenoh endpoint of the agent (default: a free port for synthetic, {DEFAULT_ENDPOINT} for external)")
-    p.add_argument("--samples", type=positive_int, default=256, help="plan samples K of the synthetic agent's planner (default 256)")
+    p.add_argument(
+        "--agent",
+        choices=["synthetic", "external"],
+        default="synthetic",
+        help="synthetic: start `cropnav agent --driver synthetic`, navigating (default); external: one already listens on --endpoint",
+    )
+    p.add_argument(
+        "--endpoint",
+        type=endpoint,
+        default=None,
+        help=f"Zenoh endpoint of the agent (default: a free port for synthetic, {DEFAULT_ENDPOINT} for external)",
+    )
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        default=256,
+        help="plan samples K of the synthetic agent's planner (default 256)",
+    )
     p.add_argument("--no-scene", action="store_true", help="run the dashboard without its 3D scene (viser)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     if not os.path.exists(args.chromium):
-        return usage_error("cropnav bench dashboard", f"--chromium {args.chromium}: not found (install Debian's chromium)")
+        return usage_error(
+            "cropnav bench dashboard", f"--chromium {args.chromium}: not found (install Debian's chromium)"
+        )
     from playwright.sync_api import sync_playwright
 
     endpoint = args.endpoint or (f"tcp/127.0.0.1:{free_port()}" if args.agent == "synthetic" else DEFAULT_ENDPOINT)
@@ -115,16 +148,45 @@ def main(argv: list[str] | None = None) -> int:
         if args.agent == "synthetic":
             procs.append(
                 subprocess.Popen(
-                    [sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", endpoint,
-                     "--model", "bicycle", "--samples", str(args.samples), "--threads", "1", "--record-dir", str(logdir)],
-                    env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "agent.err", "w"),  # noqa: SIM115
+                    [
+                        sys.executable,
+                        "-m",
+                        "cropnav.robot_agent.agent_main",
+                        "--driver",
+                        "synthetic",
+                        "--listen",
+                        endpoint,
+                        "--model",
+                        "bicycle",
+                        "--samples",
+                        str(args.samples),
+                        "--threads",
+                        "1",
+                        "--record-dir",
+                        str(logdir),
+                    ],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=open(logdir / "agent.err", "w"),  # noqa: SIM115
                 )
             )
             time.sleep(1.0)
         port = free_port()
-        cmd = [sys.executable, "-m", "dashboard.server", "--connect", endpoint, "--port", str(port), "--host", "127.0.0.1"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "cropnav.dashboard.server",
+            "--connect",
+            endpoint,
+            "--port",
+            str(port),
+            "--host",
+            "127.0.0.1",
+        ]
         cmd += ["--no-scene"] if args.no_scene else ["--viser-port", "0"]
-        procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "dashboard.err", "w")))  # noqa: SIM115
+        procs.append(
+            subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(logdir / "dashboard.err", "w"))
+        )  # noqa: SIM115
         base = f"http://127.0.0.1:{port}"
         _wait_http(base, 60)  # the agent imports torch (its planner) before its first frame
 
@@ -157,7 +219,10 @@ def main(argv: list[str] | None = None) -> int:
             pages[0].wait_for_timeout(args.seconds * 1000)
             cpu1 = httpx.get(base + "/api/debug/cpu").json()
             t_end = time.time()
-            paints = [page.evaluate(f"__paints.filter(p => p.t / 1000 >= {t_start} && p.t / 1000 <= {t_end})") for page in pages]
+            paints = [
+                page.evaluate(f"__paints.filter(p => p.t / 1000 >= {t_start} && p.t / 1000 <= {t_end})")
+                for page in pages
+            ]
             browser.close()
         navigating.set()
         if keeper.is_alive():
@@ -200,15 +265,24 @@ def main(argv: list[str] | None = None) -> int:
             "cpus": os.cpu_count(),
         }
         browsers = f"{args.clients} browser{'s' if args.clients != 1 else ''}"
-        print(f"cropnav bench dashboard: {browsers}, {result['seconds']} s, {published} frames on the bus ({result['rate_hz']} Hz)")
+        print(
+            f"cropnav bench dashboard: {browsers}, {result['seconds']} s, {published} frames on the bus ({result['rate_hz']} Hz)"
+        )
         print(f"  paints per browser        {result['paints_per_client']}")
         lat = result["latency_ms"]
         print(f"  bus -> paint latency (ms) p50 {lat['p50']}  p90 {lat['p90']}  p99 {lat['p99']}  max {lat['max']}")
-        print(f"  stamp -> paint p50 (ms)   {result['latency_from_stamp_ms_p50']}  (the stamp is taken before rendering and encoding)")
-        print(f"  dashboard CPU             {result['dashboard_cpu_percent_of_one_core']} % of one core (3D scene {'on' if result['scene'] else 'off'})")
-        print(f"  frames dropped per page   {result['dropped_frames_per_client']} (latest-only: a slow page skips frames)")
+        print(
+            f"  stamp -> paint p50 (ms)   {result['latency_from_stamp_ms_p50']}  (the stamp is taken before rendering and encoding)"
+        )
+        print(
+            f"  dashboard CPU             {result['dashboard_cpu_percent_of_one_core']} % of one core (3D scene {'on' if result['scene'] else 'off'})"
+        )
+        print(
+            f"  frames dropped per page   {result['dropped_frames_per_client']} (latest-only: a slow page skips frames)"
+        )
         verdict, result["target_p50_under_100ms"] = latency_verdict(
-            lat["p50"], paints=len(latencies), clients=args.clients, seconds=result["seconds"])
+            lat["p50"], paints=len(latencies), clients=args.clients, seconds=result["seconds"]
+        )
         print(f"  {verdict}")
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))
@@ -223,6 +297,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav bench dashboard"))

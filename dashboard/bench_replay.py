@@ -24,10 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.geometry import CameraModel
-from dashboard.headless import CHROMIUM, CHROMIUM_ARGS
-from robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
-from robot_agent.wire import (
+from cropnav.planner.geometry import CameraModel
+from cropnav.robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
+from cropnav.robot_agent.wire import (
     TOPICS,
     EpisodeMetadata,
     Recorder,
@@ -40,6 +39,8 @@ from robot_agent.wire import (
     serialize,
     tf_static_message,
 )
+
+from .headless import CHROMIUM, CHROMIUM_ARGS
 
 __all__ = ["make_log", "frame_rgb", "log_camera", "plan_bias", "main", "SPEED"]
 
@@ -76,9 +77,18 @@ def _depth(camera: CameraModel) -> np.ndarray:
 
 def _status(t: float, x: float, bump: float, *, robot: str = "raicart", goal=(30.0, 0.0, 0.0)):
     return agent_status_message(
-        t=t, robot=robot, mode="navigate", speed=SPEED, position=(x, 0.0, 0.0),
-        command=Command(speed=SPEED, steering=0.0), recording=True, goal=goal,
-        bumpiness=float(bump), plan_latency=0.05, world_seed=7, episodes=1,
+        t=t,
+        robot=robot,
+        mode="navigate",
+        speed=SPEED,
+        position=(x, 0.0, 0.0),
+        command=Command(speed=SPEED, steering=0.0),
+        recording=True,
+        goal=goal,
+        bumpiness=float(bump),
+        plan_latency=0.05,
+        world_seed=7,
+        episodes=1,
     )
 
 
@@ -100,8 +110,18 @@ def _plan(t: float, K: int = 8, H: int = 10, dt: float = 0.3, bias: float = 0.0)
     cmds[:, :, 0] = SPEED
     cmds[:, :, 1] = curv[:, None]
     return plan_message(
-        t=t, model="synthetic", dt=dt, positions=pos, orientations=np.zeros((K, H, 3)), bumpiness=np.full((K, H), 0.5),
-        commands=cmds, cost_names=["goal", "bumpy"], costs=costs, chosen=chosen, goal=(10.0, 0.0, 0.0), latency=0.05,
+        t=t,
+        model="synthetic",
+        dt=dt,
+        positions=pos,
+        orientations=np.zeros((K, H, 3)),
+        bumpiness=np.full((K, H), 0.5),
+        commands=cmds,
+        cost_names=["goal", "bumpy"],
+        costs=costs,
+        chosen=chosen,
+        goal=(10.0, 0.0, 0.0),
+        latency=0.05,
     )
 
 
@@ -130,10 +150,13 @@ def make_log(
     (a test kills it to make a truncated file)."""
     camera = log_camera()
     depth = _depth(camera)
-    rec = Recorder(path, metadata=EpisodeMetadata(mode="navigate", robot=robot, world_seed=7, label="synthetic"), chunk_size=chunk_size)
-    n_frames = int(round(seconds * 10))
+    rec = Recorder(
+        path,
+        metadata=EpisodeMetadata(mode="navigate", robot=robot, world_seed=7, label="synthetic"),
+        chunk_size=chunk_size,
+    )
     jpeg_cache: dict[int, tuple[bytes, bytes]] = {}
-    from robot_agent.wire import color_message, depth_message
+    from cropnav.robot_agent.wire import color_message, depth_message
 
     rng = np.random.default_rng(0)
     for step in range(int(round(seconds * 100))):
@@ -141,7 +164,13 @@ def make_log(
         x = SPEED * (t - t0)
         # IMU at 100 Hz
         zacc = 9.81 + (3.0 * math.sin(step * 1.7) if 2.0 <= t - t0 < 3.0 else 0.05 * rng.standard_normal())
-        rec.write(TOPICS.IMU, imu_message(ImuSample(stamp=t, linear_acceleration=np.array([0.0, 0.0, zacc]), angular_velocity=np.zeros(3))), log_time=t)
+        rec.write(
+            TOPICS.IMU,
+            imu_message(
+                ImuSample(stamp=t, linear_acceleration=np.array([0.0, 0.0, zacc]), angular_velocity=np.zeros(3))
+            ),
+            log_time=t,
+        )
         if step % 10 == 0:
             i = step // 10
             if fast:
@@ -149,23 +178,46 @@ def make_log(
                 # compress like real ones (about 0.8 MB/s of log, as the simulator's)
                 key = i % 80
                 if key not in jpeg_cache:
-                    noisy = np.clip(frame_rgb(i).astype(np.int16) + rng.integers(-12, 13, (188, 336, 3)), 0, 255).astype(np.uint8)
+                    noisy = np.clip(
+                        frame_rgb(i).astype(np.int16) + rng.integers(-12, 13, (188, 336, 3)), 0, 255
+                    ).astype(np.uint8)
                     d = np.where(depth > 0, depth + rng.normal(0, 0.03, depth.shape), 0).astype(np.float32)
                     f = CameraFrame(stamp=t, rgb=noisy, depth=d)
-                    jpeg_cache[key] = (serialize(color_message(f, frame_id=camera.frame_id), TOPICS.COLOR.typename),
-                                       serialize(depth_message(f, frame_id=camera.frame_id), TOPICS.DEPTH.typename))
+                    jpeg_cache[key] = (
+                        serialize(color_message(f, frame_id=camera.frame_id), TOPICS.COLOR.typename),
+                        serialize(depth_message(f, frame_id=camera.frame_id), TOPICS.DEPTH.typename),
+                    )
                 # stamps are the cached message's; the log time is what the replay seeks by
                 rec.write_raw(TOPICS.COLOR, jpeg_cache[key][0], log_time=t)
                 rec.write_raw(TOPICS.DEPTH, jpeg_cache[key][1], log_time=t)
             else:
-                rec.write(TOPICS.COLOR, color_message(CameraFrame(stamp=t, rgb=frame_rgb(i), depth=depth), frame_id=camera.frame_id), log_time=t)
-                rec.write(TOPICS.DEPTH, depth_message(CameraFrame(stamp=t, rgb=frame_rgb(i), depth=depth), frame_id=camera.frame_id), log_time=t)
+                rec.write(
+                    TOPICS.COLOR,
+                    color_message(CameraFrame(stamp=t, rgb=frame_rgb(i), depth=depth), frame_id=camera.frame_id),
+                    log_time=t,
+                )
+                rec.write(
+                    TOPICS.DEPTH,
+                    depth_message(CameraFrame(stamp=t, rgb=frame_rgb(i), depth=depth), frame_id=camera.frame_id),
+                    log_time=t,
+                )
             rec.write(TOPICS.CAMERA_INFO, camera_info_message(camera, t), log_time=t)
             rec.write(TOPICS.TF_STATIC, tf_static_message(camera, t), log_time=t)
             rec.write(TOPICS.CMD_APPLIED, drive_message(Command(speed=SPEED, steering=0.0), t), log_time=t)
         if step % 10 in (0, 3, 6):  # odometry at 30 Hz
-            rec.write(TOPICS.ODOM, odom_message(VioPose(stamp=t, position=np.array([x, 0.0, 0.0]), orientation=np.array([0.0, 0.0, 0.0, 1.0]),
-                                                        linear_velocity=np.array([SPEED, 0.0, 0.0]), angular_velocity=np.zeros(3))), log_time=t)
+            rec.write(
+                TOPICS.ODOM,
+                odom_message(
+                    VioPose(
+                        stamp=t,
+                        position=np.array([x, 0.0, 0.0]),
+                        orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+                        linear_velocity=np.array([SPEED, 0.0, 0.0]),
+                        angular_velocity=np.zeros(3),
+                    )
+                ),
+                log_time=t,
+            )
         if plans and step % 50 == 25:
             # plans that change: the chosen arc swings left and right over time
             rec.write(TOPICS.PLAN, _plan(t, K=plan_k, bias=plan_bias(t - t0)), log_time=t)
@@ -177,14 +229,16 @@ def make_log(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import ArgumentParser, positive_float, positive_int, usage_error
+    from cropnav.planner.cli_args import ArgumentParser, positive_float, positive_int, usage_error
 
     p = ArgumentParser(prog="cropnav bench replay", description=__doc__.split("\n\n")[0])
     p.add_argument("--log", help="an existing log to time (default: write a synthetic one)")
     p.add_argument("--minutes", type=positive_float, default=10.0, help="length of the synthetic log (default 10)")
     p.add_argument("--seeks", type=positive_int, default=50, help="random seeks to time (default 50)")
     p.add_argument("--keep", help="write the synthetic log here and keep it")
-    p.add_argument("--browser", action="store_true", help="also time open and seeks in headless Chromium (the page's view)")
+    p.add_argument(
+        "--browser", action="store_true", help="also time open and seeks in headless Chromium (the page's view)"
+    )
     args = p.parse_args(argv)
     if args.log and not Path(args.log).is_file():
         return usage_error("cropnav bench replay", f"--log {args.log}: no such file")
@@ -202,14 +256,18 @@ def main(argv: list[str] | None = None) -> int:
             path = Path(tmp.name) / "bench.mcap"
         t0 = time.perf_counter()
         make_log(path, seconds=args.minutes * 60, fast=True, plan_k=64)
-        print(f"wrote {path}: {args.minutes:g} min, {path.stat().st_size / 1e6:.0f} MB in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"wrote {path}: {args.minutes:g} min, {path.stat().st_size / 1e6:.0f} MB in {time.perf_counter() - t0:.1f} s"
+        )
     try:
         size = path.stat().st_size
         t0 = time.perf_counter()
         session = LogSession(path, background=False)
         t_open = time.perf_counter() - t0
         counts = {r: session.count(r) for r in session.roles}
-        print(f"open: {t_open * 1000:.0f} ms  ({size / 1e6:.0f} MB, {session.duration:.0f} s, {sum(len(ti.times) for ti in session.topics.values())} messages; {counts})")
+        print(
+            f"open: {t_open * 1000:.0f} ms  ({size / 1e6:.0f} MB, {session.duration:.0f} s, {sum(len(ti.times) for ti in session.topics.values())} messages; {counts})"
+        )
         replay = Replay(session, path.name)
         rng = np.random.default_rng(1)
         times = []
@@ -218,8 +276,10 @@ def main(argv: list[str] | None = None) -> int:
             data = replay.frame(float(t), seq=1, have_plan=-2)
             times.append(time.perf_counter() - t1)
         ms = np.array(times) * 1000
-        print(f"seek (frame message at a random t, cold chunks): p50 {np.percentile(ms, 50):.0f} ms, p90 {np.percentile(ms, 90):.0f} ms, "
-              f"max {ms.max():.0f} ms over {len(ms)} seeks; last message {len(data) / 1e3:.0f} kB")
+        print(
+            f"seek (frame message at a random t, cold chunks): p50 {np.percentile(ms, 50):.0f} ms, p90 {np.percentile(ms, 90):.0f} ms, "
+            f"max {ms.max():.0f} ms over {len(ms)} seeks; last message {len(data) / 1e3:.0f} kB"
+        )
         from .live import decode_frame_header
 
         t1 = time.perf_counter()
@@ -245,7 +305,9 @@ def main(argv: list[str] | None = None) -> int:
             t1 = time.perf_counter()
             tr = LogSession(cut, background=False)
             t_tr = time.perf_counter() - t1
-            print(f"open truncated copy (no summary, last chunk cut): {t_tr * 1000:.0f} ms, {tr.count('color')} of {session.count('color')} frames ({tr.damage})")
+            print(
+                f"open truncated copy (no summary, last chunk cut): {t_tr * 1000:.0f} ms, {tr.count('color')} of {session.count('color')} frames ({tr.damage})"
+            )
             cut.unlink()
         if args.browser:
             _browser_bench(path, args.seeks)
@@ -280,7 +342,9 @@ def _browser_bench(path: Path, seeks: int) -> None:
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.goto(f"http://127.0.0.1:{port}/")
             page.wait_for_function("window.__replay && window.__replay.ready", timeout=30000)
-            ms = page.evaluate(f"async () => {{ const t = performance.now(); await __replay.open({path.name!r}); return performance.now() - t; }}")
+            ms = page.evaluate(
+                f"async () => {{ const t = performance.now(); await __replay.open({path.name!r}); return performance.now() - t; }}"
+            )
             print(f"browser open (POST open + first frame painted): {ms:.0f} ms")
             out = page.evaluate(
                 """async (n) => { const s = __replay.log, out = [];
@@ -290,7 +354,9 @@ def _browser_bench(path: Path, seeks: int) -> None:
                 seeks,
             )
             a = np.array(out)
-            print(f"browser seek (request -> painted): p50 {np.percentile(a, 50):.0f} ms, p90 {np.percentile(a, 90):.0f} ms, max {a.max():.0f} ms")
+            print(
+                f"browser seek (request -> painted): p50 {np.percentile(a, 50):.0f} ms, p90 {np.percentile(a, 90):.0f} ms, max {a.max():.0f} ms"
+            )
             fps = page.evaluate(
                 """async () => { __replay.setSpeed('max'); const f0 = __replay.frames, t0 = performance.now();
                    __replay.play(); await new Promise(r => setTimeout(r, 5000)); __replay.pause();
@@ -304,6 +370,6 @@ def _browser_bench(path: Path, seeks: int) -> None:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav bench replay"))

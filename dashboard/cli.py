@@ -18,35 +18,38 @@ import importlib
 import importlib.util
 import sys
 
-from planner.cli_args import ArgumentParser, run_main, set_debug, usage_error
+from cropnav.planner.cli_args import ArgumentParser, run_main, set_debug, usage_error
 
 # name -> (module with main(argv), one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("dashboard.demo", "start the simulated agent and the dashboard, print the URL"),
-    "agent": ("robot_agent.agent_main", "run the onboard agent (simulator by default)"),
-    "dashboard": ("dashboard.server", "serve the browser dashboard"),
-    "collect": ("robot_agent.collect", "headless random-command data collection in the simulator"),
-    "dataset": ("robot_agent.dataset", "build a labelled dataset from recorded episodes"),
-    "train": ("planner.train", "train Crop-LSTM or a baseline"),
-    "replay": ("dashboard.replay", "open a log in the dashboard's replay view"),
+    "demo": ("cropnav.dashboard.demo", "start the simulated agent and the dashboard, print the URL"),
+    "agent": ("cropnav.robot_agent.agent_main", "run the onboard agent (simulator by default)"),
+    "dashboard": ("cropnav.dashboard.server", "serve the browser dashboard"),
+    "collect": ("cropnav.robot_agent.collect", "headless random-command data collection in the simulator"),
+    "dataset": ("cropnav.robot_agent.dataset", "build a labelled dataset from recorded episodes"),
+    "train": ("cropnav.planner.train", "train Crop-LSTM or a baseline"),
+    "replay": ("cropnav.dashboard.replay", "open a log in the dashboard's replay view"),
 }
 
 # cropnav eval NAME -> module
 EVALS: dict[str, tuple[str, str]] = {
-    "offline": ("planner.evaluate", "prediction error of the models on a data set (Table 1)"),
-    "nav": ("robot_agent.eval_nav", "closed-loop point-goal trials in the simulator (Tables 2-3)"),
+    "offline": ("cropnav.planner.evaluate", "prediction error of the models on a data set (Table 1)"),
+    "nav": ("cropnav.robot_agent.eval_nav", "closed-loop point-goal trials in the simulator (Tables 2-3)"),
 }
 
 # cropnav bench NAME -> module
 BENCHES: dict[str, tuple[str, str]] = {
-    "bus": ("robot_agent.wire.bench", "latency and loss of live sensor traffic; recorder write rate"),
-    "sim": ("robot_agent.sim.bench", "simulator real-time factor and time per rendered frame"),
-    "terrain": ("robot_agent.sim.terrain_check", "z-acceleration variance per terrain type"),
-    "offpath": ("robot_agent.sim.path_check", "how far careful, sloppy and straight-line drives stray off the straw"),
-    "oracle": ("robot_agent.oracle", "seconds per oracle plan (batched MuJoCo rollouts) for K = 32, 256, 1024"),
-    "plan": ("planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
-    "dashboard": ("dashboard.bench", "frame publication to browser paint latency"),
-    "replay": ("dashboard.bench_replay", "opening and seeking a 10-minute log"),
+    "bus": ("cropnav.robot_agent.wire.bench", "latency and loss of live sensor traffic; recorder write rate"),
+    "sim": ("cropnav.robot_agent.sim.bench", "simulator real-time factor and time per rendered frame"),
+    "terrain": ("cropnav.robot_agent.sim.terrain_check", "z-acceleration variance per terrain type"),
+    "offpath": (
+        "cropnav.robot_agent.sim.path_check",
+        "how far careful, sloppy and straight-line drives stray off the straw",
+    ),
+    "oracle": ("cropnav.robot_agent.oracle", "seconds per oracle plan (batched MuJoCo rollouts) for K = 32, 256, 1024"),
+    "plan": ("cropnav.planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
+    "dashboard": ("cropnav.dashboard.bench", "frame publication to browser paint latency"),
+    "replay": ("cropnav.dashboard.bench_replay", "opening and seeking a 10-minute log"),
 }
 
 
@@ -77,8 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="cropnav",
         description="Learn an off-road car's dynamics from cropped image features and drive it safely.",
         epilog="Run `cropnav COMMAND --help` for a command's options.\n"
-               "Bad arguments exit 2, a failure exits 1, each with one line on stderr;\n"
-               "--debug (before or after COMMAND) shows the traceback instead.",
+        "Bad arguments exit 2, a failure exits 1, each with one line on stderr;\n"
+        "--debug (before or after COMMAND) shows the traceback instead.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -106,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"usage: cropnav {args.command} NAME [options]\n\n{args.command}:\n{listing}")
             return 0
         if rest[0] not in members:
-            return usage_error(f"cropnav {args.command}",
-                               f"no {args.command} named {rest[0]!r} (choose from {', '.join(members)})")
+            return usage_error(
+                f"cropnav {args.command}", f"no {args.command} named {rest[0]!r} (choose from {', '.join(members)})"
+            )
         return _run(f"cropnav {args.command} {rest[0]}", members[rest[0]][0], rest[1:])
     return _run(f"cropnav {args.command}", commands[args.command][0], rest)
 

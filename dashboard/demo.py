@@ -19,7 +19,7 @@ import tempfile
 import threading
 import time
 
-from robot_agent.wire import DEFAULT_ENDPOINT
+from cropnav.robot_agent.wire import DEFAULT_ENDPOINT
 
 from .server import build_parser, serve
 
@@ -32,7 +32,7 @@ SYNTHETIC_MODEL = "bicycle"  # --agent synthetic: the flat course needs no terra
 
 def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
     if kind == "sim":
-        cmd = [sys.executable, "-m", "robot_agent.agent_main"]
+        cmd = [sys.executable, "-m", "cropnav.robot_agent.agent_main"]
         if endpoint != DEFAULT_ENDPOINT:
             cmd += ["--listen", endpoint]
         if not _given("--model", extra):
@@ -40,7 +40,7 @@ def agent_command(kind: str, endpoint: str, extra: list[str]) -> list[str]:
         return cmd + extra
     if kind == "synthetic":
         # the same agent on the light synthetic driver; the terrain-blind bicycle plans (no MuJoCo, no weights)
-        cmd = [sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic"]
+        cmd = [sys.executable, "-m", "cropnav.robot_agent.agent_main", "--driver", "synthetic"]
         if endpoint != DEFAULT_ENDPOINT:
             cmd += ["--listen", endpoint]
         if not _given("--model", extra):
@@ -71,12 +71,22 @@ def _stop(proc: subprocess.Popen, timeout: float = 6.0) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import endpoint, usage_error
+    from cropnav.planner.cli_args import endpoint, usage_error
 
     parser = build_parser("cropnav demo", connect=False)
     parser.description = "Start the simulated agent and the dashboard on 127.0.0.1; print the URL. Ctrl-C stops both."
-    parser.add_argument("--agent", choices=["sim", "synthetic"], default="sim", help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: the same agent on a light synthetic driver, without a simulator")
-    parser.add_argument("--endpoint", type=endpoint, default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--agent",
+        choices=["sim", "synthetic"],
+        default="sim",
+        help="sim: robot_agent.agent_main with MuJoCo (default); synthetic: the same agent on a light synthetic driver, without a simulator",
+    )
+    parser.add_argument(
+        "--endpoint",
+        type=endpoint,
+        default=DEFAULT_ENDPOINT,
+        help=f"Zenoh endpoint the agent listens on and the dashboard connects to (default {DEFAULT_ENDPOINT})",
+    )
     parser.add_argument("--agent-args", default="", help="extra arguments for the agent, as one quoted string")
     parser.add_argument("--no-agent", action="store_true", help="do not start an agent (one already runs)")
     args = parser.parse_args(argv)
@@ -97,14 +107,21 @@ def main(argv: list[str] | None = None) -> int:
         while time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
         if proc.poll() is not None:
-            print(f"cropnav demo: error: the agent exited at once (code {proc.returncode}; its message is above)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"cropnav demo: error: the agent exited at once (code {proc.returncode}; its message is above)",
+                file=sys.stderr,
+                flush=True,
+            )
             return 1
 
         def watch() -> None:
             code = proc.wait()
             if code not in (0, -signal.SIGINT, 130):
-                print(f"\nthe agent exited with code {code}; the dashboard keeps running (Ctrl-C to stop)", file=sys.stderr, flush=True)
+                print(
+                    f"\nthe agent exited with code {code}; the dashboard keeps running (Ctrl-C to stop)",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
         threading.Thread(target=watch, daemon=True).start()
 
@@ -123,6 +140,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav demo"))

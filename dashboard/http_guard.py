@@ -28,9 +28,9 @@ import ipaddress
 import json
 import os
 import secrets
-from urllib.parse import parse_qsl, urlencode
 from collections.abc import Callable
 from typing import Any
+from urllib.parse import parse_qsl, urlencode
 
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
@@ -39,8 +39,20 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from .requests import valid_client
 
-__all__ = ["LOOPBACK_HOSTS", "MAX_BODY", "ConnectionLimits", "TOKEN_ENV", "Entrance", "guard", "is_loopback", "allowed_hosts_for",
-           "validation_message", "run_server", "add_entrance_args", "entrance_from_args"]
+__all__ = [
+    "LOOPBACK_HOSTS",
+    "MAX_BODY",
+    "ConnectionLimits",
+    "TOKEN_ENV",
+    "Entrance",
+    "guard",
+    "is_loopback",
+    "allowed_hosts_for",
+    "validation_message",
+    "run_server",
+    "add_entrance_args",
+    "entrance_from_args",
+]
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 MAX_BODY = 1 << 20  # bytes of a request body (1 MiB)
@@ -54,8 +66,13 @@ def _send_json(send, status: int, detail: str, headers: list[tuple[bytes, bytes]
 
 
 async def _send_raw(send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:
-    await send({"type": "http.response.start", "status": status,
-                "headers": [*headers, (b"content-length", str(len(body)).encode()), (b"cache-control", b"no-store")]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [*headers, (b"content-length", str(len(body)).encode()), (b"cache-control", b"no-store")],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 
@@ -98,7 +115,9 @@ class Entrance:
             return await self.app(scope, receive, send)
         headers: dict[bytes, bytes] = {}
         for k, v in scope.get("headers", ()):
-            headers[k.lower()] = headers[k.lower()] + b"; " + v if k.lower() == b"cookie" and k.lower() in headers else v
+            headers[k.lower()] = (
+                headers[k.lower()] + b"; " + v if k.lower() == b"cookie" and k.lower() in headers else v
+            )
         if self.token is not None and not any(self.valid(v) for v in self._given(scope, headers)):
             query = parse_qsl(scope.get("query_string", b"").decode("latin-1"), keep_blank_values=True)
             offered = [v for k, v in query if k == "token"]
@@ -106,8 +125,12 @@ class Entrance:
                 # the printed URL: set the cookie, and send the page on without the token in its address
                 rest = urlencode([(k, v) for k, v in query if k != "token"])
                 location = (scope.get("root_path", "") + scope["path"]) + (f"?{rest}" if rest else "")
-                cookie = f"{self.cookie_name(scope)}={offered[-1]}; HttpOnly; SameSite=Strict; Path=/" + ("; Secure" if self.secure else "")
-                return await _send_raw(send, 303, b"", [(b"location", location.encode()), (b"set-cookie", cookie.encode())])
+                cookie = f"{self.cookie_name(scope)}={offered[-1]}; HttpOnly; SameSite=Strict; Path=/" + (
+                    "; Secure" if self.secure else ""
+                )
+                return await _send_raw(
+                    send, 303, b"", [(b"location", location.encode()), (b"set-cookie", cookie.encode())]
+                )
             detail = "this dashboard needs its token: open the URL it printed (…/?token=…) or send Authorization: Bearer TOKEN"
             if kind == "http":
                 return await _send_json(send, 401, detail, [(b"www-authenticate", b"Bearer")])
@@ -191,8 +214,13 @@ async def _deny_websocket(scope, receive, send, status: int, detail: str) -> Non
         return
     if "websocket.http.response" in scope.get("extensions", {}):
         body = json.dumps({"ok": False, "detail": detail}).encode()
-        await send({"type": "websocket.http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send(
+            {
+                "type": "websocket.http.response.start",
+                "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+            }
+        )
         await send({"type": "websocket.http.response.body", "body": body})
     else:
         await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})
@@ -226,8 +254,15 @@ def validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str,
     return "; ".join(parts) or "invalid request", errors
 
 
-def guard(app: FastAPI, *, allowed_hosts: list[str] | None = None, require_client_id: bool = False,
-          token: str | None = None, max_body: int = MAX_BODY, secure: bool = False) -> None:
+def guard(
+    app: FastAPI,
+    *,
+    allowed_hosts: list[str] | None = None,
+    require_client_id: bool = False,
+    token: str | None = None,
+    max_body: int = MAX_BODY,
+    secure: bool = False,
+) -> None:
     """Install the rules above on ``app`` (``token``: the entrance's secret, None = open on loopback)."""
     app.state.token = token
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts or list(LOOPBACK_HOSTS))
@@ -237,10 +272,13 @@ def guard(app: FastAPI, *, allowed_hosts: list[str] | None = None, require_clien
         if request.method == "POST":
             origin = request.headers.get("origin")
             if origin and origin.split("://", 1)[-1] != request.headers.get("host", ""):
-                return JSONResponse({"ok": False, "detail": f"cross-origin request from {origin} refused"}, status_code=403)
+                return JSONResponse(
+                    {"ok": False, "detail": f"cross-origin request from {origin} refused"}, status_code=403
+                )
             if require_client_id and valid_client(request.headers.get("x-client-id")) is None:
                 return JSONResponse(
-                    {"ok": False, "detail": "missing or malformed X-Client-Id header (4-64 letters, digits, - or _)"}, status_code=400
+                    {"ok": False, "detail": "missing or malformed X-Client-Id header (4-64 letters, digits, - or _)"},
+                    status_code=400,
                 )
         return await call_next(request)
 
@@ -251,10 +289,14 @@ def guard(app: FastAPI, *, allowed_hosts: list[str] | None = None, require_clien
 
     @app.exception_handler(HTTPException)
     async def on_http(request: Request, exc: HTTPException) -> JSONResponse:
-        return JSONResponse({"ok": False, "detail": exc.detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        return JSONResponse(
+            {"ok": False, "detail": exc.detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None)
+        )
 
     @app.exception_handler(Exception)
-    async def on_error(request: Request, exc: Exception) -> JSONResponse:  # a bug: say so in one line, never a bare 500 page
+    async def on_error(
+        request: Request, exc: Exception
+    ) -> JSONResponse:  # a bug: say so in one line, never a bare 500 page
         import logging
 
         logging.getLogger(__name__).exception("unhandled error in %s %s", request.method, request.url.path)
@@ -268,9 +310,12 @@ def guard(app: FastAPI, *, allowed_hosts: list[str] | None = None, require_clien
 
 
 def add_entrance_args(p) -> None:
-    p.add_argument("--token", default=None,
-                   help=f"the entrance's secret (default ${TOKEN_ENV}; generated when --host is beyond loopback; "
-                        "on loopback none unless given)")
+    p.add_argument(
+        "--token",
+        default=None,
+        help=f"the entrance's secret (default ${TOKEN_ENV}; generated when --host is beyond loopback; "
+        "on loopback none unless given)",
+    )
     p.add_argument("--tls-cert", default=None, help="serve HTTPS with this certificate (PEM; needs --tls-key)")
     p.add_argument("--tls-key", default=None, help="the certificate's private key (PEM)")
 
@@ -278,11 +323,17 @@ def add_entrance_args(p) -> None:
 def entrance_from_args(args, prog: str) -> tuple[str | None, dict[str, Any]]:
     """(token or None, uvicorn's TLS settings) from the parsed arguments; raises
     SystemExit(2) with one line for a bad combination."""
-    from planner.cli_args import usage_error
+    from cropnav.planner.cli_args import usage_error
 
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
-    if token is not None and (len(token) < 16 or not token.isascii() or not token.isprintable() or any(c in token for c in " ;,&=")):
-        raise SystemExit(usage_error(prog, "--token must be at least 16 printable ASCII characters without spaces, ';', ',', '&' or '='"))
+    if token is not None and (
+        len(token) < 16 or not token.isascii() or not token.isprintable() or any(c in token for c in " ;,&=")
+    ):
+        raise SystemExit(
+            usage_error(
+                prog, "--token must be at least 16 printable ASCII characters without spaces, ';', ',', '&' or '='"
+            )
+        )
     if token is None and not is_loopback(args.host):
         token = secrets.token_urlsafe(24)
     tls: dict[str, Any] = {}
@@ -296,8 +347,16 @@ def entrance_from_args(args, prog: str) -> tuple[str | None, dict[str, Any]]:
     return token, tls
 
 
-def run_server(app: FastAPI, *, host: str, port: int, log_level: str, on_started: Callable[[str], None],
-               token: str | None = None, **uvicorn_config: Any) -> int:
+def run_server(
+    app: FastAPI,
+    *,
+    host: str,
+    port: int,
+    log_level: str,
+    on_started: Callable[[str], None],
+    token: str | None = None,
+    **uvicorn_config: Any,
+) -> int:
     """Serve ``app`` with uvicorn until it stops or Ctrl-C; ``on_started(url)`` once it
     listens (with ``?token=`` when there is one, as Jupyter prints it). Exit status 0,
     or 1 when it never started (the port was taken, say)."""

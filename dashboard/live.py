@@ -28,8 +28,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from planner.geometry import CameraModel, quat_to_matrix
-from robot_agent.wire import (
+from cropnav.planner.geometry import CameraModel, quat_to_matrix
+from cropnav.robot_agent.wire import (
     DEFAULT_ENDPOINT,
     TOPICS,
     Bus,
@@ -42,7 +42,17 @@ from robot_agent.wire import (
 from .frames import decode_frame_header, encode_frame, frame_header
 from .overlay import camera_json, frame_overlay, goal_pixel, motion_between, plan_payload
 
-__all__ = ["Hub", "ClientSlot", "LiveState", "GoalError", "Series", "encode_frame", "decode_frame_header", "status_payload", "depth_view_jpeg"]
+__all__ = [
+    "Hub",
+    "ClientSlot",
+    "LiveState",
+    "GoalError",
+    "Series",
+    "encode_frame",
+    "decode_frame_header",
+    "status_payload",
+    "depth_view_jpeg",
+]
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +78,9 @@ class ClientSlot:
         self.client = client
         self.want_depth = False
         self.pending: dict[str, Any] = {}
-        self.appended: dict[str, collections.deque] = {k: collections.deque(maxlen=self.APPEND_MAX) for k in self.APPEND_KINDS}
+        self.appended: dict[str, collections.deque] = {
+            k: collections.deque(maxlen=self.APPEND_MAX) for k in self.APPEND_KINDS
+        }
         self.event = asyncio.Event()
         self.sent_frames = 0
         self.dropped_frames = 0
@@ -336,7 +348,9 @@ class LiveState:
         if jpeg is None:
             return None
         with self.lock:
-            header = self._frame_header(kind="depth", stamp=self.depth_stamp, image_format="jpeg", depth_max=DEPTH_VIEW_MAX)
+            header = self._frame_header(
+                kind="depth", stamp=self.depth_stamp, image_format="jpeg", depth_max=DEPTH_VIEW_MAX
+            )
         return encode_frame(header, jpeg)
 
     def _on_info(self, msg: Any) -> None:
@@ -491,12 +505,22 @@ class LiveState:
         best = min((j for j in (i - 1, i) if 0 <= j < len(h)), key=lambda j: abs(h[j][0] - t))
         return (h[best][1], h[best][2]) if abs(h[best][0] - t) <= 0.2 else None
 
-    def _frame_header(self, *, kind: str, stamp: float | None, image_format: str, depth_max: float | None = None) -> dict[str, Any]:
+    def _frame_header(
+        self, *, kind: str, stamp: float | None, image_format: str, depth_max: float | None = None
+    ) -> dict[str, Any]:
         """A frame's header, with the plan re-projected from the car's pose at ``stamp`` (lock held)."""
         motion = None if self.plan is None or stamp is None else motion_between(self.plan_pose, self._pose_at(stamp))
-        return frame_header(kind=kind, seq=self.seq, stamp=stamp, image_format=image_format, speed=self.odom_speed,
-                            goal_px=self._goal_pixel(), motion=motion, overlay=frame_overlay(self.plan, self.camera, motion),
-                            depth_max=depth_max)
+        return frame_header(
+            kind=kind,
+            seq=self.seq,
+            stamp=stamp,
+            image_format=image_format,
+            speed=self.odom_speed,
+            goal_px=self._goal_pixel(),
+            motion=motion,
+            overlay=frame_overlay(self.plan, self.camera, motion),
+            depth_max=depth_max,
+        )
 
     def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         """base_link in odom: (R 3x3, t 3), from odometry, else the status."""

@@ -40,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from planner.geometry import quat_to_matrix
-from planner.labels import window_variance
-from robot_agent.wire import TOPICS, LogError, LogReader, TopicIndex, deserialize, read_head, stamp_seconds
+from cropnav.planner.geometry import quat_to_matrix
+from cropnav.planner.labels import window_variance
+from cropnav.robot_agent.wire import TOPICS, LogError, LogReader, TopicIndex, deserialize, read_head, stamp_seconds
 
 __all__ = ["LogInfo", "LogLibrary", "LogSession", "LogError", "ROLES"]
 
@@ -220,7 +220,9 @@ class LogSession:
                     if role not in self.roles or len(ti.times) > len(self.roles[role].times):
                         self.roles[role] = ti
         if "color" not in self.roles:
-            raise LogError(f"{self.path.name}: no camera topic (*/{TOPICS.COLOR.name}, {TOPICS.COLOR.typename}) in the log")
+            raise LogError(
+                f"{self.path.name}: no camera topic (*/{TOPICS.COLOR.name}, {TOPICS.COLOR.typename}) in the log"
+            )
         all_times = [ti.times for ti in self.topics.values() if len(ti.times)]
         self.start_time = float(min(t[0] for t in all_times))
         self.end_time = float(max(t[-1] for t in all_times))
@@ -405,7 +407,7 @@ class LogSession:
     def _build_series(self) -> None:
         t0 = time.perf_counter()
         try:
-            from robot_agent.wire import plan_view
+            from cropnav.robot_agent.wire import plan_view
 
             roles = [r for r in ("odom", "imu", "status", "plan") if r in self.roles]
             total = sum(self.count(r) for r in roles) or 1
@@ -428,8 +430,12 @@ class LogSession:
                         continue
                     k = v.chosen
                     ok = 0 <= k < len(v.total_cost)
-                    plan[i] = (v.stamp, v.latency, float(v.total_cost[k]) if ok else np.nan,
-                               float(v.bumpiness[k, 0]) if ok and v.bumpiness.size else np.nan)
+                    plan[i] = (
+                        v.stamp,
+                        v.latency,
+                        float(v.total_cost[k]) if ok else np.nan,
+                        float(v.bumpiness[k, 0]) if ok and v.bumpiness.size else np.nan,
+                    )
                 if done % 1000 == 0:
                     self.series_progress = done / total
             out: dict[str, np.ndarray] = {}
@@ -513,11 +519,22 @@ def _odom_arrays(msgs: list[Any]) -> dict[str, np.ndarray]:
         return _empty_odom()
     st = np.array([stamp_seconds(m.header.stamp) for m in msgs])
     pos = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in msgs])
-    q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z, m.pose.pose.orientation.w] for m in msgs])
+    q = np.array(
+        [
+            [m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z, m.pose.pose.orientation.w]
+            for m in msgs
+        ]
+    )
     lin = np.array([[m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z] for m in msgs])
     ang = np.array([[m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z] for m in msgs])
     order = np.argsort(st, kind="stable")
-    return {"stamps": st[order], "positions": pos[order], "quats": q[order], "linear": lin[order], "angular": ang[order]}
+    return {
+        "stamps": st[order],
+        "positions": pos[order],
+        "quats": q[order],
+        "linear": lin[order],
+        "angular": ang[order],
+    }
 
 
 def _peak_decimate(t: np.ndarray, v: np.ndarray, dt: float, centre: float) -> np.ndarray:

@@ -28,22 +28,50 @@ from typing import Any
 import cv2
 import numpy as np
 
-from planner.geometry import CameraModel
-from robot_agent.wire import PlanView
+from cropnav.planner.geometry import CameraModel
+from cropnav.robot_agent.wire import PlanView
 
 __all__ = [
-    "VIRIDIS", "CHOSEN_RGB", "GOAL_RGB", "PIXEL_COUNTS", "PIXEL_LIMIT", "Pixels", "cost_colors", "cost_range",
-    "project_trajectories", "project_polyline", "point_pixel", "goal_pixel", "plan_payload", "frame_overlay",
-    "draw_plan", "draw_runs", "motion_between", "motion_json", "camera_json",
+    "VIRIDIS",
+    "CHOSEN_RGB",
+    "GOAL_RGB",
+    "PIXEL_COUNTS",
+    "PIXEL_LIMIT",
+    "Pixels",
+    "cost_colors",
+    "cost_range",
+    "project_trajectories",
+    "project_polyline",
+    "point_pixel",
+    "goal_pixel",
+    "plan_payload",
+    "frame_overlay",
+    "draw_plan",
+    "draw_runs",
+    "motion_between",
+    "motion_json",
+    "camera_json",
 ]
 
 # matplotlib's viridis at 17 evenly spaced stops; static/app.js holds the same.
 VIRIDIS = np.array(
     [
-        [0x44, 0x01, 0x54], [0x48, 0x18, 0x6A], [0x47, 0x2D, 0x7B], [0x42, 0x40, 0x86],
-        [0x3B, 0x52, 0x8B], [0x33, 0x63, 0x8D], [0x2C, 0x72, 0x8E], [0x26, 0x82, 0x8E],
-        [0x21, 0x91, 0x8C], [0x1F, 0xA0, 0x88], [0x28, 0xAE, 0x80], [0x3F, 0xBC, 0x73],
-        [0x5E, 0xC9, 0x62], [0x84, 0xD4, 0x4B], [0xAD, 0xDC, 0x30], [0xD8, 0xE2, 0x19],
+        [0x44, 0x01, 0x54],
+        [0x48, 0x18, 0x6A],
+        [0x47, 0x2D, 0x7B],
+        [0x42, 0x40, 0x86],
+        [0x3B, 0x52, 0x8B],
+        [0x33, 0x63, 0x8D],
+        [0x2C, 0x72, 0x8E],
+        [0x26, 0x82, 0x8E],
+        [0x21, 0x91, 0x8C],
+        [0x1F, 0xA0, 0x88],
+        [0x28, 0xAE, 0x80],
+        [0x3F, 0xBC, 0x73],
+        [0x5E, 0xC9, 0x62],
+        [0x84, 0xD4, 0x4B],
+        [0xAD, 0xDC, 0x30],
+        [0xD8, 0xE2, 0x19],
         [0xFD, 0xE7, 0x25],
     ],
     dtype=np.float64,
@@ -169,7 +197,9 @@ def point_pixel(camera: CameraModel, point_base: np.ndarray) -> list[float] | No
     return p.uv[0, 0].tolist() if p.drawn[0, 0] else None
 
 
-def goal_pixel(camera: CameraModel | None, goal_odom: np.ndarray, pose: tuple[np.ndarray, np.ndarray] | None) -> list[float] | None:
+def goal_pixel(
+    camera: CameraModel | None, goal_odom: np.ndarray, pose: tuple[np.ndarray, np.ndarray] | None
+) -> list[float] | None:
     """[u, v] of an odom point seen from base_link at ``pose`` (R, p in odom)."""
     if camera is None or pose is None:
         return None
@@ -201,7 +231,9 @@ def motion_json(M: np.ndarray | None) -> list[float] | None:
     return None if M is None else [round(float(x), 6) for x in M[:3, :].reshape(-1)]
 
 
-def frame_overlay(view: PlanView | None, camera: CameraModel | None, motion: np.ndarray | None) -> dict[str, Any] | None:
+def frame_overlay(
+    view: PlanView | None, camera: CameraModel | None, motion: np.ndarray | None
+) -> dict[str, Any] | None:
     """A frame header's ``overlay``: the plan's trajectories re-projected from
     where the car is at the frame ({plan: the plan's stamp, k, n, px}); None
     when there is nothing to re-project (no plan or camera, or the car has not
@@ -234,9 +266,11 @@ def camera_json(cam: CameraModel | None) -> dict[str, Any] | None:
 def _finite(values: np.ndarray, digits: int = 4) -> list:
     arr = np.asarray(values, dtype=np.float64)
     out = np.round(np.where(np.isfinite(arr), arr, np.nan), digits)
-    return [None if not math.isfinite(v) else v for v in out.reshape(-1).tolist()] if arr.ndim <= 1 else [
-        _finite(row, digits) for row in arr
-    ]
+    return (
+        [None if not math.isfinite(v) else v for v in out.reshape(-1).tolist()]
+        if arr.ndim <= 1
+        else [_finite(row, digits) for row in arr]
+    )
 
 
 def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
@@ -275,7 +309,9 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
 # --- drawing into an image (clips) ---------------------------------------------------------
 
 
-def draw_runs(img: np.ndarray, runs: list, bgr: tuple[int, int, int], width: int, *, scale: int, outline: int = 0) -> None:
+def draw_runs(
+    img: np.ndarray, runs: list, bgr: tuple[int, int, int], width: int, *, scale: int, outline: int = 0
+) -> None:
     """Stroke runs of [u, v] image pixels on ``img`` (``scale`` times the image), under a black outline when asked."""
     for run in runs:
         if len(run) >= 2:

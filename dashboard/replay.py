@@ -37,16 +37,36 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
-from planner.geometry import CameraModel
-from robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
+from cropnav.planner.geometry import CameraModel
+from cropnav.planner.shipped import weights_dir
+from cropnav.robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
 
 from .frames import encode_frame, frame_header
+from .http_guard import (
+    ConnectionLimits,
+    add_entrance_args,
+    allowed_hosts_for,
+    entrance_from_args,
+    guard,
+    is_loopback,
+    run_server,
+)
 from .live import DEPTH_VIEW_MAX, depth_view_jpeg, status_payload
 from .logs import LogError, LogLibrary, LogSession
-from .overlay import (FUTURE_BGR, camera_json, cost_colors, draw_plan, draw_runs, frame_overlay, goal_pixel, motion_between,
-                      plan_payload, project_polyline, project_trajectories)
+from .overlay import (
+    FUTURE_BGR,
+    camera_json,
+    cost_colors,
+    draw_plan,
+    draw_runs,
+    frame_overlay,
+    goal_pixel,
+    motion_between,
+    plan_payload,
+    project_polyline,
+    project_trajectories,
+)
 from .requests import valid_client
-from .http_guard import ConnectionLimits, add_entrance_args, allowed_hosts_for, entrance_from_args, guard, is_loopback, run_server
 from .server import STATIC_DIR
 
 __all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
@@ -58,7 +78,7 @@ MAX_SESSIONS = 8  # open logs (one per page) kept at once
 CLIP_QUEUE = 2  # clip exports waiting behind the one running; more get 503
 CLIP_MEMORY = 256 << 20  # bytes a clip's frames may take while it is encoded
 SHIPPED_MODELS = ("crop_lstm", "badgr_modified")
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "planner" / "weights"
+WEIGHTS_DIR = weights_dir()
 
 
 # --- request bodies ---------------------------------------------------------------------
@@ -89,7 +109,9 @@ class ModelStore:
     files given with --model, and *.pt files in the log folder. The page names
     one by its id; nothing else is ever loaded."""
 
-    def __init__(self, *, extra: list[str | os.PathLike] = (), folders: list[Path] = (), weights_dir: Path = WEIGHTS_DIR):
+    def __init__(
+        self, *, extra: list[str | os.PathLike] = (), folders: list[Path] = (), weights_dir: Path = WEIGHTS_DIR
+    ):
         self.weights_dir = Path(weights_dir)
         given = [Path(p).resolve() for p in extra]
         self.extra = [p for p in given if not p.is_dir()]
@@ -139,7 +161,7 @@ def _load_model_or_checkpoint(path: str) -> Any:
     (planner.train.save_checkpoint: the model under "model"), in eval mode."""
     import torch
 
-    from planner.models import model_from_dict
+    from cropnav.planner.models import model_from_dict
 
     d = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(d, dict) and d.get("format") != "cropnav-model" and isinstance(d.get("model"), dict):
@@ -157,8 +179,18 @@ def _r(v: float, d: int = 4) -> float | None:
 
 def _status_payload(s: Any) -> dict[str, Any]:
     """The live dashboard's status message, from a logged AgentStatus (a log has no collection panel figures)."""
-    return status_payload(s, collection={"recording": bool(s.recording), "episode": s.episode, "duration": 0.0, "frames": 0,
-                                         "episodes": int(s.episodes), "disk_bytes": None, "episode_bytes": None})
+    return status_payload(
+        s,
+        collection={
+            "recording": bool(s.recording),
+            "episode": s.episode,
+            "duration": 0.0,
+            "frames": 0,
+            "episodes": int(s.episodes),
+            "disk_bytes": None,
+            "episode_bytes": None,
+        },
+    )
 
 
 class Replay:
@@ -255,8 +287,14 @@ class Replay:
             try:
                 extras["future"] = self.future_json(t, cam)
             except Exception as exc:  # noqa: BLE001
-                extras["future"] = {"seconds": FUTURE_SECONDS, "times": [], "points": [], "runs": [], "complete": False,
-                                    "error": f"{type(exc).__name__}: {exc}"}
+                extras["future"] = {
+                    "seconds": FUTURE_SECONDS,
+                    "times": [],
+                    "points": [],
+                    "runs": [],
+                    "complete": False,
+                    "error": f"{type(exc).__name__}: {exc}",
+                }
         if view is not None:
             try:
                 extras["truth"] = self.plan_truth(view)
@@ -265,17 +303,27 @@ class Replay:
                 extras["truth_error"] = f"{type(exc).__name__}: {exc}"
         goal_px = None
         if status is not None and status.has_goal:
-            goal_px = goal_pixel(cam, np.array([status.goal.x, status.goal.y, status.goal.z]), None if pose is None else pose[:2])
+            goal_px = goal_pixel(
+                cam, np.array([status.goal.x, status.goal.y, status.goal.z]), None if pose is None else pose[:2]
+            )
         depth_jpeg = None
         if depth:
             di = s.index_at("depth", t_frame)
             depth_jpeg = self.depth_jpeg(di) if di >= 0 else None  # none logged: the colour frame
         color_jpeg = np.asarray(color.data, dtype=np.uint8).tobytes()
         motion = self.plan_motion(view, pose)
-        header = frame_header(kind="color" if depth_jpeg is None else "depth", seq=seq, stamp=stamp_seconds(color.header.stamp),
-                              image_format=color.format, speed=speed, goal_px=goal_px, motion=motion,
-                              overlay=frame_overlay(view, cam, motion), depth_max=None if depth_jpeg is None else DEPTH_VIEW_MAX,
-                              replay=extras)
+        header = frame_header(
+            kind="color" if depth_jpeg is None else "depth",
+            seq=seq,
+            stamp=stamp_seconds(color.header.stamp),
+            image_format=color.format,
+            speed=speed,
+            goal_px=goal_px,
+            motion=motion,
+            overlay=frame_overlay(view, cam, motion),
+            depth_max=None if depth_jpeg is None else DEPTH_VIEW_MAX,
+            replay=extras,
+        )
         if self.scene_enabled:
             self.view.update(t, fi, color_jpeg, cam, pose, view, status)
         return encode_frame(header, color_jpeg if depth_jpeg is None else depth_jpeg)
@@ -328,7 +376,7 @@ class Replay:
     def predict(self, model: Any, body: PredictBody) -> dict[str, Any]:
         import torch
 
-        from planner.labels import make_state
+        from cropnav.planner.labels import make_state
 
         s = self.session
         if not (s.start_time - 1e-6 <= body.t <= s.end_time + 1e-6):
@@ -350,8 +398,11 @@ class Replay:
         depth = decode_depth(s.decode("depth", di))
         odom = pose[2]
         lin, ang, q = odom.twist.twist.linear, odom.twist.twist.angular, odom.pose.pose.orientation
-        state = make_state(linear_velocity=np.array([lin.x, lin.y, lin.z]), angular_velocity=np.array([ang.x, ang.y, ang.z]),
-                           quat=np.array([q.x, q.y, q.z, q.w]))
+        state = make_state(
+            linear_velocity=np.array([lin.x, lin.y, lin.z]),
+            angular_velocity=np.array([ang.x, ang.y, ang.z]),
+            quat=np.array([q.x, q.y, q.z, q.w]),
+        )
         H = int(model.config.horizon)
         dt = float(model.config.dt)
         seqs, sources = [], []
@@ -449,7 +500,9 @@ class Replay:
         _, view, payload = self.plan_at(t, cam)
         if payload is not None and cam is not None:
             # the pixels the page is sent for this frame: the plan's own, or re-projected (frame_overlay)
-            colors = cost_colors(np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"])
+            colors = cost_colors(
+                np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"]
+            )
             pixels = project_trajectories(cam, view.positions, motion=self.plan_motion(view, self.session.pose_at(t)))
             draw_plan(img, pixels, colors, payload["chosen"], scale=scale)
         if future and cam is not None:
@@ -471,7 +524,9 @@ class Replay:
         h, w = first.shape[:2]
         need = len(sel) * h * w * (1 if fmt == "gif" else 0) + 8 * h * w * 3
         if need > CLIP_MEMORY:
-            raise ValueError(f"a clip of {len(sel)} frames needs about {need >> 20} MB; the limit is {CLIP_MEMORY >> 20} MB: choose a shorter span")
+            raise ValueError(
+                f"a clip of {len(sel)} frames needs about {need >> 20} MB; the limit is {CLIP_MEMORY >> 20} MB: choose a shorter span"
+            )
         # one frame rendered at a time; a GIF keeps each as a palette image (1 byte a pixel)
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / f"clip.{fmt}"
@@ -486,18 +541,27 @@ class Replay:
                 from PIL import Image
 
                 def palette(bgr: np.ndarray) -> Any:
-                    return Image.fromarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+                    return Image.fromarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).quantize(
+                        colors=256, method=Image.Quantize.MEDIANCUT
+                    )
 
                 images = [palette(first)]
                 for t in sel[1:]:
                     images.append(palette(self.render(float(t), scale=scale)))
-                images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False)
+                images[0].save(
+                    path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False
+                )
                 del images
             return path.read_bytes(), len(sel)
 
 
 def _same_camera(a: CameraModel, b: CameraModel) -> bool:
-    return a.width == b.width and a.height == b.height and np.allclose(a.K, b.K) and np.allclose(a.T_base_camera, b.T_base_camera)
+    return (
+        a.width == b.width
+        and a.height == b.height
+        and np.allclose(a.K, b.K)
+        and np.allclose(a.T_base_camera, b.T_base_camera)
+    )
 
 
 def _typed_sequences(commands: Any, H: int) -> list[np.ndarray]:
@@ -506,7 +570,9 @@ def _typed_sequences(commands: Any, H: int) -> list[np.ndarray]:
     if not commands:
         return []
     if any(not isinstance(c, list) or not c for c in commands):
-        raise ValueError("each command is [speed m/s, steering rad], and a command sequence is a non-empty list of them")
+        raise ValueError(
+            "each command is [speed m/s, steering rad], and a command sequence is a non-empty list of them"
+        )
     nested = [isinstance(c[0], list) for c in commands]
     if any(nested) and not all(nested):
         raise ValueError("give one command sequence [[speed, steering], ...] or a list of them, not a mix")
@@ -601,7 +667,11 @@ def create_replay_app(
     ``/scene/``)."""
     static = Path(static_dir) if static_dir else STATIC_DIR
     lib = LogLibrary(library)
-    store = ModelStore(extra=list(models), folders=[lib.root] if lib.single is None else [], weights_dir=Path(weights_dir) if weights_dir else WEIGHTS_DIR)
+    store = ModelStore(
+        extra=list(models),
+        folders=[lib.root] if lib.single is None else [],
+        weights_dir=Path(weights_dir) if weights_dir else WEIGHTS_DIR,
+    )
     holder: dict[str, Any] = {"replay": None, "scene": None}
     open_lock = threading.Lock()
 
@@ -631,7 +701,9 @@ def create_replay_app(
                         self._seen["future"] = fut
                         if len(fut) >= 2:
                             segs = np.stack([fut[:-1], fut[1:]], axis=1).astype(np.float32)
-                            self.server.scene.add_line_segments("/future", segs, colors=(0, 255, 255), thickness=4.0, thickness_units="screen")
+                            self.server.scene.add_line_segments(
+                                "/future", segs, colors=(0, 255, 255), thickness=4.0, thickness_units="screen"
+                            )
 
             scene = await asyncio.to_thread(ReplayScene, _Proxy(), port=viser_port)
             scene.start()
@@ -644,7 +716,9 @@ def create_replay_app(
             for r in list(sessions.values()):
                 r.session.close()
 
-    app = FastAPI(title="cropnav replay", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
+    app = FastAPI(
+        title="cropnav replay", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json"
+    )
     if token is None and allowed_hosts and "*" in allowed_hosts:
         raise ValueError("answering any Host needs a token")
     guard(app, allowed_hosts=allowed_hosts, token=token, secure=secure)
@@ -654,7 +728,6 @@ def create_replay_app(
     clip_gate = threading.BoundedSemaphore(1)
     clip_waiting = {"n": 0}
     clip_lock = threading.Lock()
-
 
     app.state.library = lib
     app.state.models = store
@@ -686,7 +759,9 @@ def create_replay_app(
     @app.get("/", include_in_schema=False)
     async def index() -> Response:
         html = (static / "index.html").read_text()
-        html = html.replace("<body>", '<body class="replay">', 1).replace("<title>cropnav dashboard</title>", "<title>cropnav replay</title>", 1)
+        html = html.replace("<body>", '<body class="replay">', 1).replace(
+            "<title>cropnav dashboard</title>", "<title>cropnav replay</title>", 1
+        )
         return Response(html, media_type="text/html", headers={"Cache-Control": "no-store"})
 
     if static.is_dir():
@@ -695,8 +770,13 @@ def create_replay_app(
     @app.get("/api/config")
     async def config() -> dict[str, Any]:
         scene = holder["scene"]
-        return {"mode": "replay", "root": str(lib.root), "viser_port": scene.port if scene is not None else None,
-                "open": open_name, "future_seconds": FUTURE_SECONDS}
+        return {
+            "mode": "replay",
+            "root": str(lib.root),
+            "viser_port": scene.port if scene is not None else None,
+            "open": open_name,
+            "future_seconds": FUTURE_SECONDS,
+        }
 
     @app.get("/api/logs")
     def logs() -> dict[str, Any]:
@@ -734,8 +814,14 @@ def create_replay_app(
         return out
 
     @app.get("/api/replay/frame")
-    def frame(request: Request, t: float = Query(...), seq: int = Query(0, ge=0), have_plan: int = Query(-2), depth: bool = False,
-              future: bool = True) -> Response:
+    def frame(
+        request: Request,
+        t: float = Query(...),
+        seq: int = Query(0, ge=0),
+        have_plan: int = Query(-2),
+        depth: bool = False,
+        future: bool = True,
+    ) -> Response:
         r = current(request)
         check_t(r, t)
         try:
@@ -754,22 +840,41 @@ def create_replay_app(
         out = {}
         for role in s.roles:
             i = s.index_at(role, t)
-            out[role] = {"index": i, "t": float(s.roles[role].times[i]) if i >= 0 else None, "topic": s.roles[role].topic}
+            out[role] = {
+                "index": i,
+                "t": float(s.roles[role].times[i]) if i >= 0 else None,
+                "topic": s.roles[role].topic,
+            }
         return {"t": t, "topics": out}
 
     @app.get("/api/replay/series")
-    def series(request: Request, format: str = Query("json", pattern="^(json|csv)$"), wait: float = Query(0.0, ge=0.0, le=30.0)) -> Response:
+    def series(
+        request: Request, format: str = Query("json", pattern="^(json|csv)$"), wait: float = Query(0.0, ge=0.0, le=30.0)
+    ) -> Response:
         r = current(request)
         s = r.session
         if format == "csv":
             name = Path(r.name).stem
-            return Response(s.series_csv(), media_type="text/csv", headers={"Content-Disposition": f'attachment; filename="{name}_series.csv"'})
+            return Response(
+                s.series_csv(),
+                media_type="text/csv",
+                headers={"Content-Disposition": f'attachment; filename="{name}_series.csv"'},
+            )
         if wait:
             s._series_done.wait(wait)
         if s.series is None:
-            return JSONResponse({"ready": s._series_done.is_set(), "progress": round(s.series_progress, 3), "error": s.series_error, "data": {}})
+            return JSONResponse(
+                {
+                    "ready": s._series_done.is_set(),
+                    "progress": round(s.series_progress, 3),
+                    "error": s.series_error,
+                    "data": {},
+                }
+            )
         data = {k: np.round(v, 5).tolist() for k, v in s.series.items() if k != "zacc_raw"}
-        return JSONResponse({"ready": True, "progress": 1.0, "seconds": s.series_seconds, "error": s.series_error, "data": data})
+        return JSONResponse(
+            {"ready": True, "progress": 1.0, "seconds": s.series_seconds, "error": s.series_error, "data": data}
+        )
 
     @app.get("/api/replay/models")
     def models_list() -> dict[str, Any]:
@@ -792,8 +897,13 @@ def create_replay_app(
             raise HTTPException(422, f"cannot predict at t = {body.t:.3f}: {type(exc).__name__}: {exc}") from None
 
     @app.get("/api/replay/clip")
-    def clip(request: Request, start: float = Query(...), end: float = Query(...), format: str = Query("gif", pattern="^(gif|mp4)$"),
-             fps: float = Query(10.0, gt=0, le=60)) -> Response:
+    def clip(
+        request: Request,
+        start: float = Query(...),
+        end: float = Query(...),
+        format: str = Query("gif", pattern="^(gif|mp4)$"),
+        fps: float = Query(10.0, gt=0, le=60),
+    ) -> Response:
         r = current(request)
         check_t(r, start, "start")
         check_t(r, end, "end")
@@ -802,8 +912,11 @@ def create_replay_app(
         # one export at a time; a short queue behind it; beyond that, come back later
         with clip_lock:
             if clip_waiting["n"] >= CLIP_QUEUE + 1:
-                raise HTTPException(503, f"{clip_waiting['n']} clip exports are running or waiting: try again when one is done",
-                                    headers={"Retry-After": "10"})
+                raise HTTPException(
+                    503,
+                    f"{clip_waiting['n']} clip exports are running or waiting: try again when one is done",
+                    headers={"Retry-After": "10"},
+                )
             clip_waiting["n"] += 1
         try:
             with clip_gate:
@@ -816,8 +929,11 @@ def create_replay_app(
             with clip_lock:
                 clip_waiting["n"] -= 1
         name = f"{Path(r.name).stem}_{start - r.session.start_time:.1f}-{end - r.session.start_time:.1f}.{format}"
-        return Response(data, media_type="image/gif" if format == "gif" else "video/mp4",
-                        headers={"Content-Disposition": f'attachment; filename="{name}"', "X-Frames": str(n)})
+        return Response(
+            data,
+            media_type="image/gif" if format == "gif" else "video/mp4",
+            headers={"Content-Disposition": f'attachment; filename="{name}"', "X-Frames": str(n)},
+        )
 
     return app
 
@@ -826,45 +942,73 @@ def create_replay_app(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner.cli_args import ArgumentParser, any_port, port
+    from cropnav.planner.cli_args import ArgumentParser, any_port, port
 
-    p = ArgumentParser(prog="cropnav replay", description="Open recorded logs (MCAP) in the dashboard's replay view. No bus: files only.")
+    p = ArgumentParser(
+        prog="cropnav replay",
+        description="Open recorded logs (MCAP) in the dashboard's replay view. No bus: files only.",
+    )
     p.add_argument("log", help="an episode file (.mcap) or a folder of them (searched 4 levels deep)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
-    p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)")
+    p.add_argument(
+        "--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port)"
+    )
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
     add_entrance_args(p)
-    p.add_argument("--model", action="append", default=[],
-                   help="a model file or training checkpoint 'predict here' may run, or a folder of them (repeatable)")
+    p.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        help="a model file or training checkpoint 'predict here' may run, or a folder of them (repeatable)",
+    )
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import usage_error
+    from cropnav.planner.cli_args import usage_error
 
     args = build_parser().parse_args(argv)
     target = Path(args.log)
     if not target.exists():
-        print(f"cropnav replay: {target}: no such file or folder")  # stdout too: tests/test_replay_logs.py reads it there
+        print(
+            f"cropnav replay: {target}: no such file or folder"
+        )  # stdout too: tests/test_replay_logs.py reads it there
         return usage_error("cropnav replay", f"{target}: no such file or folder")
     open_name = target.name if target.is_file() else None
     token, tls = entrance_from_args(args, "cropnav replay")
     if not is_loopback(args.host):
-        print(f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
-              + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"), flush=True)
+        print(
+            f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
+            + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"),
+            flush=True,
+        )
     hosts = allowed_hosts_for(args.host)
     try:
-        app = create_replay_app(target, models=args.model, viser_port=None if args.no_scene else args.viser_port,
-                                allowed_hosts=hosts, open_name=open_name, token=token, secure=bool(tls))
+        app = create_replay_app(
+            target,
+            models=args.model,
+            viser_port=None if args.no_scene else args.viser_port,
+            allowed_hosts=hosts,
+            open_name=open_name,
+            token=token,
+            secure=bool(tls),
+        )
     except LogError as exc:
         return usage_error("cropnav replay", str(exc))
-    return run_server(app, host=args.host, port=args.port, log_level=args.log_level, token=token,
-                      on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True), **tls)
+    return run_server(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        token=token,
+        on_started=lambda url: print(f"replay: {url}  (logs in {app.state.library.root})", flush=True),
+        **tls,
+    )
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav replay"))

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 from fastapi import WebSocket  # at module level: FastAPI resolves the bridge's annotations here
 
-from planner.geometry import matrix_to_quat
+from cropnav.planner.geometry import matrix_to_quat
+
 from .live import LiveState
 from .overlay import CHOSEN_RGB, GOAL_RGB, cost_colors
 
@@ -53,7 +54,9 @@ def _wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
     return (float(w), float(x), float(y), float(z))
 
 
-def depth_points(camera, depth: np.ndarray, rgb: np.ndarray | None, *, stride: int = CLOUD_STRIDE, max_range: float = 15.0):
+def depth_points(
+    camera, depth: np.ndarray, rgb: np.ndarray | None, *, stride: int = CLOUD_STRIDE, max_range: float = 15.0
+):
     """(N, 3) base_link points and (N, 3) uint8 colours from a depth image
     (every ``stride``-th pixel; zero depth and beyond ``max_range`` dropped)."""
     h, w = depth.shape
@@ -80,7 +83,14 @@ def depth_points(camera, depth: np.ndarray, rgb: np.ndarray | None, *, stride: i
 class Scene:
     """A viser server drawing :class:`LiveState` in 3D; updates at 4 Hz."""
 
-    def __init__(self, live: LiveState, *, port: int = 8081, host: str = "127.0.0.1", on_goal: Callable[[np.ndarray], None] | None = None):
+    def __init__(
+        self,
+        live: LiveState,
+        *,
+        port: int = 8081,
+        host: str = "127.0.0.1",
+        on_goal: Callable[[np.ndarray], None] | None = None,
+    ):
         import viser
 
         if host not in ("127.0.0.1", "localhost", "::1"):
@@ -114,7 +124,13 @@ class Scene:
         s.scene.add_grid("/grid", width=60.0, height=60.0, plane="xy", cell_size=1.0, section_size=5.0)
         s.scene.add_frame("/odom", axes_length=0.6, axes_radius=0.015)
         self.robot = s.scene.add_frame("/robot", axes_length=0.5, axes_radius=0.02)
-        s.scene.add_box("/robot/body", color=(60, 120, 200), dimensions=ROBOT_SIZE, position=(0.0, 0.0, ROBOT_SIZE[2] / 2 + 0.08), opacity=0.85)
+        s.scene.add_box(
+            "/robot/body",
+            color=(60, 120, 200),
+            dimensions=ROBOT_SIZE,
+            position=(0.0, 0.0, ROBOT_SIZE[2] / 2 + 0.08),
+            opacity=0.85,
+        )
         # The page has the controls; keep the view clear. Where the scene is
         # wider than 576 px viser floats its control panel and minimize()
         # collapses it (also for viewers that connect later: it is replayed).
@@ -148,7 +164,9 @@ class Scene:
             if self.follow.value:
                 for client_id, client in list(self.server.get_clients().items()):
                     try:
-                        self._offsets[client_id] = np.asarray(client.camera.position) - np.asarray(client.camera.look_at)
+                        self._offsets[client_id] = np.asarray(client.camera.position) - np.asarray(
+                            client.camera.look_at
+                        )
                     except Exception:  # noqa: BLE001
                         pass
 
@@ -251,8 +269,13 @@ class Scene:
             Tc = cam.T_base_camera
             fov = 2 * np.arctan2(cam.height / 2, cam.fy)
             scene.add_camera_frustum(
-                "/robot/camera", fov=float(fov), aspect=cam.width / cam.height, scale=0.25,
-                wxyz=_wxyz(Tc[:3, :3]), position=tuple(Tc[:3, 3].tolist()), color=(230, 230, 230),
+                "/robot/camera",
+                fov=float(fov),
+                aspect=cam.width / cam.height,
+                scale=0.25,
+                wxyz=_wxyz(Tc[:3, :3]),
+                position=tuple(Tc[:3, 3].tolist()),
+                color=(230, 230, 230),
             )
         with live.lock:
             path = np.asarray(live.path, dtype=np.float64) if len(live.path) >= 2 else None
@@ -283,7 +306,9 @@ class Scene:
             if depth is not None:
                 p_base, colors = depth_points(cam, depth, rgb)
                 p_odom = p_base @ R.T + t
-                scene.add_point_cloud("/cloud", p_odom.astype(np.float32), colors=colors, point_size=0.05, point_shape="square")
+                scene.add_point_cloud(
+                    "/cloud", p_odom.astype(np.float32), colors=colors, point_size=0.05, point_shape="square"
+                )
         if self._changed("plan", plan):
             # the plan's positions are in base_link when it was made: place them with the
             # pose at that time (odometry), so they stay on the ground as the car drives on
@@ -298,11 +323,15 @@ class Scene:
                 segs = np.stack([full[others, :-1], full[others, 1:]], axis=2).reshape(-1, 2, 3)
                 seg_colors = np.repeat(colors[others], H, axis=0)
                 seg_colors = np.repeat(seg_colors[:, None, :], 2, axis=1)
-                scene.add_line_segments("/plan/samples", segs.astype(np.float32), colors=seg_colors, thickness=1.5, thickness_units="screen")
+                scene.add_line_segments(
+                    "/plan/samples", segs.astype(np.float32), colors=seg_colors, thickness=1.5, thickness_units="screen"
+                )
             if 0 <= plan.chosen < K:
                 c = full[plan.chosen]
                 segs = np.stack([c[:-1], c[1:]], axis=1).astype(np.float32)
-                scene.add_line_segments("/plan/chosen", segs, colors=CHOSEN_RGB, thickness=5.0, thickness_units="screen")
+                scene.add_line_segments(
+                    "/plan/chosen", segs, colors=CHOSEN_RGB, thickness=5.0, thickness_units="screen"
+                )
         if status is not None and self._changed("status", status):
             if status.has_goal:
                 g = (status.goal.x, status.goal.y, status.goal.z)
@@ -319,9 +348,9 @@ class Scene:
 
 
 def _viser_build():
-    import viser
-
     from pathlib import Path
+
+    import viser
 
     return Path(viser.__file__).resolve().parent / "client" / "build"
 
@@ -365,9 +394,14 @@ def mount_scene_proxy(app: Any, get_scene: Callable[[], Scene | None], *, limits
             offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
             proto = next((p for p in offered if p.startswith("viser-v")), None)
             try:
-                upstream = await connect(f"ws://127.0.0.1:{scene.port}/", subprotocols=[proto] if proto else None,
-                                         additional_headers={SCENE_HEADER: scene.secret}, max_size=50 * 1024 * 1024,
-                                         compression=None, open_timeout=5)
+                upstream = await connect(
+                    f"ws://127.0.0.1:{scene.port}/",
+                    subprotocols=[proto] if proto else None,
+                    additional_headers={SCENE_HEADER: scene.secret},
+                    max_size=50 * 1024 * 1024,
+                    compression=None,
+                    open_timeout=5,
+                )
             except Exception as exc:  # noqa: BLE001
                 log.warning("the 3D scene did not answer: %s", exc)
                 await websocket.close(code=1011, reason="the 3D scene did not answer")

@@ -36,7 +36,12 @@ def _mobile_shots(browser, base: str, out: Path) -> None:
     top, a tapped goal waiting for its confirm), phone-teleop.png (a finger on
     the stick, the E-STOP beside it), tablet.png."""
     for name, (w, h) in (("phone", PHONE), ("tablet", TABLET)):
-        context = browser.new_context(viewport={"width": w, "height": h}, has_touch=True, is_mobile=True, device_scale_factor=2 if name == "phone" else 1)
+        context = browser.new_context(
+            viewport={"width": w, "height": h},
+            has_touch=True,
+            is_mobile=True,
+            device_scale_factor=2 if name == "phone" else 1,
+        )
         page = context.new_page()
         page.goto(base + "/")
         page.wait_for_function("window.__dash && __dash.frames > 3 && __dash.plan && __dash.status", timeout=15000)
@@ -55,14 +60,19 @@ def _mobile_shots(browser, base: str, out: Path) -> None:
             page.locator("#take").tap()
             page.wait_for_function("__dash.control.holder === __dash.client", timeout=5000)
             page.wait_for_timeout(300)
-            page.evaluate("window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom - innerHeight + 16)")  # the stick at the bottom, the HUD above
+            page.evaluate(
+                "window.scrollBy(0, document.getElementById('pad').getBoundingClientRect().bottom - innerHeight + 16)"
+            )  # the stick at the bottom, the HUD above
             page.wait_for_timeout(300)
             # a finger on the stick, forward and a little left (Playwright has only tap: the DevTools protocol's touches)
             box = page.locator("#pad").bounding_box()
             cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
             cdp = context.new_cdp_session(page)
-            for kind, (x, y) in (("touchStart", (cx, cy)), ("touchMove", (cx - 0.12 * box["width"], cy - 0.2 * box["height"])),
-                                 ("touchMove", (cx - 0.2 * box["width"], cy - 0.33 * box["height"]))):
+            for kind, (x, y) in (
+                ("touchStart", (cx, cy)),
+                ("touchMove", (cx - 0.12 * box["width"], cy - 0.2 * box["height"])),
+                ("touchMove", (cx - 0.2 * box["width"], cy - 0.33 * box["height"])),
+            ):
                 cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [{"x": x, "y": y, "id": 1}]})
                 page.wait_for_timeout(100)
             page.wait_for_timeout(1500)  # the car turns; the HUD shows its speed
@@ -109,8 +119,24 @@ def _sim_shots(args, out: Path) -> None:
     rec = tempfile.mkdtemp(prefix="cropnav-shots-sim-")
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
-    proc = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--listen", endpoint, "--record-dir", rec,
-                             "--model", "crop_lstm", "--samples", str(args.samples), "--log-level", "WARNING"], env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cropnav.robot_agent.agent_main",
+            "--listen",
+            endpoint,
+            "--record-dir",
+            rec,
+            "--model",
+            "crop_lstm",
+            "--samples",
+            str(args.samples),
+            "--log-level",
+            "WARNING",
+        ],
+        env=env,
+    )
     app = create_app(connect=endpoint, viser_port=0)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -166,16 +192,24 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
     from playwright.sync_api import sync_playwright
 
+    from cropnav.planner.cli_args import ArgumentParser, positive_int
+
     from .server import create_app
 
-    from planner.cli_args import ArgumentParser, positive_int
-
-    p = ArgumentParser(prog="python -m dashboard.screenshots", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="python -m cropnav.dashboard.screenshots", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="docs/screenshots", help="folder for the PNGs (default docs/screenshots)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--samples", type=positive_int, default=64, help="plan samples K (default 64)")
-    p.add_argument("--sim", action="store_true", help="also photograph the MuJoCo agent (robot_agent.agent_main) navigating with the shipped Crop-LSTM: sim-*.png")
-    p.add_argument("--only", choices=("desktop", "mobile"), help="only the desktop window's shots, or only the phone's and the tablet's (phone*.png, tablet.png)")
+    p.add_argument(
+        "--sim",
+        action="store_true",
+        help="also photograph the MuJoCo agent (robot_agent.agent_main) navigating with the shipped Crop-LSTM: sim-*.png",
+    )
+    p.add_argument(
+        "--only",
+        choices=("desktop", "mobile"),
+        help="only the desktop window's shots, or only the phone's and the tablet's (phone*.png, tablet.png)",
+    )
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -187,9 +221,25 @@ def main(argv: list[str] | None = None) -> int:
     import sys
     import tempfile
 
-    agent = subprocess.Popen([sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", endpoint,
-                              "--model", "bicycle", "--samples", str(args.samples), "--log-level", "WARNING",
-                              "--record-dir", tempfile.mkdtemp(prefix="cropnav-shots-")])
+    agent = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cropnav.robot_agent.agent_main",
+            "--driver",
+            "synthetic",
+            "--listen",
+            endpoint,
+            "--model",
+            "bicycle",
+            "--samples",
+            str(args.samples),
+            "--log-level",
+            "WARNING",
+            "--record-dir",
+            tempfile.mkdtemp(prefix="cropnav-shots-"),
+        ]
+    )
     app = create_app(connect=endpoint, viser_port=0)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -259,6 +309,6 @@ def _done(agent, app, http, H, out: Path) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
-    raise SystemExit(run_main(main, prog="python -m dashboard.screenshots"))
+    raise SystemExit(run_main(main, prog="python -m cropnav.dashboard.screenshots"))

@@ -27,7 +27,7 @@ import os
 import secrets
 import threading
 import time
-from collections import Counter
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ from fastapi import FastAPI, Header, HTTPException, Query, WebSocket, WebSocketD
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from robot_agent.wire import (
+from cropnav.robot_agent.wire import (
     DEFAULT_ENDPOINT,
     SERVICES,
     TOPICS,
@@ -74,7 +74,7 @@ __all__ = ["create_app", "main", "Control", "STATIC_DIR"]
 
 log = logging.getLogger(__name__)
 
-STATIC_DIR = Path(os.environ.get("CROPNAV_STATIC", Path(__file__).resolve().parent.parent / "static"))
+STATIC_DIR = Path(os.environ.get("CROPNAV_STATIC") or str(resources.files("cropnav.static")))  # package data
 RESET_TIMEOUT_S = 30.0  # building a new simulated world takes seconds
 CONTROL_LEASE_S = 5.0  # a holder with no page open keeps control this long after its last request
 AGENT_SILENT_S = 2.0  # no status for this long: control requests get 503
@@ -154,7 +154,9 @@ def _reply_response(reply: Reply, **extra: Any) -> JSONResponse:
     if reply.message.startswith("no reply from"):
         return JSONResponse({"ok": False, "detail": f"no reply from agent: {reply.message}"}, status_code=503)
     if reply.message.startswith("error from") and "timeout" in reply.message.lower():
-        return JSONResponse({"ok": False, "detail": f"the agent did not answer in time: {reply.message}"}, status_code=504)
+        return JSONResponse(
+            {"ok": False, "detail": f"the agent did not answer in time: {reply.message}"}, status_code=504
+        )
     return JSONResponse({"ok": False, "detail": reply.message or "refused by the agent"}, status_code=409)
 
 
@@ -213,7 +215,13 @@ def create_app(
                 await asyncio.to_thread(scene.close)
             await asyncio.to_thread(live.close)
 
-    app = FastAPI(title="cropnav dashboard", lifespan=lifespan, docs_url="/api/docs", redoc_url=None, openapi_url="/api/openapi.json")
+    app = FastAPI(
+        title="cropnav dashboard",
+        lifespan=lifespan,
+        docs_url="/api/docs",
+        redoc_url=None,
+        openapi_url="/api/openapi.json",
+    )
     if token is None and allowed_hosts and "*" in allowed_hosts:
         raise ValueError("answering any Host needs a token: without one a DNS-rebinding page could drive the robot")
     guard(app, allowed_hosts=allowed_hosts, require_client_id=True, token=token, secure=secure)
@@ -229,7 +237,6 @@ def create_app(
     app.state.robot = robot
     app.state.request_timeout = request_timeout
     app.state.cpu0 = (time.process_time(), time.monotonic())
-
 
     def live_of() -> LiveState:
         live = getattr(app.state, "live", None)
@@ -260,7 +267,9 @@ def create_app(
             wire["seq"] += 1
             seq = wire["seq"]
         control.last_publish = time.monotonic()
-        app.state.teleop_pub.put(teleop_message(seq=seq, client=wire_client, speed=speed, steering=steering, t=time.time()))
+        app.state.teleop_pub.put(
+            teleop_message(seq=seq, client=wire_client, speed=speed, steering=steering, t=time.time())
+        )
 
     def zero_teleop(client: str | None = None) -> None:
         with contextlib.suppress(Exception):
@@ -343,7 +352,12 @@ def create_app(
             "monotonic": time.monotonic(),
             "threads": threading.active_count(),
             "clients": [
-                {"client": s.client, "sent_frames": s.sent_frames, "dropped_frames": s.dropped_frames, "depth": s.want_depth}
+                {
+                    "client": s.client,
+                    "sent_frames": s.sent_frames,
+                    "dropped_frames": s.dropped_frames,
+                    "depth": s.want_depth,
+                }
                 for s in list(hub.slots)
             ],
         }
@@ -382,8 +396,14 @@ def create_app(
                 # the agent takes no teleop while latched: hold control to release it
                 cap = control.grant(client, teleop=False, keep_slots=mine)
                 broadcast_control()
-                return JSONResponse({"ok": True, "message": "control taken; the e-stop is latched: release it to drive",
-                                     "holder": client, "capability": cap})
+                return JSONResponse(
+                    {
+                        "ok": True,
+                        "message": "control taken; the e-stop is latched: release it to drive",
+                        "holder": client,
+                        "capability": cap,
+                    }
+                )
             reply = ask(SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
             if not reply.ok:
                 return _reply_response(reply, holder=control.holder)
@@ -411,7 +431,9 @@ def create_app(
         with seq_lock:
             last = control.seq
             if last is not None and body.seq <= last:
-                raise HTTPException(409, f"stale teleop command: seq {body.seq} after {last} (take control again to start afresh)")
+                raise HTTPException(
+                    409, f"stale teleop command: seq {body.seq} after {last} (take control again to start afresh)"
+                )
             control.seq = body.seq
         if not control.teleop:
             reply = await asyncio.to_thread(ask, SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
@@ -443,7 +465,11 @@ def create_app(
         try:
             if body.is_pixel:
                 p_odom, p_base, depth = live.pixel_to_goal(float(body.u), float(body.v))
-                source = {"pixel": [body.u, body.v], "depth": round(depth, 3), "base_link": [round(float(c), 3) for c in p_base]}
+                source = {
+                    "pixel": [body.u, body.v],
+                    "depth": round(depth, 3),
+                    "base_link": [round(float(c), 3) for c in p_base],
+                }
             else:
                 p = np.array([body.x, body.y, body.z if body.z is not None else 0.0], dtype=float)
                 p_odom = live.base_to_odom(p) if body.frame == "base_link" else p
@@ -473,7 +499,9 @@ def create_app(
     def reset(body: ResetBody, x_control: str | None = Cap) -> JSONResponse:
         require_holder(x_control, "reset the world")
         # a new world is built before the agent answers (seconds in the simulator)
-        reply = ask(SERVICES.RESET, reset_request(body.world_seed), timeout=max(app.state.request_timeout, RESET_TIMEOUT_S))
+        reply = ask(
+            SERVICES.RESET, reset_request(body.world_seed), timeout=max(app.state.request_timeout, RESET_TIMEOUT_S)
+        )
         if reply.ok:
             live = live_of()
             with live.lock:
@@ -661,16 +689,30 @@ def _scene_goal(app: FastAPI, p_odom: np.ndarray) -> None:
 
 
 def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> argparse.ArgumentParser:
-    from planner.cli_args import ArgumentParser, any_port, endpoint, port
+    from cropnav.planner.cli_args import ArgumentParser, any_port, endpoint, port
 
     p = ArgumentParser(prog=prog, description="Serve the browser dashboard; it talks to the agent over Zenoh.")
     if connect:
-        p.add_argument("--connect", action="append", type=endpoint, default=None,
-                       help=f"Zenoh endpoint of the agent (default {DEFAULT_ENDPOINT}); repeatable")
+        p.add_argument(
+            "--connect",
+            action="append",
+            type=endpoint,
+            default=None,
+            help=f"Zenoh endpoint of the agent (default {DEFAULT_ENDPOINT}); repeatable",
+        )
     p.add_argument("--robot", default="raicart", help="robot name, the first part of every key (default raicart)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; anything else exposes the robot's controls)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1; anything else exposes the robot's controls)",
+    )
     p.add_argument("--port", type=port, default=8080, help="HTTP port (default 8080)")
-    p.add_argument("--viser-port", type=any_port, default=8081, help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port; default 8081)")
+    p.add_argument(
+        "--viser-port",
+        type=any_port,
+        default=8081,
+        help="port of the 3D scene (viser, 127.0.0.1; 0 = any free port; default 8081)",
+    )
     p.add_argument("--no-scene", action="store_true", help="do not start the 3D scene")
     add_entrance_args(p)
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
@@ -680,8 +722,11 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
 def serve(args: argparse.Namespace, *, on_ready=None) -> int:
     token, tls = entrance_from_args(args, "cropnav dashboard")
     if not is_loopback(args.host):
-        print(f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
-              + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"), flush=True)
+        print(
+            f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
+            + ("" if tls else "; without --tls-cert/--tls-key it travels unencrypted"),
+            flush=True,
+        )
     hosts = allowed_hosts_for(args.host)
     app = create_app(
         connect=args.connect or [DEFAULT_ENDPOINT],
@@ -698,8 +743,16 @@ def serve(args: argparse.Namespace, *, on_ready=None) -> int:
         if on_ready is not None:
             on_ready(url)
 
-    return run_server(app, host=args.host, port=args.port, log_level=args.log_level, on_started=started,
-                      token=token, ws_max_size=1 << 20, **tls)
+    return run_server(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        on_started=started,
+        token=token,
+        ws_max_size=1 << 20,
+        **tls,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -707,6 +760,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav dashboard"))

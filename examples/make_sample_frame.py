@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.cli_args import ArgumentParser, finite_float, nonnegative_int, positive_float, run_main
+from cropnav.planner.cli_args import ArgumentParser, finite_float, nonnegative_int, positive_float, run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TICK = 0.1  # s, the agent's control period
@@ -29,12 +29,12 @@ def make_frame(*, world_seed: int, seconds: float, speed: float, steering: float
     """The npz fields (planner/samples/README.md lists them)."""
     # here, not at the top, so that --help and a bad argument answer at once; torch before any
     # MuJoCo renderer draws (importing it afterwards crashes the process)
-    import planner.models  # noqa: F401
-    from planner.geometry import camera_to_dict
-    from robot_agent.control import CommandShaper
-    from robot_agent.driver import CameraFrame, Command, VioPose
-    from robot_agent.navigation import goal_in_base
-    from robot_agent.sim import SimDriver
+    import cropnav.planner.models  # noqa: F401
+    from cropnav.planner.geometry import camera_to_dict
+    from cropnav.robot_agent.control import CommandShaper
+    from cropnav.robot_agent.driver import CameraFrame, Command, VioPose
+    from cropnav.robot_agent.navigation import goal_in_base
+    from cropnav.robot_agent.sim import SimDriver
 
     drv = SimDriver(world_seed=world_seed)
     try:

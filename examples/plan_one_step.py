@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-import planner  # lazy: torch loads with the first model
-from planner.cli_args import ArgumentParser, nonnegative_int, positive_int, run_main
+from cropnav import planner  # lazy: torch loads with the first model
+from cropnav.planner.cli_args import ArgumentParser, nonnegative_int, positive_int, run_main
 
 PROG = "plan_one_step.py"
 

@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.cli_args import ArgumentParser, nonnegative_int, positive_float, positive_int, run_main
+from cropnav.planner.cli_args import ArgumentParser, nonnegative_int, positive_float, positive_int, run_main
 
 if TYPE_CHECKING:
-    from robot_agent.control import CommandShaper
-    from robot_agent.sim import SimDriver
+    from cropnav.robot_agent.control import CommandShaper
+    from cropnav.robot_agent.sim import SimDriver
 
 PROG = "rollout_vs_model.py"
 TICK = 0.1  # s, the agent's control period
@@ -44,8 +44,8 @@ def command(text: str) -> tuple[float, float]:
 
 def drive(drv: SimDriver, shaper: CommandShaper, sequence: np.ndarray, *, step: float) -> np.ndarray:
     """Drive (H, 2) commands, each held ``step`` s; (H, 3) true positions in base_link at the start."""
-    from planner.geometry import quat_to_matrix
-    from robot_agent.driver import Command
+    from cropnav.planner.geometry import quat_to_matrix
+    from cropnav.robot_agent.driver import Command
 
     gt = drv.ground_truth()
     p0, R0 = gt.position, quat_to_matrix(gt.orientation)
@@ -81,11 +81,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # renderer draws (importing it afterwards crashes the process)
     import torch
 
-    import planner
-    import planner.models  # noqa: F401
-    from robot_agent.control import CommandShaper
-    from robot_agent.driver import CameraFrame, Command, VioPose
-    from robot_agent.sim import SimDriver
+    import cropnav.planner.models  # noqa: F401
+    from cropnav import planner
+    from cropnav.robot_agent.control import CommandShaper
+    from cropnav.robot_agent.driver import CameraFrame, Command, VioPose
+    from cropnav.robot_agent.sim import SimDriver
 
     torch.set_num_threads(args.threads)
     model = planner.load_model(args.model)

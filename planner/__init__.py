@@ -22,44 +22,44 @@ import importlib
 
 _EXPORTS = {
     # the public API
-    "Frame": "planner._api",
-    "Plan": "planner._api",
-    "RobotState": "planner._api",
-    "Trajectories": "planner._api",
-    "load_frame": "planner._api",
-    "load_model": "planner._api",  # by name or path (planner.models.load_model: a path)
-    "model_names": "planner._api",
-    "plan": "planner._api",
-    "predict": "planner._api",
+    "Frame": "cropnav.planner._api",
+    "Plan": "cropnav.planner._api",
+    "RobotState": "cropnav.planner._api",
+    "Trajectories": "cropnav.planner._api",
+    "load_frame": "cropnav.planner._api",
+    "load_model": "cropnav.planner._api",  # by name or path (planner.models.load_model: a path)
+    "model_names": "cropnav.planner._api",
+    "plan": "cropnav.planner._api",
+    "predict": "cropnav.planner._api",
     # what the API's arguments are made of
-    "CameraModel": "planner.geometry",
-    "COST_NAMES": "planner.cost",
-    "CostWeights": "planner.cost",
-    "SamplerConfig": "planner.sampler",
-    "make_sampler": "planner.sampler",
+    "CameraModel": "cropnav.planner.geometry",
+    "COST_NAMES": "cropnav.planner.cost",
+    "CostWeights": "cropnav.planner.cost",
+    "SamplerConfig": "cropnav.planner.sampler",
+    "make_sampler": "cropnav.planner.sampler",
     # labelling (numpy only)
-    "EpisodeStreams": "planner.labels",
-    "LabelConfig": "planner.labels",
-    "Samples": "planner.labels",
-    "STATE_NAMES": "planner.labels",
-    "make_samples": "planner.labels",
-    "make_state": "planner.labels",
+    "EpisodeStreams": "cropnav.planner.labels",
+    "LabelConfig": "cropnav.planner.labels",
+    "Samples": "cropnav.planner.labels",
+    "STATE_NAMES": "cropnav.planner.labels",
+    "make_samples": "cropnav.planner.labels",
+    "make_state": "cropnav.planner.labels",
     # data sets
-    "Normalization": "planner.data",
-    "ShardWriter": "planner.data",
-    "ShardDataset": "planner.data",
-    "split_indices": "planner.data",
-    "resize_rgbd": "planner.data",
-    "rgbd_to_tensor": "planner.data",
+    "Normalization": "cropnav.planner.data",
+    "ShardWriter": "cropnav.planner.data",
+    "ShardDataset": "cropnav.planner.data",
+    "split_indices": "cropnav.planner.data",
+    "resize_rgbd": "cropnav.planner.data",
+    "rgbd_to_tensor": "cropnav.planner.data",
     # models
-    "MODELS": "planner.models",
-    "Prediction": "planner.models",
-    "build_model": "planner.models",
-    "save_model": "planner.models",
+    "MODELS": "cropnav.planner.models",
+    "Prediction": "cropnav.planner.models",
+    "build_model": "cropnav.planner.models",
+    "save_model": "cropnav.planner.models",
     # training
     # (planner.train.train is not re-exported: the name is the submodule's)
-    "TrainConfig": "planner.train",
-    "evaluate": "planner.train",
+    "TrainConfig": "cropnav.planner.train",
+    "evaluate": "cropnav.planner.train",
 }
 
 __all__ = sorted(_EXPORTS)

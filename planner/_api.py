@@ -28,7 +28,6 @@ import dataclasses
 import json
 import os
 from collections.abc import Mapping
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +35,13 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-from planner.cli_args import one_line
-from planner.cost import COST_NAMES, CostWeights
-from planner.geometry import CameraModel, camera_from_dict
-from planner.labels import STATE_NAMES, make_state
-from planner.planning import plan_step, torch_threads
-from planner.sampler import MPPI, RandomShooting, SamplerConfig, make_sampler
+from .cli_args import one_line
+from .cost import COST_NAMES, CostWeights
+from .geometry import CameraModel, camera_from_dict
+from .labels import STATE_NAMES, make_state
+from .planning import plan_step, torch_threads
+from .sampler import MPPI, RandomShooting, SamplerConfig, make_sampler
+from .shipped import samples_dir, weights_dir
 
 __all__ = ["RobotState", "Frame", "Trajectories", "Plan", "model_names", "load_model", "load_frame", "plan", "predict"]
 
@@ -172,14 +172,9 @@ class Plan:
 # --- models -------------------------------------------------------------------------------------
 
 
-def _weights_dir():
-    # importlib.resources, not path arithmetic: the weights are package data (also in a wheel)
-    return resources.files("planner").joinpath("weights")
-
-
 def model_names() -> tuple[str, ...]:
     """Names :func:`load_model` takes besides paths: the shipped weights' files and ``bicycle``."""
-    shipped = sorted(p.name[:-3] for p in _weights_dir().iterdir() if p.name.endswith(".pt"))
+    shipped = sorted(p.name[:-3] for p in weights_dir().iterdir() if p.name.endswith(".pt"))
     return (*shipped, BICYCLE)
 
 
@@ -198,7 +193,7 @@ def load_model(name_or_path: str | os.PathLike, *, device: str | torch.device = 
         raise ValueError(f"unknown device {device!r} ({one_line(exc)})") from None
     spec = os.fspath(name_or_path)
     if spec == BICYCLE:
-        from planner.bicycle import KinematicBicycle
+        from .bicycle import KinematicBicycle
 
         return KinematicBicycle().eval().to(dev)
     path = Path(spec)
@@ -206,7 +201,7 @@ def load_model(name_or_path: str | os.PathLike, *, device: str | torch.device = 
     if not (path.suffix == ".pt" or path.exists() or os.sep in spec or "/" in spec):
         names = model_names()
         if spec not in names:
-            from planner.models import MODELS
+            from .models import MODELS
 
             hint = (
                 f"no shipped weights for {spec!r}: train it (cropnav train --model {spec}) and pass the file"
@@ -214,15 +209,14 @@ def load_model(name_or_path: str | os.PathLike, *, device: str | torch.device = 
                 else f"unknown model {spec!r}"
             )
             raise ValueError(f"{hint}; names: {', '.join(names)} (or a .pt path)")
-        with resources.as_file(_weights_dir().joinpath(f"{spec}.pt")) as p:
-            return _load_file(p, dev)
+        return _load_file(weights_dir() / f"{spec}.pt", dev)
     if not path.is_file():
         raise FileNotFoundError(f"no model file {path} (train one with `cropnav train`, or pass a path)")
     return _load_file(path, dev)
 
 
 def _load_file(path: Path, device: torch.device) -> Any:
-    from planner.models import load_model as load_file
+    from .models import load_model as load_file
 
     try:
         return load_file(path, map_location=device)
@@ -238,8 +232,7 @@ def load_frame(path: str | os.PathLike | None = None) -> Frame:
     shipped one (``planner/samples/frame.npz``: world 1000, 2 s into a straight drive, a goal 15 m
     along the path; planner/samples/README.md)."""
     if path is None:
-        with resources.as_file(resources.files("planner").joinpath("samples", "frame.npz")) as p:
-            return _read_frame(p)
+        return _read_frame(samples_dir() / "frame.npz")
     return _read_frame(Path(path))
 
 

@@ -20,33 +20,49 @@ and K, ``bicycle`` among the models allowed. Weights are random unless
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from planner.bicycle import KinematicBicycle
-from planner.geometry import CameraModel, mount_transform
-from planner.models import MODELS, DynamicsModel, build_model, load_model
-from planner.planning import SampleBudget, plan_step, torch_threads
-from planner.sampler import SamplerConfig, make_sampler
+from .bicycle import KinematicBicycle
+from .geometry import CameraModel, mount_transform
+from .models import MODELS, DynamicsModel, build_model, load_model
+from .planning import SampleBudget, plan_step, torch_threads
+from .sampler import SamplerConfig, make_sampler
 
-__all__ = ["time_plan", "time_plan_step", "time_parts", "time_train_step", "time_budget", "busy_loops", "main",
-           "default_camera"]
+__all__ = [
+    "time_plan",
+    "time_plan_step",
+    "time_parts",
+    "time_train_step",
+    "time_budget",
+    "busy_loops",
+    "main",
+    "default_camera",
+]
 
 
 def default_camera() -> CameraModel:
     """A Zed2-like 336x188 camera on the robot, for timing when no model file is given."""
     fx = 336 / 2 / np.tan(np.radians(45))
-    return CameraModel(width=336, height=188, fx=fx, fy=fx, cx=167.5, cy=93.5,
-                       T_base_camera=mount_transform(xyz=(0.25, 0.0, 0.45), rpy=(0.0, np.radians(12), 0.0)))
+    return CameraModel(
+        width=336,
+        height=188,
+        fx=fx,
+        fy=fx,
+        cx=167.5,
+        cy=93.5,
+        T_base_camera=mount_transform(xyz=(0.25, 0.0, 0.45), rpy=(0.0, np.radians(12), 0.0)),
+    )
 
 
 def _timed(fn, *, repeats: int, slow: float) -> tuple[float, float]:
@@ -87,8 +103,9 @@ def _max_diff(a, b) -> float:
 
 
 @torch.inference_mode()
-def time_plan(model, *, ks: Sequence[int], horizon: int = 10, repeats: int = 3, slow: float = 3.0,
-              reference: bool = True) -> list[dict]:
+def time_plan(
+    model, *, ks: Sequence[int], horizon: int = 10, repeats: int = 3, slow: float = 3.0, reference: bool = True
+) -> list[dict]:
     """For each K: encode (B = 1) and the planner's rollout (``plan_ms``, ``plan_min_ms``); with
     ``reference``, also the reference rollout timed alternately (``ref_*``) and the largest
     difference of their predictions."""
@@ -98,27 +115,37 @@ def time_plan(model, *, ks: Sequence[int], horizon: int = 10, repeats: int = 3, 
     image = torch.randn(1, 4, c.image_height, c.image_width, generator=g)
     state = torch.zeros(1, c.state_dim)
     two = reference and has_fast_path(model)
+
     def encode_1():  # as plan_step runs it
         with torch_threads(1):
             return model.encode(image, state)
 
-    fns = [encode_1] + ([lambda: model.encode(image, state)] if two else [])
+    fns: list[Callable[[], Any]] = [encode_1] + ([lambda: model.encode(image, state)] if two else [])
     res = _timed_pair(fns, repeats=repeats, slow=slow)
     (t_enc, t_enc_min), (t_enc_ref, t_enc_ref_min) = res[0], res[-1]
     enc = model.encode(image, state)
     rows = []
     for k in ks:
         actions = torch.rand(k, horizon, 2, generator=g) * torch.tensor([2.0, 0.8]) - torch.tensor([0.0, 0.4])
-        fns = [lambda a=actions: model.plan_rollout(enc, a)]
+        fns = [functools.partial(model.plan_rollout, enc, actions)]
         if two:
-            fns.append(lambda a=actions: model.rollout(enc, a))
+            fns.append(functools.partial(model.rollout, enc, actions))
         res = _timed_pair(fns, repeats=repeats, slow=slow)
         (t_roll, t_roll_min), (t_ref, t_ref_min) = res[0], res[-1]
-        row = {"model": model.name, "K": int(k), "encode_ms": t_enc * 1e3, "rollout_ms": t_roll * 1e3,
-               "plan_ms": (t_enc + t_roll) * 1e3, "plan_min_ms": (t_enc_min + t_roll_min) * 1e3,
-               "ref_encode_ms": t_enc_ref * 1e3, "ref_rollout_ms": t_ref * 1e3,
-               "ref_plan_ms": (t_enc_ref + t_ref) * 1e3, "ref_plan_min_ms": (t_enc_ref_min + t_ref_min) * 1e3,
-               "speedup": (t_enc_ref + t_ref) / (t_enc + t_roll), "max_abs_diff": 0.0}
+        row = {
+            "model": model.name,
+            "K": int(k),
+            "encode_ms": t_enc * 1e3,
+            "rollout_ms": t_roll * 1e3,
+            "plan_ms": (t_enc + t_roll) * 1e3,
+            "plan_min_ms": (t_enc_min + t_roll_min) * 1e3,
+            "ref_encode_ms": t_enc_ref * 1e3,
+            "ref_rollout_ms": t_ref * 1e3,
+            "ref_plan_ms": (t_enc_ref + t_ref) * 1e3,
+            "ref_plan_min_ms": (t_enc_ref_min + t_ref_min) * 1e3,
+            "speedup": (t_enc_ref + t_ref) / (t_enc + t_roll),
+            "max_abs_diff": 0.0,
+        }
         if two:
             row["max_abs_diff"] = _max_diff(model.rollout(enc, actions), model.plan_rollout(enc, actions))
         rows.append(row)
@@ -133,8 +160,8 @@ def time_parts(model, *, k: int = 1024, repeats: int = 20) -> list[dict]:
     """One Crop-LSTM step's parts at K = ``k``, the reference's way and planner.models.fast's, timed
     alternately (ms per step; a rollout is H steps), and the whole rollout on OpenMP threads
     (``fast.crop_lstm_rollout`` as is) against split_rollout's threads over the samples."""
-    from planner.geometry import so3_exp_torch
-    from planner.models import fast
+    from .geometry import so3_exp_torch
+    from .models import fast
 
     model.eval()
     c = model.config
@@ -151,8 +178,8 @@ def time_parts(model, *, k: int = 1024, repeats: int = 20) -> list[dict]:
     crop = fast.FeatureCrop(model, enc["fmap"][0])
     out = torch.empty(ec, k)
     w_ih, w_hh, b = fast.lstm_weights(model.cell_pos)
-    parts = [(w_ih[:, :ea + ec], w_hh, b), fast.lstm_weights(model.cell_bump)[:2] + (b,)]
-    parts[1] = (parts[1][0][:, :ea + ec], parts[1][1], b)
+    parts = [(w_ih[:, : ea + ec], w_hh, b), fast.lstm_weights(model.cell_bump)[:2] + (b,)]
+    parts[1] = (parts[1][0][:, : ea + ec], parts[1][1], b)
     cells = fast.LSTMCells(parts, k, 1)
     cells.x.normal_(generator=g).mul_(0.5)
     cells.x[:, hid + ea + ec] = 1.0
@@ -174,26 +201,50 @@ def time_parts(model, *, k: int = 1024, repeats: int = 20) -> list[dict]:
 
     x_ref = torch.cat([a, model.crop(enc, P, R)[0], s], dim=-1)
     cases = [
-        ("crop: roi_align + crop_fc -> tent weights x folded table", lambda: model.crop(enc, P, R),
-         lambda: crop(P, R, out=out)),
-        ("two LSTM cells: nn.LSTMCell x2 on [a, crop, s] -> one sigmoid, shared buffer",
-         lambda: (model.cell_pos(x_ref, (h, cs)), model.cell_bump(x_ref, (h, cs))), lambda: cells.step(0, c_fm)),
+        (
+            "crop: roi_align + crop_fc -> tent weights x folded table",
+            lambda: model.crop(enc, P, R),
+            lambda: crop(P, R, out=out),
+        ),
+        (
+            "two LSTM cells: nn.LSTMCell x2 on [a, crop, s] -> one sigmoid, shared buffer",
+            lambda: (model.cell_pos(x_ref, (h, cs)), model.cell_bump(x_ref, (h, cs))),
+            lambda: cells.step(0, c_fm),
+        ),
         ("heads: three MLPs + denormalise -> stacked, folded", ref_heads, fast_heads),
         ("one step, all of the above", ref_cells, lambda: (crop(P, R, out=out), cells.step(0, c_fm), fast_heads())),
     ]
     rows = []
     for label, ref, new in cases:
         (t_new, t_new_min), (t_ref, t_ref_min) = _timed_pair([new, ref], repeats=repeats, slow=5.0)
-        rows.append({"part": label, "ref_ms": t_ref * 1e3, "ref_min_ms": t_ref_min * 1e3,
-                     "fast_ms": t_new * 1e3, "fast_min_ms": t_new_min * 1e3})
+        rows.append(
+            {
+                "part": label,
+                "ref_ms": t_ref * 1e3,
+                "ref_min_ms": t_ref_min * 1e3,
+                "fast_ms": t_new * 1e3,
+                "fast_min_ms": t_new_min * 1e3,
+            }
+        )
     threads = torch.get_num_threads()
     if threads > 1:
         (t_split, t_split_min), (t_omp, t_omp_min) = _timed_pair(
-            [lambda: fast.split_rollout(fast.crop_lstm_rollout, model, enc, actions),
-             lambda: fast.crop_lstm_rollout(model, enc, actions)], repeats=max(3, repeats // 4), slow=5.0)
-        rows.append({"part": f"whole rollout: {threads} OpenMP threads per operation -> threads over the samples",
-                     "ref_ms": t_omp * 1e3, "ref_min_ms": t_omp_min * 1e3, "fast_ms": t_split * 1e3,
-                     "fast_min_ms": t_split_min * 1e3})
+            [
+                lambda: fast.split_rollout(fast.crop_lstm_rollout, model, enc, actions),
+                lambda: fast.crop_lstm_rollout(model, enc, actions),
+            ],
+            repeats=max(3, repeats // 4),
+            slow=5.0,
+        )
+        rows.append(
+            {
+                "part": f"whole rollout: {threads} OpenMP threads per operation -> threads over the samples",
+                "ref_ms": t_omp * 1e3,
+                "ref_min_ms": t_omp_min * 1e3,
+                "fast_ms": t_split * 1e3,
+                "fast_min_ms": t_split_min * 1e3,
+            }
+        )
     return rows
 
 
@@ -227,8 +278,9 @@ class busy_loops:
 
 
 @torch.inference_mode()
-def time_budget(model, *, budget: float, max_samples: int = 1024, plans: int = 12, horizon: int = 10,
-                min_samples: int = 64) -> dict:
+def time_budget(
+    model, *, budget: float, max_samples: int = 1024, plans: int = 12, horizon: int = 10, min_samples: int = 64
+) -> dict:
     """Whole plan steps (planner.planning.plan_step, MPPI) with a :class:`SampleBudget`, after
     ``plans`` at a fixed K = ``max_samples`` on the reference rollout (the planner before
     planner.models.fast: encode and rollout on every thread) and as many on the planner's path."""
@@ -244,7 +296,10 @@ def time_budget(model, *, budget: float, max_samples: int = 1024, plans: int = 1
         def __init__(self, m):
             self.encode, self.rollout = m.encode, m.rollout
 
-    fixed, fixed_fast, ks, lat = [], [], [], []
+    fixed: list[float] = []
+    fixed_fast: list[float] = []
+    ks: list[int] = []
+    lat: list[float] = []
     for m, times in ((_Reference(model), fixed), (model, fixed_fast)):
         smp = make_sampler("mppi", cfg)
         for i in range(plans + 1):
@@ -258,12 +313,22 @@ def time_budget(model, *, budget: float, max_samples: int = 1024, plans: int = 1
         out = plan_step(model, image=image, state=state, goal=goal, sampler=smp, budget=b)
         ks.append(out.num_samples)
         lat.append(out.latency)
-    return {"model": model.name, "budget_ms": budget * 1e3, "fixed_K": int(max_samples),
-            "fixed_median_ms": statistics.median(fixed) * 1e3, "fixed_max_ms": max(fixed) * 1e3,
-            "fixed_fast_median_ms": statistics.median(fixed_fast) * 1e3, "fixed_fast_max_ms": max(fixed_fast) * 1e3,
-            "K_median": statistics.median(ks), "K_min": min(ks), "K_max": max(ks),
-            "median_ms": statistics.median(lat) * 1e3, "max_ms": max(lat) * 1e3,
-            "over_budget": sum(t > budget for t in lat), "plans": len(lat)}
+    return {
+        "model": model.name,
+        "budget_ms": budget * 1e3,
+        "fixed_K": int(max_samples),
+        "fixed_median_ms": statistics.median(fixed) * 1e3,
+        "fixed_max_ms": max(fixed) * 1e3,
+        "fixed_fast_median_ms": statistics.median(fixed_fast) * 1e3,
+        "fixed_fast_max_ms": max(fixed_fast) * 1e3,
+        "K_median": statistics.median(ks),
+        "K_min": min(ks),
+        "K_max": max(ks),
+        "median_ms": statistics.median(lat) * 1e3,
+        "max_ms": max(lat) * 1e3,
+        "over_budget": sum(t > budget for t in lat),
+        "plans": len(lat),
+    }
 
 
 def _load() -> str:
@@ -295,12 +360,20 @@ def time_train_step(model, *, batch: int, horizon: int = 10, repeats: int = 3) -
     return _timed(step, repeats=repeats, slow=30.0)[0]
 
 
-def time_plan_step(model: Any, *, ks: Sequence[int], horizon: int = 10, repeats: int = 5,
-                   sampler: str = "mppi", image: torch.Tensor | None = None) -> list[dict]:
+def time_plan_step(
+    model: Any,
+    *,
+    ks: Sequence[int],
+    horizon: int = 10,
+    repeats: int = 5,
+    sampler: str = "mppi",
+    image: torch.Tensor | None = None,
+) -> list[dict]:
     """Median and min seconds of :func:`planner.planning.plan_step` (after a warm-up) for each K."""
     rows = []
     c = getattr(model, "config", None)
     if image is None and getattr(model, "needs_image", True):
+        assert c is not None, "a model that needs an image has a config with its size"
         image = torch.randn(1, 4, c.image_height, c.image_width, generator=torch.Generator().manual_seed(0))
     state = np.zeros(8, np.float32)
     state[0] = 1.0
@@ -311,51 +384,89 @@ def time_plan_step(model: Any, *, ks: Sequence[int], horizon: int = 10, repeats:
         outs = [plan_step(model, image=image, state=state, goal=goal, sampler=smp) for _ in range(repeats)]
         lat = [o.latency for o in outs]
         parts = {key: statistics.median(o.timings[key] for o in outs) for key in outs[0].timings}
-        rows.append({"K": int(k), "median_ms": statistics.median(lat) * 1e3, "min_ms": min(lat) * 1e3,
-                     **{f"{key}_ms": v * 1e3 for key, v in parts.items()}})
+        rows.append(
+            {
+                "K": int(k),
+                "median_ms": statistics.median(lat) * 1e3,
+                "min_ms": min(lat) * 1e3,
+                **{f"{key}_ms": v * 1e3 for key, v in parts.items()},
+            }
+        )
     return rows
 
 
 def _main_step(args, models) -> int:
     print(f"{torch.get_num_threads()} threads, H={args.horizon}, sampler {args.sampler}")
-    print(f"{'model':28s} {'K':>6s} {'median ms':>10s} {'min ms':>8s} {'sample':>7s} {'encode':>7s} "
-          f"{'rollout':>8s} {'cost':>6s}")
-    results = {"steps": []}
+    print(
+        f"{'model':28s} {'K':>6s} {'median ms':>10s} {'min ms':>8s} {'sample':>7s} {'encode':>7s} "
+        f"{'rollout':>8s} {'cost':>6s}"
+    )
+    results: dict[str, Any] = {"steps": []}
     for label, model in models:
         model.eval()
         for r in time_plan_step(model, ks=args.ks, horizon=args.horizon, repeats=args.repeats, sampler=args.sampler):
             results["steps"].append({"model": label, **r})
-            print(f"{label[-28:]:28s} {r['K']:6d} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['sample_ms']:7.1f} "
-                  f"{r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} {r['cost_ms']:6.1f}", flush=True)
+            print(
+                f"{label[-28:]:28s} {r['K']:6d} {r['median_ms']:10.1f} {r['min_ms']:8.1f} {r['sample_ms']:7.1f} "
+                f"{r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} {r['cost_ms']:6.1f}",
+                flush=True,
+            )
     _write(args.json, results)
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cropnav bench plan", description=__doc__.split("\n\n")[0])
-    p.add_argument("--models", nargs="+", default=list(MODELS), choices=[*MODELS, "bicycle"],
-                   help="models to time (bicycle: the kinematic bicycle, with --step only)")
+    p.add_argument(
+        "--models",
+        nargs="+",
+        default=list(MODELS),
+        choices=[*MODELS, "bicycle"],
+        help="models to time (bicycle: the kinematic bicycle, with --step only)",
+    )
     p.add_argument("--weights", nargs="*", default=[], help="model files to time instead of fresh models")
     p.add_argument("--ks", type=int, nargs="+", default=[256, 1024, 4096])
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0 = leave torch's default)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config fields for fresh models, e.g. image_width=168 image_height=94")
-    p.add_argument("--raw-channels", action="store_true",
-                   help="also time Crop-LSTM without the 1x1 channel reduction (576 channels)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config fields for fresh models, e.g. image_width=168 image_height=94",
+    )
+    p.add_argument(
+        "--raw-channels",
+        action="store_true",
+        help="also time Crop-LSTM without the 1x1 channel reduction (576 channels)",
+    )
     p.add_argument("--train-batch", type=int, default=0, help="also time one training step at this batch size")
-    p.add_argument("--budget", type=float, nargs="?", const=0.15, default=None, metavar="SECONDS",
-                   help="anytime planning instead: K achieved within this budget per plan (default 0.15 s, "
-                        "the agent's 0.3 of its 0.5 s period) under --busy busy-loop processes, at most the "
-                        "largest --ks")
+    p.add_argument(
+        "--budget",
+        type=float,
+        nargs="?",
+        const=0.15,
+        default=None,
+        metavar="SECONDS",
+        help="anytime planning instead: K achieved within this budget per plan (default 0.15 s, "
+        "the agent's 0.3 of its 0.5 s period) under --busy busy-loop processes, at most the "
+        "largest --ks",
+    )
     p.add_argument("--busy", type=int, nargs="+", default=[0, 1, 2], help="busy-loop processes beside --budget")
     p.add_argument("--plans", type=int, default=12, help="plans per case with --budget")
-    p.add_argument("--parts", action="store_true",
-                   help="also time each part of a Crop-LSTM step, the reference's way beside planner.models.fast's")
-    p.add_argument("--step", action="store_true",
-                   help="time whole plan steps instead (sample, encode, rollout, cost, argmin, update) per model and K")
+    p.add_argument(
+        "--parts",
+        action="store_true",
+        help="also time each part of a Crop-LSTM step, the reference's way beside planner.models.fast's",
+    )
+    p.add_argument(
+        "--step",
+        action="store_true",
+        help="time whole plan steps instead (sample, encode, rollout, cost, argmin, update) per model and K",
+    )
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="the sampler of --step")
     p.add_argument("--json", default=None, help="write the results here too")
     args = p.parse_args(argv)
@@ -369,7 +480,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides[k] = json.loads(v)
     device = torch.device(args.device)
 
-    models = []
+    models: list[tuple[str, Any]] = []
     if args.weights:
         models = [(os.path.basename(w), load_model(w, map_location=device)) for w in args.weights]
     else:
@@ -381,33 +492,46 @@ def main(argv: Sequence[str] | None = None) -> int:
             models.append((name, build_model(name, camera=default_camera(), **overrides).to(device)))
         if args.raw_channels and "crop_lstm" in args.models:
             torch.manual_seed(0)
-            models.append(("crop_lstm[576ch]", build_model("crop_lstm", camera=default_camera(),
-                                                           **{**overrides, "crop_channels": 576}).to(device)))
+            models.append(
+                (
+                    "crop_lstm[576ch]",
+                    build_model("crop_lstm", camera=default_camera(), **{**overrides, "crop_channels": 576}).to(device),
+                )
+            )
 
     if args.step:
         return _main_step(args, models)
     cfg = models[0][1].config
-    print(f"device {device}, {torch.get_num_threads()} threads, input {cfg.image_width}x{cfg.image_height}, "
-          f"H={args.horizon}, load average {_load()}")
-    results = {"plans": [], "train_steps": [], "budget": []}
+    print(
+        f"device {device}, {torch.get_num_threads()} threads, input {cfg.image_width}x{cfg.image_height}, "
+        f"H={args.horizon}, load average {_load()}"
+    )
+    results: dict[str, Any] = {"plans": [], "train_steps": [], "budget": []}
     if args.budget is not None:
         return _main_budget(args, models, results)
-    print("planner: encode on one thread + plan_rollout (planner.models.fast where the model has it), as "
-          "plan_step runs them; reference (ref): encode + rollout on all threads, the path before; "
-          "timed alternately; median ms (min)")
-    print(f"{'model':22s} {'K':>5s} {'encode':>7s} {'rollout':>8s} {'plan':>15s} {'ref encode':>10s} "
-          f"{'ref rollout':>11s} {'ref plan':>15s} {'ref/plan':>8s} {'max diff':>8s}")
+    print(
+        "planner: encode on one thread + plan_rollout (planner.models.fast where the model has it), as "
+        "plan_step runs them; reference (ref): encode + rollout on all threads, the path before; "
+        "timed alternately; median ms (min)"
+    )
+    print(
+        f"{'model':22s} {'K':>5s} {'encode':>7s} {'rollout':>8s} {'plan':>15s} {'ref encode':>10s} "
+        f"{'ref rollout':>11s} {'ref plan':>15s} {'ref/plan':>8s} {'max diff':>8s}"
+    )
     plan = {}
     for label, m in models:
         for r in time_plan(m, ks=args.ks, horizon=args.horizon, repeats=args.repeats):
             r["model"] = label
             results["plans"].append(r)
             plan[(m.name, r["K"])] = r["plan_ms"]
-            print(f"{label:22s} {r['K']:5d} {r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} "
-                  f"{r['plan_ms']:8.1f} ({r['plan_min_ms']:5.1f}) {r['ref_encode_ms']:10.1f} "
-                  f"{r['ref_rollout_ms']:11.1f} "
-                  f"{r['ref_plan_ms']:8.1f} ({r['ref_plan_min_ms']:5.1f}) {r['speedup']:7.2f}x "
-                  f"{r['max_abs_diff']:8.1e}", flush=True)
+            print(
+                f"{label:22s} {r['K']:5d} {r['encode_ms']:7.1f} {r['rollout_ms']:8.1f} "
+                f"{r['plan_ms']:8.1f} ({r['plan_min_ms']:5.1f}) {r['ref_encode_ms']:10.1f} "
+                f"{r['ref_rollout_ms']:11.1f} "
+                f"{r['ref_plan_ms']:8.1f} ({r['ref_plan_min_ms']:5.1f}) {r['speedup']:7.2f}x "
+                f"{r['max_abs_diff']:8.1e}",
+                flush=True,
+            )
     print(f"load average {_load()}")
     if args.parts:
         for label, m in models:
@@ -417,8 +541,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"\n{label}, K = {k}, one step (a rollout is H of them), reference -> fast, median ms (min):")
             for r in time_parts(m, k=k):
                 results.setdefault("parts", []).append({"model": label, "K": k, **r})
-                print(f"  {r['part']:84s} {r['ref_ms']:7.2f} ({r['ref_min_ms']:6.2f}) -> "
-                      f"{r['fast_ms']:7.2f} ({r['fast_min_ms']:6.2f})  {r['ref_ms'] / r['fast_ms']:5.2f}x", flush=True)
+                print(
+                    f"  {r['part']:84s} {r['ref_ms']:7.2f} ({r['ref_min_ms']:6.2f}) -> "
+                    f"{r['fast_ms']:7.2f} ({r['fast_min_ms']:6.2f})  {r['ref_ms'] / r['fast_ms']:5.2f}x",
+                    flush=True,
+                )
         print(f"load average {_load()}")
     if ("crop_image", args.ks[0]) in plan and ("crop_lstm", args.ks[0]) in plan:
         print("\nimage-domain / feature-map cropping, median plan time (paper: 1.745x):")
@@ -438,12 +565,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main_budget(args, models, results) -> int:
     k = max(args.ks)
-    print(f"anytime planning: whole plan steps (encode, MPPI sampling, rollout, cost) within "
-          f"{args.budget * 1e3:.0f} ms, K at most {k}, {args.plans} plans each after a first; before them, "
-          f"as many at a fixed K = {k}: the reference path (ref, encode + rollout on every thread, before "
-          f"planner.models.fast), then the planner's; median ms (max)")
-    print(f"{'model':22s} {'busy':>4s} {'ref fixed K':>14s} {'fixed K':>14s} {'anytime K (min-max)':>20s} "
-          f"{'anytime ms':>13s} {'over':>5s}  load")
+    print(
+        f"anytime planning: whole plan steps (encode, MPPI sampling, rollout, cost) within "
+        f"{args.budget * 1e3:.0f} ms, K at most {k}, {args.plans} plans each after a first; before them, "
+        f"as many at a fixed K = {k}: the reference path (ref, encode + rollout on every thread, before "
+        f"planner.models.fast), then the planner's; median ms (max)"
+    )
+    print(
+        f"{'model':22s} {'busy':>4s} {'ref fixed K':>14s} {'fixed K':>14s} {'anytime K (min-max)':>20s} "
+        f"{'anytime ms':>13s} {'over':>5s}  load"
+    )
     for label, m in models:
         for n in args.busy:
             with busy_loops(n):
@@ -451,10 +582,13 @@ def _main_budget(args, models, results) -> int:
                 load = _load()
             r.update(model=label, busy=n, load=load)
             results["budget"].append(r)
-            print(f"{label:22s} {n:4d} {r['fixed_median_ms']:7.0f} ({r['fixed_max_ms']:5.0f}) "
-                  f"{r['fixed_fast_median_ms']:7.1f} ({r['fixed_fast_max_ms']:4.0f}) "
-                  f"{r['K_median']:9.0f} ({r['K_min']:4d}-{r['K_max']:4d}) {r['median_ms']:6.1f} ({r['max_ms']:4.0f}) "
-                  f"{r['over_budget']:2d}/{r['plans']:<2d}  {load}", flush=True)
+            print(
+                f"{label:22s} {n:4d} {r['fixed_median_ms']:7.0f} ({r['fixed_max_ms']:5.0f}) "
+                f"{r['fixed_fast_median_ms']:7.1f} ({r['fixed_fast_max_ms']:4.0f}) "
+                f"{r['K_median']:9.0f} ({r['K_min']:4d}-{r['K_max']:4d}) {r['median_ms']:6.1f} ({r['max_ms']:4.0f}) "
+                f"{r['over_budget']:2d}/{r['plans']:<2d}  {load}",
+                flush=True,
+            )
     _write(args.json, results)
     return 0
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from planner.models.common import Prediction
+from .models.common import Prediction
 
 __all__ = ["BicycleConfig", "KinematicBicycle"]
 
@@ -91,8 +91,13 @@ class KinematicBicycle(nn.Module):
                 dyaw = v * curv * h_dt
                 half = 0.5 * dyaw
                 # the exact arc: chord = v dt sin(half) / half, along the mid heading
-                chord = v * h_dt * torch.where(half.abs() < 1e-4, 1 - half * half / 6,
-                                               torch.sin(half) / torch.where(half == 0, 1.0, half))
+                chord = (
+                    v
+                    * h_dt
+                    * torch.where(
+                        half.abs() < 1e-4, 1 - half * half / 6, torch.sin(half) / torch.where(half == 0, 1.0, half)
+                    )
+                )
                 mid = yaw + half
                 x = x + chord * torch.cos(mid)
                 y = y + chord * torch.sin(mid)
@@ -110,8 +115,14 @@ class KinematicBicycle(nn.Module):
         Yp = torch.cat([Y.new_zeros(n, 1), Y[:, :-1]], 1)
         Wp = torch.cat([W.new_zeros(n, 1), W[:, :-1]], 1)
         ddx, ddy = X - Xp, Y - Yp
-        dp = torch.stack([torch.cos(Wp) * ddx + torch.sin(Wp) * ddy,
-                          -torch.sin(Wp) * ddx + torch.cos(Wp) * ddy, torch.zeros_like(X)], dim=-1)
+        dp = torch.stack(
+            [
+                torch.cos(Wp) * ddx + torch.sin(Wp) * ddy,
+                -torch.sin(Wp) * ddx + torch.cos(Wp) * ddy,
+                torch.zeros_like(X),
+            ],
+            dim=-1,
+        )
         dr = torch.stack([torch.zeros_like(W), torch.zeros_like(W), W - Wp], dim=-1)
         return Prediction(dp=dp, dr=dr, bump=torch.zeros(n, H), positions=positions, rotations=rotations)
 

@@ -32,9 +32,25 @@ import sys
 from collections.abc import Callable, Sequence
 
 __all__ = [
-    "ArgumentParser", "debug_enabled", "set_debug", "usage_error", "run_main", "one_line",
-    "positive_int", "nonnegative_int", "int_at_least", "finite_float", "positive_float", "nonnegative_float",
-    "float_range", "probability", "port", "any_port", "endpoint", "ENDPOINT_EXAMPLE", "model_file_problem",
+    "ArgumentParser",
+    "debug_enabled",
+    "set_debug",
+    "usage_error",
+    "run_main",
+    "one_line",
+    "positive_int",
+    "nonnegative_int",
+    "int_at_least",
+    "finite_float",
+    "positive_float",
+    "nonnegative_float",
+    "float_range",
+    "probability",
+    "port",
+    "any_port",
+    "endpoint",
+    "ENDPOINT_EXAMPLE",
+    "model_file_problem",
 ]
 
 DEBUG_ENV = "CROPNAV_DEBUG"
@@ -73,9 +89,15 @@ def _with_default(action: argparse.Action) -> str | None:
     default, is suppressed, or there is no default to show (None, False, empty)."""
     text = action.help or ""
     default = action.default
-    if (text == argparse.SUPPRESS or default is None or default is False or default is argparse.SUPPRESS
-            or default == [] or "default" in text.lower()
-            or (not action.option_strings and action.nargs not in ("?", "*"))):
+    if (
+        text == argparse.SUPPRESS
+        or default is None
+        or default is False
+        or default is argparse.SUPPRESS
+        or default == []
+        or "default" in text.lower()
+        or (not action.option_strings and action.nargs not in ("?", "*"))
+    ):
         return action.help
     shown = " ".join(str(v) for v in default) if isinstance(default, (list, tuple)) else str(default)
     return f"{text} (default: {(shown or repr(shown)).replace('%', '%%')})".strip()
@@ -88,8 +110,9 @@ class ArgumentParser(argparse.ArgumentParser):
     def __init__(self, *args, debug_option: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
         if debug_option and self.add_help:
-            self.add_argument("--debug", action=_DebugAction,
-                              help="on an error, show the Python traceback (also: CROPNAV_DEBUG=1)")
+            self.add_argument(
+                "--debug", action=_DebugAction, help="on an error, show the Python traceback (also: CROPNAV_DEBUG=1)"
+            )
 
     def add_argument(self, *args, **kwargs):
         action = super().add_argument(*args, **kwargs)
@@ -118,7 +141,7 @@ def model_file_problem(path) -> str | None:
 
     if not Path(path).is_file():
         return f"no such model file: {path}"
-    from planner.models import load_model
+    from .models import load_model
 
     try:
         load_model(path)
@@ -142,7 +165,7 @@ def one_line(exc: BaseException) -> str:
         text += " ... " + lines[-1]
     if len(text) > _LONG:  # e.g. torch's weights-only explanation: its first sentence
         cut = text.find(". ", 0, _LONG)
-        text = text[:cut + 1] if cut > 0 else text[:_LONG] + "..."
+        text = text[: cut + 1] if cut > 0 else text[:_LONG] + "..."
     if not text:
         return type(exc).__name__
     if type(exc) in _PLAIN or (isinstance(exc, OSError) and text.startswith("[Errno")):
@@ -150,8 +173,9 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"
 
 
-def run_main(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None, *,
-             prog: str) -> int:
+def run_main(
+    main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None, *, prog: str
+) -> int:
     """``main(argv)``, with an uncaught exception turned into one line on stderr and exit 1
     (exit 130 on Ctrl-C); with ``--debug`` / ``CROPNAV_DEBUG=1`` the exception propagates."""
     try:
@@ -200,8 +224,14 @@ def _float(text: str) -> float:
     return value
 
 
-def float_range(low: float | None = None, high: float | None = None, *, low_open: bool = False,
-                high_open: bool = False, unit: str = "") -> Callable[[str], float]:
+def float_range(
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    unit: str = "",
+) -> Callable[[str], float]:
     """A type: a finite number within [low, high] (``low_open``/``high_open``: excluded)."""
     parts = []
     if low is not None:
@@ -259,8 +289,7 @@ _HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
 def endpoint(text: str) -> str:
     """A Zenoh endpoint, ``PROTOCOL/ADDRESS`` (e.g. tcp/127.0.0.1:7447; tcp, udp, tls, quic and
     ws need HOST:PORT)."""
-    bad = argparse.ArgumentTypeError(
-        f"{text!r} is not a Zenoh endpoint (PROTOCOL/HOST:PORT, e.g. {ENDPOINT_EXAMPLE})")
+    bad = argparse.ArgumentTypeError(f"{text!r} is not a Zenoh endpoint (PROTOCOL/HOST:PORT, e.g. {ENDPOINT_EXAMPLE})")
     proto, sep, address = str(text).partition("/")
     address = address.split("?", 1)[0].split("#", 1)[0]
     if not sep or proto not in _ENDPOINT_PROTOCOLS or not address:
@@ -273,11 +302,11 @@ def endpoint(text: str) -> str:
             any_port(number)
         except argparse.ArgumentTypeError:
             raise argparse.ArgumentTypeError(
-                f"{text!r} is not a Zenoh endpoint: port {number!r} is not 0-65535") from None
+                f"{text!r} is not a Zenoh endpoint: port {number!r} is not 0-65535"
+            ) from None
     return str(text)
 
 
-for _name in ("positive_int", "nonnegative_int", "finite_float", "positive_float", "nonnegative_float",
-              "probability"):
+for _name in ("positive_int", "nonnegative_int", "finite_float", "positive_float", "nonnegative_float", "probability"):
     globals()[_name].__name__ = _name  # argparse names a type function in some of its messages
 del _name

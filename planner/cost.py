@@ -64,7 +64,11 @@ class CostWeights:
 
 
 def point_costs(
-    *, positions: torch.Tensor, orientations: torch.Tensor, bumpiness: torch.Tensor, goal: torch.Tensor,
+    *,
+    positions: torch.Tensor,
+    orientations: torch.Tensor,
+    bumpiness: torch.Tensor,
+    goal: torch.Tensor,
     min_goal_norm: float = 0.01,
 ) -> torch.Tensor:
     """Unweighted Eq. 4 at every point, (K, H, 4) in the order of COST_NAMES."""
@@ -90,6 +94,11 @@ def trajectory_costs(
     positions (K, H, 3), orientations (K, H, 3) roll/pitch/yaw, bumpiness
     (K, H), goal (3,): all in base_link at plan time. ``.sum(1)`` is J.
     """
-    per_point = point_costs(positions=positions, orientations=orientations, bumpiness=bumpiness, goal=goal,
-                            min_goal_norm=weights.min_goal_norm)
+    per_point = point_costs(
+        positions=positions,
+        orientations=orientations,
+        bumpiness=bumpiness,
+        goal=goal,
+        min_goal_norm=weights.min_goal_norm,
+    )
     return per_point.sum(dim=1) * weights.as_tensor(positions.device).to(positions.dtype)

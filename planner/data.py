@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from planner.geometry import CameraModel, camera_from_dict, camera_to_dict
-from planner.labels import ACTION_NAMES, STATE_NAMES
+from .geometry import CameraModel, camera_from_dict, camera_to_dict
+from .labels import ACTION_NAMES, STATE_NAMES
 
 __all__ = [
     "FORMAT",
@@ -112,9 +112,17 @@ class Normalization:
         rm, rs = ms("dr")
         bm, bs = ms("bump")
         return cls(
-            state_mean=sm, state_std=ss, action_mean=am, action_std=as_,
-            dp_mean=pm, dp_std=ps, dr_mean=rm, dr_std=rs,
-            bump_mean=bm[0], bump_std=bs[0], depth_max=float(depth_max),
+            state_mean=sm,
+            state_std=ss,
+            action_mean=am,
+            action_std=as_,
+            dp_mean=pm,
+            dp_std=ps,
+            dr_mean=rm,
+            dr_std=rs,
+            bump_mean=bm[0],
+            bump_std=bs[0],
+            depth_max=float(depth_max),
         )
 
 
@@ -358,7 +366,9 @@ class ShardDataset(torch.utils.data.Dataset):
 
     def subset(self, indices: Sequence[int] | np.ndarray) -> ShardDataset:
         """A view of some of this view's samples (indices relative to this view)."""
-        return ShardDataset(self.root, indices=self.indices[np.asarray(indices, dtype=np.int64)], normalization=self.normalization)
+        return ShardDataset(
+            self.root, indices=self.indices[np.asarray(indices, dtype=np.int64)], normalization=self.normalization
+        )
 
     def __getstate__(self) -> dict:
         # Workers started by spawn get a pickled copy: send paths, not memory maps
@@ -429,7 +439,9 @@ def split_indices(
     return {"train": cat(train), "val": cat(val), "test": idx[is_test]}
 
 
-def estimate_normalization(dataset, *, max_samples: int = 2048, depth_max: float = 10.0, seed: int = 0) -> Normalization:
+def estimate_normalization(
+    dataset, *, max_samples: int = 2048, depth_max: float = 10.0, seed: int = 0
+) -> Normalization:
     """Normalisation statistics from (a random subset of) any dataset of sample dicts."""
     n = len(dataset)
     rng = np.random.default_rng(seed)

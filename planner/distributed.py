@@ -68,8 +68,9 @@ def start(rank: Rank, device: torch.device) -> torch.device:
         # env:// reads MASTER_ADDR/PORT from torchrun; keep gloo on loopback unless told otherwise
         if os.environ.get("MASTER_ADDR", "127.0.0.1") in ("127.0.0.1", "localhost"):
             os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo",
-                                rank=rank.rank, world_size=rank.world)
+        dist.init_process_group(
+            backend="nccl" if device.type == "cuda" else "gloo", rank=rank.rank, world_size=rank.world
+        )
     return device
 
 
@@ -102,9 +103,9 @@ class ShardedBatches:
         order = torch.randperm(self.n, generator=self.generator).tolist()
         w, r = self.rank.world, self.rank.rank
         for i in range(len(self)):
-            batch = order[i * self.batch_size:(i + 1) * self.batch_size]
+            batch = order[i * self.batch_size : (i + 1) * self.batch_size]
             share = len(batch) // w  # equal shares: every process takes the same number of steps
-            yield batch[r * share:(r + 1) * share]
+            yield batch[r * share : (r + 1) * share]
 
 
 def all_sum(values: dict[str, float], device: torch.device) -> dict[str, float]:

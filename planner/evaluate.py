@@ -39,10 +39,20 @@ import torch
 from torch.utils.data import DataLoader
 
 if TYPE_CHECKING:
-    from planner.models import DynamicsModel
+    from .models import DynamicsModel
 
-__all__ = ["PAPER_ORDER", "DISPLAY", "run_split", "predict", "split_metrics", "evaluate_models", "plan_times",
-           "markdown_table1", "markdown_plan_times", "main"]
+__all__ = [
+    "PAPER_ORDER",
+    "DISPLAY",
+    "run_split",
+    "predict",
+    "split_metrics",
+    "evaluate_models",
+    "plan_times",
+    "markdown_table1",
+    "markdown_plan_times",
+    "main",
+]
 
 PAPER_ORDER = ("badgr_original", "badgr_modified", "crop_image", "crop_lstm")
 DISPLAY = {
@@ -73,7 +83,7 @@ def run_split(data, run_dir: str | Path | None) -> tuple[dict[str, np.ndarray], 
     ``cropnav train``: the data set's declared test episodes, else the last
     episode; seed 0; 20 % validation. Returns the split and what was used.
     """
-    from planner.data import split_indices
+    from .data import split_indices
 
     info: dict = {}
     rd = Path(run_dir) if run_dir is not None else None
@@ -92,13 +102,15 @@ def run_split(data, run_dir: str | Path | None) -> tuple[dict[str, np.ndarray], 
     split = split_indices(episodes, test_episodes=test_eps, val_fraction=val_fraction, seed=seed)
     for k in SPLITS:  # the run's own counts, when it recorded them, must match: same data, same rule
         if k in info and int(info[k]) != len(split[k]):
-            raise ValueError(f"{rd}: split.json says {info[k]} {k} samples, this data set gives {len(split[k])}: "
-                             "is it the data set the run was trained on?")
+            raise ValueError(
+                f"{rd}: split.json says {info[k]} {k} samples, this data set gives {len(split[k])}: "
+                "is it the data set the run was trained on?"
+            )
     return split, {"test_episodes": [int(e) for e in test_eps], "seed": seed, "val_fraction": val_fraction}
 
 
 def _cap(indices: np.ndarray, cap: int | None, seed: int) -> np.ndarray:
-    from planner.train import subsample
+    from .train import subsample
 
     return subsample(indices, cap, seed=seed)
 
@@ -120,9 +132,18 @@ def predict(model, dataset, *, batch_size: int = 64, device: str | torch.device 
     for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
         b = {k: v.to(device) for k, v in batch.items()}
         p = model(b["image"], b["state"], b["actions"])
-        got = {"dp": p.dp, "dr": p.dr, "bump": p.bump, "positions": p.positions,
-               "true_dp": b["dp"], "true_dr": b["dr"], "true_bump": b["bump"], "true_positions": b["positions"],
-               "index": b["index"], "episode": b["episode"]}
+        got = {
+            "dp": p.dp,
+            "dr": p.dr,
+            "bump": p.bump,
+            "positions": p.positions,
+            "true_dp": b["dp"],
+            "true_dr": b["dr"],
+            "true_bump": b["bump"],
+            "true_positions": b["positions"],
+            "index": b["index"],
+            "episode": b["episode"],
+        }
         if p.crop_uv is not None:
             got["crop_uv"] = p.crop_uv
         for k, v in got.items():
@@ -145,12 +166,19 @@ def split_metrics(pr: dict[str, np.ndarray]) -> dict[str, float]:
     }
 
 
-def evaluate_models(data_dir: str | Path, model_paths: Sequence[str | Path], *, splits: Sequence[str] = SPLITS,
-                    max_samples: dict[str, int | None] | None = None, batch_size: int = 64,
-                    device: str = "cpu", log=print) -> list[dict]:
+def evaluate_models(
+    data_dir: str | Path,
+    model_paths: Sequence[str | Path],
+    *,
+    splits: Sequence[str] = SPLITS,
+    max_samples: dict[str, int | None] | None = None,
+    batch_size: int = 64,
+    device: str = "cpu",
+    log=print,
+) -> list[dict]:
     """One record per model file: its name, run, split info and per-split metrics."""
-    from planner.data import ShardDataset
-    from planner.models import load_model
+    from .data import ShardDataset
+    from .models import load_model
 
     data = ShardDataset(data_dir)
     max_samples = max_samples or {}
@@ -160,10 +188,17 @@ def evaluate_models(data_dir: str | Path, model_paths: Sequence[str | Path], *, 
         model = load_model(path, map_location=device)
         w, h = data.image_size
         if (model.config.image_width, model.config.image_height) != (w, h):
-            raise ValueError(f"{path} takes {model.config.image_width}x{model.config.image_height} images, "
-                             f"{data_dir} holds {w}x{h}")
+            raise ValueError(
+                f"{path} takes {model.config.image_width}x{model.config.image_height} images, {data_dir} holds {w}x{h}"
+            )
         split, split_info = run_split(data, path.parent)
-        rec: dict[str, Any] = {"model": model.name, "file": str(path), "split": split_info, "metrics": {}, "seconds": {}}
+        rec: dict[str, Any] = {
+            "model": model.name,
+            "file": str(path),
+            "split": split_info,
+            "metrics": {},
+            "seconds": {},
+        }
         for s in splits:
             idx = _cap(split[s], max_samples.get(s), split_info["seed"])
             t0 = time.perf_counter()
@@ -172,8 +207,10 @@ def evaluate_models(data_dir: str | Path, model_paths: Sequence[str | Path], *, 
             m["of"] = int(len(split[s]))
             rec["metrics"][s] = m
             rec["seconds"][s] = time.perf_counter() - t0
-            log(f"{model.name} ({path}) {s}: n={m['n']}/{m['of']} pos {m['pos']:.3e} ori {m['ori']:.3e} "
-                f"bump {m['bump']:.3e} traj {m['traj']:.3e} fde {m['fde']:.3f} m ({rec['seconds'][s]:.0f} s)")
+            log(
+                f"{model.name} ({path}) {s}: n={m['n']}/{m['of']} pos {m['pos']:.3e} ori {m['ori']:.3e} "
+                f"bump {m['bump']:.3e} traj {m['traj']:.3e} fde {m['fde']:.3f} m ({rec['seconds'][s]:.0f} s)"
+            )
         records.append(rec)
     return records
 
@@ -191,8 +228,10 @@ def aggregate(records: Sequence[dict]) -> dict[str, dict]:
             if not vals:
                 continue
             agg["splits"][s] = {
-                k: {"mean": float(np.mean([v[k] for v in vals])),
-                    "std": float(np.std([v[k] for v in vals], ddof=1)) if len(vals) > 1 else 0.0}
+                k: {
+                    "mean": float(np.mean([v[k] for v in vals])),
+                    "std": float(np.std([v[k] for v in vals], ddof=1)) if len(vals) > 1 else 0.0,
+                }
                 for k in METRICS
             } | {"n": vals[0]["n"], "of": vals[0]["of"]}
         out[name] = agg
@@ -212,8 +251,9 @@ def _fmt(x: float, sd: float, runs: int, best: bool) -> str:
     return f"**{s}**" if best else s
 
 
-def markdown_table1(agg: dict[str, dict], *, metrics: Sequence[str] = ("pos", "ori", "bump"),
-                    splits: Sequence[str] = SPLITS) -> str:
+def markdown_table1(
+    agg: dict[str, dict], *, metrics: Sequence[str] = ("pos", "ori", "bump"), splits: Sequence[str] = SPLITS
+) -> str:
     """Rows = models, columns = split x metric; the lowest mean of each column in bold."""
     names = _order(agg)
     cols = [(s, m) for s in splits for m in metrics if any(s in agg[n]["splits"] for n in names)]
@@ -248,10 +288,11 @@ def markdown_table1(agg: dict[str, dict], *, metrics: Sequence[str] = ("pos", "o
 # --- plan time -------------------------------------------------------------------
 
 
-def plan_times(models: Mapping[str, DynamicsModel], *, ks: Sequence[int] = (256, 1024), repeats: int = 5,
-               threads: int | None = 2) -> dict:
+def plan_times(
+    models: Mapping[str, DynamicsModel], *, ks: Sequence[int] = (256, 1024), repeats: int = 5, threads: int | None = 2
+) -> dict:
     """Median (and min) time per plan for each model and K; image-domain / feature-map ratio."""
-    from planner.bench_plan import time_plan
+    from .bench_plan import time_plan
 
     if threads:
         torch.set_num_threads(threads)
@@ -263,27 +304,34 @@ def plan_times(models: Mapping[str, DynamicsModel], *, ks: Sequence[int] = (256,
     for k in ks:
         if ("crop_image", k) in by and ("crop_lstm", k) in by:
             ratio[int(k)] = by[("crop_image", k)]["plan_ms"] / by[("crop_lstm", k)]["plan_ms"]
-    return {"rows": rows, "ratio": ratio, "threads": torch.get_num_threads(),
-            "device": str(next(iter(models.values())).K.device) if models else "cpu"}
+    return {
+        "rows": rows,
+        "ratio": ratio,
+        "threads": torch.get_num_threads(),
+        "device": str(next(iter(models.values())).K.device) if models else "cpu",
+    }
 
 
 def markdown_plan_times(pt: dict) -> str:
     ks = sorted({r["K"] for r in pt["rows"]})
     names = _order({r["model"] for r in pt["rows"]})
     by = {(r["model"], r["K"]): r for r in pt["rows"]}
-    rows = ["| Model | " + " | ".join(f"K = {k}: plan ms (min)" for k in ks) + " |",
-            "|---|" + "---:|" * len(ks)]
+    rows = ["| Model | " + " | ".join(f"K = {k}: plan ms (min)" for k in ks) + " |", "|---|" + "---:|" * len(ks)]
     for n in names:
         cells = [f"{by[(n, k)]['plan_ms']:.1f} ({by[(n, k)]['plan_min_ms']:.1f})" if (n, k) in by else "–" for k in ks]
         rows.append(f"| {DISPLAY.get(n, n)} | " + " | ".join(cells) + " |")
     if pt["ratio"]:
         rows.append("")
-        rows.append("Image-domain / feature-map cropping (median plan time): "
-                    + ", ".join(f"K = {k}: {v:.1f}x" for k, v in sorted(pt["ratio"].items()))
-                    + " (paper: 1.745x).")
+        rows.append(
+            "Image-domain / feature-map cropping (median plan time): "
+            + ", ".join(f"K = {k}: {v:.1f}x" for k, v in sorted(pt["ratio"].items()))
+            + " (paper: 1.745x)."
+        )
     rows.append("")
-    rows.append(f"Device {pt['device']}, {pt['threads']} torch threads; encode once (B = 1) + roll out K sequences "
-                "of H = 10 steps; median of the repeats after one warm-up.")
+    rows.append(
+        f"Device {pt['device']}, {pt['threads']} torch threads; encode once (B = 1) + roll out K sequences "
+        "of H = 10 steps; median of the repeats after one warm-up."
+    )
     return "\n".join(rows)
 
 
@@ -291,17 +339,28 @@ def markdown_plan_times(pt: dict) -> str:
 
 
 def _offline_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    from planner.cli_args import nonnegative_int, positive_int
+    from .cli_args import nonnegative_int, positive_int
 
     p.add_argument("--data", required=True, help="data set folder (planner.data format) the models were trained on")
-    p.add_argument("--models", nargs="+", required=True,
-                   help="model files (RUN/model.pt); the split is read from RUN/split.json and RUN/train_config.json")
+    p.add_argument(
+        "--models",
+        nargs="+",
+        required=True,
+        help="model files (RUN/model.pt); the split is read from RUN/split.json and RUN/train_config.json",
+    )
     p.add_argument("--out", default=None, help="write the markdown tables here")
     p.add_argument("--json", default=None, help="write every number here (default: OUT with .json)")
     p.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS))
-    p.add_argument("--max-samples", nargs="*", default=[], metavar="SPLIT=N",
-                   help="evaluate a random (seeded) subset of a split, e.g. train=5000")
-    p.add_argument("--ks", type=positive_int, nargs="*", default=[256, 1024], help="plan-time K values (none: skip timing)")
+    p.add_argument(
+        "--max-samples",
+        nargs="*",
+        default=[],
+        metavar="SPLIT=N",
+        help="evaluate a random (seeded) subset of a split, e.g. train=5000",
+    )
+    p.add_argument(
+        "--ks", type=positive_int, nargs="*", default=[256, 1024], help="plan-time K values (none: skip timing)"
+    )
     p.add_argument("--repeats", type=positive_int, default=5, help="plan-time repeats")
     p.add_argument("--batch-size", type=positive_int, default=64)
     p.add_argument("--threads", type=nonnegative_int, default=2, help="torch CPU threads (0 = torch's default)")
@@ -310,16 +369,17 @@ def _offline_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def offline_main(args: argparse.Namespace) -> int:
-    from planner.cli_args import model_file_problem, usage_error
-    from planner.models import load_model
+    from .cli_args import model_file_problem, usage_error
+    from .models import load_model
 
     prog = "cropnav eval offline"
     caps: dict[str, int | None] = {}
     for it in args.max_samples:
         k, _, v = it.partition("=")
         if k not in SPLITS or not v.isdigit() or int(v) < 1:
-            return usage_error(prog, f"--max-samples expects SPLIT=N with SPLIT in {', '.join(SPLITS)} "
-                                     f"and N >= 1, got {it!r}")
+            return usage_error(
+                prog, f"--max-samples expects SPLIT=N with SPLIT in {', '.join(SPLITS)} and N >= 1, got {it!r}"
+            )
         caps[k] = int(v)
     if not (Path(args.data) / "index.json").exists():
         return usage_error(prog, f"--data {args.data}: not a data set (no index.json)")
@@ -330,15 +390,28 @@ def offline_main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    records = evaluate_models(args.data, args.models, splits=args.splits, max_samples=caps,
-                              batch_size=args.batch_size, device=args.device, log=log)
+    records = evaluate_models(
+        args.data,
+        args.models,
+        splits=args.splits,
+        max_samples=caps,
+        batch_size=args.batch_size,
+        device=args.device,
+        log=log,
+    )
     agg = aggregate(records)
-    parts = ["## Offline evaluation (Table 1 analogue)", "",
-             f"Data: `{args.data}`. MSE in SI units of the one-step labels (as in Eq. 1); lowest per column in bold; "
-             "mean ± std over runs (seeds) where a model has several.", "",
-             markdown_table1(agg), "",
-             "Extra: the integrated trajectory (positions P_h chained from the predicted steps).", "",
-             markdown_table1(agg, metrics=("traj", "fde"))]
+    parts = [
+        "## Offline evaluation (Table 1 analogue)",
+        "",
+        f"Data: `{args.data}`. MSE in SI units of the one-step labels (as in Eq. 1); lowest per column in bold; "
+        "mean ± std over runs (seeds) where a model has several.",
+        "",
+        markdown_table1(agg),
+        "",
+        "Extra: the integrated trajectory (positions P_h chained from the predicted steps).",
+        "",
+        markdown_table1(agg, metrics=("traj", "fde")),
+    ]
     result = {"records": records, "aggregate": agg}
     if args.ks:
         one: dict[str, str] = {}
@@ -355,7 +428,9 @@ def offline_main(args: argparse.Namespace) -> int:
         Path(args.out).write_text(text)
     js = args.json or (str(Path(args.out).with_suffix(".json")) if args.out else None)
     if js:
-        Path(js).write_text(json.dumps(result, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+        Path(js).write_text(
+            json.dumps(result, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+        )
     return 0
 
 
@@ -366,18 +441,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "offline":
         argv = argv[1:]
     elif argv and argv[0] == "nav":
-        print("closed-loop evaluation drives the simulator, which lives in robot_agent (`cropnav eval nav`, "
-              "robot_agent.eval_nav); planner does not import it.", file=sys.stderr)
+        print(
+            "closed-loop evaluation drives the simulator, which lives in robot_agent (`cropnav eval nav`, "
+            "robot_agent.eval_nav); planner does not import it.",
+            file=sys.stderr,
+        )
         return 2
-    from planner.cli_args import ArgumentParser
+    from .cli_args import ArgumentParser
 
-    p = _offline_parser(ArgumentParser(
-        prog="cropnav eval offline",
-        description="Table 1: per-split MSE of position, orientation and bumpiness; time per plan."))
+    p = _offline_parser(
+        ArgumentParser(
+            prog="cropnav eval offline",
+            description="Table 1: per-split MSE of position, orientation and bumpiness; time per plan.",
+        )
+    )
     return offline_main(p.parse_args(argv))
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from .cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav eval offline"))

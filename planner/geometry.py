@@ -39,9 +39,7 @@ class CameraModel:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
-        )
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
     def T_camera_base(self) -> np.ndarray:
@@ -64,9 +62,7 @@ class CameraModel:
 
     def unproject(self, u: float, v: float, depth: float) -> np.ndarray:
         """The base_link point seen at pixel (u, v) at optical-axis depth ``depth``."""
-        p_cam = np.array(
-            [(u - self.cx) / self.fx * depth, (v - self.cy) / self.fy * depth, depth, 1.0]
-        )
+        p_cam = np.array([(u - self.cx) / self.fx * depth, (v - self.cy) / self.fy * depth, depth, 1.0])
         return (self.T_base_camera @ p_cam)[:3]
 
 
@@ -167,9 +163,7 @@ def matrices_to_quats(R: np.ndarray) -> np.ndarray:
     m = R.reshape(-1, 3, 3)
     tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
     # 4*q_i^2 candidates for w, x, y, z
-    cand = np.stack(
-        [1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], axis=1
-    )
+    cand = np.stack([1 + tr, 1 + 2 * m[:, 0, 0] - tr, 1 + 2 * m[:, 1, 1] - tr, 1 + 2 * m[:, 2, 2] - tr], axis=1)
     best = np.argmax(cand, axis=1)
     s = 2.0 * np.sqrt(np.maximum(cand[np.arange(len(m)), best], 1e-300))  # s = 4 |q_best|
     q = np.empty((len(m), 4))  # x, y, z, w

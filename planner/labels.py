@@ -45,7 +45,7 @@ import dataclasses
 
 import numpy as np
 
-from planner.geometry import (
+from .geometry import (
     matrix_to_rotvec,
     matrix_to_rpy,
     quat_slerp,
@@ -183,8 +183,9 @@ def _zoh_value(stamps: np.ndarray, values: np.ndarray, times: np.ndarray) -> np.
     return values[k]
 
 
-def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float = BUMP_WINDOW
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def window_variance(
+    stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window: float = BUMP_WINDOW
+) -> tuple[np.ndarray, np.ndarray]:
     """Bumpiness: the population variance of ``x`` (z acceleration) over
     (end - window, end] for each end, and how many samples each used.
 
@@ -232,13 +233,26 @@ def window_variance(stamps: np.ndarray, x: np.ndarray, ends: np.ndarray, window:
 
 def _empty(H: int) -> Samples:
     f = np.float32
-    return Samples(frame_index=np.zeros(0, np.int64), stamp=np.zeros(0), state=np.zeros((0, len(STATE_NAMES)), f),
-                   actions=np.zeros((0, H, 2), f), dp=np.zeros((0, H, 3), f), dr=np.zeros((0, H, 3), f),
-                   bump=np.zeros((0, H), f), positions=np.zeros((0, H, 3), f))
+    return Samples(
+        frame_index=np.zeros(0, np.int64),
+        stamp=np.zeros(0),
+        state=np.zeros((0, len(STATE_NAMES)), f),
+        actions=np.zeros((0, H, 2), f),
+        dp=np.zeros((0, H, 3), f),
+        dr=np.zeros((0, H, 3), f),
+        bump=np.zeros((0, H), f),
+        positions=np.zeros((0, H, 3), f),
+    )
 
 
-def hold_after_termination(streams: EpisodeStreams, seconds: float, *, odom_period: float = 1 / 30,
-                           imu_period: float = 0.01, cmd_period: float = 0.1) -> EpisodeStreams:
+def hold_after_termination(
+    streams: EpisodeStreams,
+    seconds: float,
+    *,
+    odom_period: float = 1 / 30,
+    imu_period: float = 0.01,
+    cmd_period: float = 0.1,
+) -> EpisodeStreams:
     """The streams of an episode that ended in a termination (stuck, collision),
     continued for ``seconds`` with the car held where it stopped.
 
@@ -252,7 +266,9 @@ def hold_after_termination(streams: EpisodeStreams, seconds: float, *, odom_peri
     """
     if seconds <= 0:
         return streams
-    ots, its, cts = (np.asarray(x, dtype=np.float64) for x in (streams.odom_stamps, streams.imu_stamps, streams.cmd_stamps))
+    ots, its, cts = (
+        np.asarray(x, dtype=np.float64) for x in (streams.odom_stamps, streams.imu_stamps, streams.cmd_stamps)
+    )
     if len(ots) == 0 or len(its) == 0 or len(cts) == 0:
         return streams
     end = max(ots[-1], its[-1], cts[-1])
@@ -277,8 +293,12 @@ def hold_after_termination(streams: EpisodeStreams, seconds: float, *, odom_peri
         odom_stamps=np.concatenate([ots, to]),
         odom_positions=held(streams.odom_positions, len(to)),
         odom_quats=held(streams.odom_quats, len(to)),
-        odom_linear_velocity=None if streams.odom_linear_velocity is None else zeros(streams.odom_linear_velocity, len(to)),
-        odom_angular_velocity=None if streams.odom_angular_velocity is None else zeros(streams.odom_angular_velocity, len(to)),
+        odom_linear_velocity=None
+        if streams.odom_linear_velocity is None
+        else zeros(streams.odom_linear_velocity, len(to)),
+        odom_angular_velocity=None
+        if streams.odom_angular_velocity is None
+        else zeros(streams.odom_angular_velocity, len(to)),
         imu_stamps=np.concatenate([its, ti]),
         imu_accel_z=np.concatenate([z, np.full(len(ti), rest)]),
         cmd_stamps=np.concatenate([cts, tc]),
@@ -361,7 +381,9 @@ def make_samples(streams: EpisodeStreams, *, config: LabelConfig | None = None) 
         bump = np.zeros((len(t), H))
     else:
         bend = t[:, None] + dt * np.arange(1, H + 1)[None, :]
-        bump, count = window_variance(its, np.asarray(streams.imu_accel_z, np.float64), bend.reshape(-1), cfg.bump_window)
+        bump, count = window_variance(
+            its, np.asarray(streams.imu_accel_z, np.float64), bend.reshape(-1), cfg.bump_window
+        )
         bump = bump.reshape(bend.shape)
         count = count.reshape(bend.shape)
         # A window counts as covered to within one IMU period at either end of the log.

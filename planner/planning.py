@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from planner.cost import COST_NAMES, CostWeights, trajectory_costs
-from planner.sampler import MPPI, RandomShooting
+from .cost import COST_NAMES, CostWeights, trajectory_costs
+from .sampler import MPPI, RandomShooting
 
 __all__ = ["PlanOutput", "SampleBudget", "plan_step", "choose", "torch_threads"]
 
@@ -167,10 +167,12 @@ def plan_step(
     """
     t0 = clock()
     start = t0 if start is None else start
-    state_t = torch.as_tensor(np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state,
-                              dtype=torch.float32).reshape(1, -1)
-    goal_t = torch.as_tensor(np.asarray(goal, dtype=np.float32) if not torch.is_tensor(goal) else goal,
-                             dtype=torch.float32).reshape(3)
+    state_t = torch.as_tensor(
+        np.asarray(state, dtype=np.float32) if not torch.is_tensor(state) else state, dtype=torch.float32
+    ).reshape(1, -1)
+    goal_t = torch.as_tensor(
+        np.asarray(goal, dtype=np.float32) if not torch.is_tensor(goal) else goal, dtype=torch.float32
+    ).reshape(3)
     with torch.inference_mode():
         with torch_threads(1):
             encoding = model.encode(image, state_t)
@@ -185,8 +187,9 @@ def plan_step(
         t3 = clock()
         with torch_threads(1):
             rpy = pred.rpy()
-            costs = trajectory_costs(positions=pred.positions, orientations=rpy, bumpiness=pred.bump, goal=goal_t,
-                                     weights=weights)
+            costs = trajectory_costs(
+                positions=pred.positions, orientations=rpy, bumpiness=pred.bump, goal=goal_t, weights=weights
+            )
             total = costs.sum(dim=1)
             chosen = choose(total)
             sampler.update(actions, total, chosen)
@@ -194,7 +197,15 @@ def plan_step(
     if budget is not None:
         budget.update(int(actions.shape[0]), t4 - t1)
     return PlanOutput(
-        commands=actions, positions=pred.positions, rpy=rpy, bump=pred.bump, costs=costs, total=total,
-        chosen=chosen, goal=goal_t, dt=float(getattr(sampler.config, "dt", 0.3)), latency=t4 - start,
+        commands=actions,
+        positions=pred.positions,
+        rpy=rpy,
+        bump=pred.bump,
+        costs=costs,
+        total=total,
+        chosen=chosen,
+        goal=goal_t,
+        dt=float(getattr(sampler.config, "dt", 0.3)),
+        latency=t4 - start,
         timings={"sample": t2 - t1, "encode": t1 - t0, "rollout": t3 - t2, "cost": t4 - t3},
     )

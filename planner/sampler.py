@@ -73,8 +73,9 @@ class SamplerConfig:
     def high(self) -> torch.Tensor:
         return torch.tensor([self.max_speed, self.max_steering])
 
-    def within(self, *, max_speed: float | None = None, min_speed: float | None = None,
-               max_steering: float | None = None) -> SamplerConfig:
+    def within(
+        self, *, max_speed: float | None = None, min_speed: float | None = None, max_steering: float | None = None
+    ) -> SamplerConfig:
         """This config narrowed to actuator limits (never widened)."""
         kw: dict[str, Any] = {}
         if max_speed is not None:
@@ -134,7 +135,7 @@ class RandomShooting:
         seg = hold_pattern(k, h, c.min_hold_steps, c.max_hold_steps, self.generator)
         n_const = int(round(k * c.constant_fraction))
         if n_const:
-            seg[k - n_const:] = 0  # the first value for the whole horizon
+            seg[k - n_const :] = 0  # the first value for the whole horizon
         return values.gather(1, seg[..., None].expand(k, h, 2)).contiguous()
 
     def shift(self, seconds: float) -> None:
@@ -179,7 +180,7 @@ class MPPI:
         samples = self.mean + noise
         fresh = min(int(round(k * c.fresh_fraction)), max(k - 2, 0))
         if fresh:
-            samples[k - fresh:] = self._shooting.sample(fresh)
+            samples[k - fresh :] = self._shooting.sample(fresh)
         samples[0] = self.mean
         if self.best is not None and k > 1:
             samples[1] = self.best

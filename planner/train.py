@@ -35,9 +35,9 @@ import random
 import shutil
 import sys
 import time
-from typing import cast
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -45,9 +45,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from planner import distributed
-from planner.distributed import Rank
-from planner.models import DynamicsModel, MODELS, build_model, model_from_dict, model_to_dict, save_model
+from . import distributed
+from .distributed import Rank
+from .models import MODELS, DynamicsModel, build_model, model_from_dict, model_to_dict, save_model
 
 __all__ = ["TrainConfig", "resolve_device", "eq1_loss", "evaluate", "train", "main"]
 
@@ -84,8 +84,9 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def eq1_loss(pred, batch: Mapping[str, torch.Tensor], *, model: DynamicsModel, alpha: Sequence[float],
-             normalise: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def eq1_loss(
+    pred, batch: Mapping[str, torch.Tensor], *, model: DynamicsModel, alpha: Sequence[float], normalise: bool = True
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Eq. 1 for one batch. Returns the loss and the raw (SI) per-event MSEs (detached)."""
     mse = {
         "pos": ((pred.dp - batch["dp"]) ** 2).mean(),
@@ -110,8 +111,16 @@ def _to(batch: Mapping[str, torch.Tensor], device) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def evaluate(model: DynamicsModel, dataset, *, batch_size: int = 64, device: str | torch.device = "cpu",
-             alpha: Sequence[float] = (1.0, 1.0, 1.0), normalise: bool = True, num_workers: int = 0) -> dict[str, float]:
+def evaluate(
+    model: DynamicsModel,
+    dataset,
+    *,
+    batch_size: int = 64,
+    device: str | torch.device = "cpu",
+    alpha: Sequence[float] = (1.0, 1.0, 1.0),
+    normalise: bool = True,
+    num_workers: int = 0,
+) -> dict[str, float]:
     """Mean loss and per-event MSEs (SI) over a dataset: one row of the paper's Table 1.
 
     ``traj`` is the MSE of the integrated positions P_h (m^2), which the
@@ -143,8 +152,12 @@ def _rng_state() -> dict:
         "python": random.getstate(),
     }
     _, keys, pos, has_gauss, cached = cast(tuple[str, np.ndarray, int, int, float], np.random.get_state())
-    st["numpy"] = {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                   "has_gauss": int(has_gauss), "cached": float(cached)}
+    st["numpy"] = {
+        "keys": torch.from_numpy(keys.astype(np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached": float(cached),
+    }
     if torch.cuda.is_available():
         st["cuda"] = torch.cuda.get_rng_state_all()
     return st
@@ -169,7 +182,9 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def save_checkpoint(path: Path, *, model, optimizer, epoch: int, history: list, config: TrainConfig, best_val: float) -> None:
+def save_checkpoint(
+    path: Path, *, model, optimizer, epoch: int, history: list, config: TrainConfig, best_val: float
+) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(
         {
@@ -212,7 +227,11 @@ def _plot(path: Path, history: list[dict]) -> None:
 
     ep = [h["epoch"] for h in history]
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
-    for ax, key, title in zip(axes, ("loss", "pos", "ori", "bump"), ("Eq. 1 loss", "position MSE (m²)", "orientation MSE (rad²)", "bumpiness MSE")):
+    for ax, key, title in zip(
+        axes,
+        ("loss", "pos", "ori", "bump"),
+        ("Eq. 1 loss", "position MSE (m²)", "orientation MSE (rad²)", "bumpiness MSE"),
+    ):
         for split, style in (("train", "-o"), ("val", "-s")):
             ax.plot(ep, [h[f"{split}_{key}"] for h in history], style, label=split, markersize=3)
         ax.set_title(title)
@@ -225,8 +244,16 @@ def _plot(path: Path, history: list[dict]) -> None:
     plt.close(fig)
 
 
-def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, config: TrainConfig,
-          resume: str | Path | None = None, rank: Rank | None = None) -> list[dict]:
+def train(
+    *,
+    model: DynamicsModel,
+    train_set,
+    val_set,
+    out_dir: str | Path,
+    config: TrainConfig,
+    resume: str | Path | None = None,
+    rank: Rank | None = None,
+) -> list[dict]:
     """Train ``model`` and write the run folder (see the module docstring). Returns the history.
 
     With ``resume`` (a checkpoint path) the model weights, optimiser, RNG and
@@ -264,6 +291,7 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
     # when resuming, the ones the history already spent.
     spent = sum(float(h.get("epoch_seconds", 0.0)) for h in history)
     t_start = time.perf_counter()
+
     def out_of_time() -> bool:  # every process takes the decision together, or one would wait forever
         if config.time_budget_s is None:
             return False
@@ -272,22 +300,31 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
     for epoch in range(start_epoch, config.epochs):
         if out_of_time():
             if rank.main:
-                print(f"time budget of {config.time_budget_s:.0f} s spent: stopping before epoch {epoch + 1}",
-                      file=sys.stderr)
+                print(
+                    f"time budget of {config.time_budget_s:.0f} s spent: stopping before epoch {epoch + 1}",
+                    file=sys.stderr,
+                )
             break
         model.train()
         gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
         drop_last = len(train_set) > config.batch_size  # BatchNorm needs > 1 sample
         # the seeded global batches, each process its share (one process: all of it)
-        shares = distributed.ShardedBatches(len(train_set), batch_size=config.batch_size, generator=gen,
-                                            drop_last=drop_last, rank=rank)
-        loader = DataLoader(train_set, batch_sampler=shares, num_workers=config.num_workers,
-                            pin_memory=device.type == "cuda")
+        shares = distributed.ShardedBatches(
+            len(train_set), batch_size=config.batch_size, generator=gen, drop_last=drop_last, rank=rank
+        )
+        loader = DataLoader(
+            train_set, batch_sampler=shares, num_workers=config.num_workers, pin_memory=device.type == "cuda"
+        )
         sums = {k: 0.0 for k in ("loss", *EVENTS)}
         n, t0 = 0, time.perf_counter()
         steps = len(loader) if config.max_steps_per_epoch is None else min(len(loader), config.max_steps_per_epoch)
-        bar = tqdm(loader, total=steps, desc=f"epoch {epoch + 1}/{config.epochs}",
-                   disable=not (config.progress and rank.main), leave=False)
+        bar = tqdm(
+            loader,
+            total=steps,
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            disable=not (config.progress and rank.main),
+            leave=False,
+        )
         partial, done = False, 0
         for step, batch in enumerate(bar):
             if step >= steps:
@@ -319,21 +356,46 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             if partial:
                 break
             continue
-        val = evaluate(model, val_set, batch_size=config.batch_size, device=device, alpha=config.alpha,
-                       normalise=config.normalise_loss, num_workers=config.num_workers) if len(val_set) else {}
+        val = (
+            evaluate(
+                model,
+                val_set,
+                batch_size=config.batch_size,
+                device=device,
+                alpha=config.alpha,
+                normalise=config.normalise_loss,
+                num_workers=config.num_workers,
+            )
+            if len(val_set)
+            else {}
+        )
         row: dict[str, float] = {"epoch": epoch + 1}
         row.update({f"train_{k}": v / max(n, 1) for k, v in sums.items()})
         row.update({f"val_{k}": val.get(k, math.nan) for k in ("loss", *EVENTS, "traj")})
-        row.update({"lr": optimizer.param_groups[0]["lr"], "epoch_seconds": time.perf_counter() - t0,
-                    "step_seconds": train_time / max(done, 1), "steps": done, "samples": n})
+        row.update(
+            {
+                "lr": optimizer.param_groups[0]["lr"],
+                "epoch_seconds": time.perf_counter() - t0,
+                "step_seconds": train_time / max(done, 1),
+                "steps": done,
+                "samples": n,
+            }
+        )
         history.append(row)
         val_loss = row["val_loss"] if not math.isnan(row["val_loss"]) else row["train_loss"]
         if val_loss < best_val:
             best_val = val_loss
             save_model(out / "model.pt", model, metadata={"epoch": epoch + 1, "val_loss": val_loss})
         ck_path = out / "checkpoints" / f"epoch_{epoch + 1:03d}.pt"
-        save_checkpoint(ck_path, model=model, optimizer=optimizer, epoch=epoch + 1, history=history,
-                        config=config, best_val=best_val)
+        save_checkpoint(
+            ck_path,
+            model=model,
+            optimizer=optimizer,
+            epoch=epoch + 1,
+            history=history,
+            config=config,
+            best_val=best_val,
+        )
         last = out / "last.pt"
         last.unlink(missing_ok=True)
         try:  # a hard link costs no space and survives pruning of the epoch file
@@ -351,8 +413,11 @@ def train(*, model: DynamicsModel, train_set, val_set, out_dir: str | Path, conf
             file=sys.stderr,
         )
         if partial:
-            print(f"time budget of {config.time_budget_s:.0f} s spent during epoch {epoch + 1} "
-                  f"({done} of {steps} steps): stopping", file=sys.stderr)
+            print(
+                f"time budget of {config.time_budget_s:.0f} s spent during epoch {epoch + 1} "
+                f"({done} of {steps} steps): stopping",
+                file=sys.stderr,
+            )
             break
     if rank.distributed:
         torch.distributed.barrier()  # the run folder is complete before any process returns
@@ -382,41 +447,77 @@ def _parse_overrides(items: Sequence[str]) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner.cli_args import (ArgumentParser, float_range, nonnegative_float, nonnegative_int, positive_float,
-                                  positive_int)
+    from .cli_args import ArgumentParser, float_range, nonnegative_float, nonnegative_int, positive_float, positive_int
 
     p = ArgumentParser(prog="cropnav train", description="Train a dynamics model (paper Algorithm 1, Eq. 1).")
     p.add_argument("--model", choices=sorted(MODELS), default="crop_lstm")
     p.add_argument("--data", required=True, help="data set folder (planner.data format)")
     p.add_argument("--out", required=True, help="run folder for checkpoints, metrics and model.pt")
-    p.add_argument("--epochs", type=nonnegative_int, default=20, help="epochs (0: save and evaluate the untrained model)")
+    p.add_argument(
+        "--epochs", type=nonnegative_int, default=20, help="epochs (0: save and evaluate the untrained model)"
+    )
     p.add_argument("--batch-size", type=positive_int, default=32)
     p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--weight-decay", type=nonnegative_float, default=1e-4)
-    p.add_argument("--alpha", type=nonnegative_float, nargs=3, default=[1.0, 1.0, 1.0], metavar=("POS", "ORI", "BUMP"),
-                   help="Eq. 1 weights")
+    p.add_argument(
+        "--alpha",
+        type=nonnegative_float,
+        nargs=3,
+        default=[1.0, 1.0, 1.0],
+        metavar=("POS", "ORI", "BUMP"),
+        help="Eq. 1 weights",
+    )
     p.add_argument("--raw-loss", action="store_true", help="Eq. 1 on SI units instead of variance-normalised")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:1, ...")
-    p.add_argument("--resume", nargs="?", const="auto", default=None,
-                   help="continue from a checkpoint (default: OUT/last.pt)")
-    p.add_argument("--test-episodes", type=nonnegative_int, nargs="*", default=None,
-                   help="episode ids held out as test (default: the data set's metadata.split.test_episodes, "
-                        "else the last episode when there are several)")
+    p.add_argument(
+        "--resume", nargs="?", const="auto", default=None, help="continue from a checkpoint (default: OUT/last.pt)"
+    )
+    p.add_argument(
+        "--test-episodes",
+        type=nonnegative_int,
+        nargs="*",
+        default=None,
+        help="episode ids held out as test (default: the data set's metadata.split.test_episodes, "
+        "else the last episode when there are several)",
+    )
     p.add_argument("--val-fraction", type=float_range(0.0, 1.0, high_open=True), default=0.2)
     p.add_argument("--workers", type=nonnegative_int, default=0, help="data loader processes")
     p.add_argument("--threads", type=nonnegative_int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--max-steps", type=positive_int, default=None, help="cap on steps per epoch (smoke runs)")
-    p.add_argument("--max-train-samples", type=positive_int, default=None,
-                   help="train on a random (seeded) subset of this many training samples")
-    p.add_argument("--max-val-samples", type=positive_int, default=None,
-                   help="validate each epoch on a random (seeded) subset of this many validation samples")
-    p.add_argument("--eval-max-samples", type=positive_int, default=None,
-                   help="eval.json: at most this many samples per split (random, seeded); default all")
-    p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
-                   help="stop after this much training time (the epoch under way is cut short, validated and saved)")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="model config fields, e.g. --set crop_channels=32 hidden=128")
+    p.add_argument(
+        "--max-train-samples",
+        type=positive_int,
+        default=None,
+        help="train on a random (seeded) subset of this many training samples",
+    )
+    p.add_argument(
+        "--max-val-samples",
+        type=positive_int,
+        default=None,
+        help="validate each epoch on a random (seeded) subset of this many validation samples",
+    )
+    p.add_argument(
+        "--eval-max-samples",
+        type=positive_int,
+        default=None,
+        help="eval.json: at most this many samples per split (random, seeded); default all",
+    )
+    p.add_argument(
+        "--time-budget",
+        type=positive_float,
+        default=None,
+        metavar="MINUTES",
+        help="stop after this much training time (the epoch under way is cut short, validated and saved)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model config fields, e.g. --set crop_channels=32 hidden=128",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -436,8 +537,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from planner.cli_args import usage_error
-    from planner.data import ShardDataset, split_indices
+    from .cli_args import usage_error
+    from .data import ShardDataset, split_indices
 
     args = build_parser().parse_args(argv)
     problem = _check_args(args)
@@ -462,28 +563,49 @@ def main(argv: Sequence[str] | None = None) -> int:
     split = split_indices(episodes, test_episodes=test_eps, val_fraction=args.val_fraction, seed=args.seed)
     sets = {k: data.subset(v) for k, v in split.items()}
     if not len(sets["train"]):
-        return usage_error("cropnav train", f"no training samples: the test episode(s) {list(test_eps)} and "
-                                            f"--val-fraction {args.val_fraction:g} take all of {args.data}")
+        return usage_error(
+            "cropnav train",
+            f"no training samples: the test episode(s) {list(test_eps)} and "
+            f"--val-fraction {args.val_fraction:g} take all of {args.data}",
+        )
     fit_sets = dict(sets)  # what training reads: maybe subsets of the split
     for key, cap in (("train", args.max_train_samples), ("val", args.max_val_samples)):
         fit_sets[key] = data.subset(subsample(split[key], cap, seed=args.seed))
     rank = distributed.from_env()
     if rank.distributed and args.batch_size % rank.world:
-        return usage_error("cropnav train", f"--batch-size {args.batch_size} does not split into {rank.world} processes")
+        return usage_error(
+            "cropnav train", f"--batch-size {args.batch_size} does not split into {rank.world} processes"
+        )
     if rank.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "split.json").write_text(json.dumps({
-        "test_episodes": list(test_eps), **{k: len(v) for k, v in split.items()},
-            "seed": args.seed, "val_fraction": args.val_fraction,
-            "max_train_samples": args.max_train_samples, "max_val_samples": args.max_val_samples,
-            "used_train": len(fit_sets["train"]), "used_val": len(fit_sets["val"]),
-            "processes": rank.world,
-        }))
+        (out / "split.json").write_text(
+            json.dumps(
+                {
+                    "test_episodes": list(test_eps),
+                    **{k: len(v) for k, v in split.items()},
+                    "seed": args.seed,
+                    "val_fraction": args.val_fraction,
+                    "max_train_samples": args.max_train_samples,
+                    "max_val_samples": args.max_val_samples,
+                    "used_train": len(fit_sets["train"]),
+                    "used_val": len(fit_sets["val"]),
+                    "processes": rank.world,
+                }
+            )
+        )
 
     config = TrainConfig(
-        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-        alpha=tuple(args.alpha), normalise_loss=not args.raw_loss, seed=args.seed, device=args.device,
-        num_workers=args.workers, max_steps_per_epoch=args.max_steps, progress=not args.no_progress,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        alpha=tuple(args.alpha),
+        normalise_loss=not args.raw_loss,
+        seed=args.seed,
+        device=args.device,
+        num_workers=args.workers,
+        max_steps_per_epoch=args.max_steps,
+        progress=not args.no_progress,
         time_budget_s=None if args.time_budget is None else args.time_budget * 60.0,
     )
     resume = None
@@ -512,8 +634,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
     try:
-        train(model=model, train_set=fit_sets["train"], val_set=fit_sets["val"], out_dir=out, config=config,
-              resume=resume, rank=rank)
+        train(
+            model=model,
+            train_set=fit_sets["train"],
+            val_set=fit_sets["val"],
+            out_dir=out,
+            config=config,
+            resume=resume,
+            rank=rank,
+        )
     finally:
         distributed.stop()
     if not rank.main:  # rank 0 evaluates and reports
@@ -521,34 +650,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not (out / "model.pt").exists():  # --epochs 0: evaluate the untrained model
         save_model(out / "model.pt", model, metadata={"epoch": 0})
 
-    from planner.models import load_model
+    from .models import load_model
 
     best = load_model(out / "model.pt", map_location=resolve_device(config.device))
     table = {
-        split_name: evaluate(best, data.subset(subsample(split[split_name], args.eval_max_samples, seed=args.seed)),
-                             batch_size=config.batch_size, device=resolve_device(config.device),
-                             alpha=config.alpha, normalise=config.normalise_loss)
-        for split_name, ds in sets.items() if len(ds)
+        split_name: evaluate(
+            best,
+            data.subset(subsample(split[split_name], args.eval_max_samples, seed=args.seed)),
+            batch_size=config.batch_size,
+            device=resolve_device(config.device),
+            alpha=config.alpha,
+            normalise=config.normalise_loss,
+        )
+        for split_name, ds in sets.items()
+        if len(ds)
     }
     (out / "eval.json").write_text(json.dumps({"model": best.name, **table}, indent=1))
     # the outcome, on stdout: each split's MSE (SI), then where the model went and which epoch it is
     print("MSE (SI units) of the saved model:")
     for split_name, r in table.items():
         print(f"  {split_name:5s} pos {r['pos']:.3e}  ori {r['ori']:.3e}  bump {r['bump']:.3e}  (loss {r['loss']:.4g})")
-    meta = (torch.load(out / "model.pt", map_location="cpu", weights_only=True).get("metadata") or {})
+    meta = torch.load(out / "model.pt", map_location="cpu", weights_only=True).get("metadata") or {}
     epoch = int(meta.get("epoch", 0))
     if epoch == 0:
         which = "untrained (no epoch ran)"
     else:
         vl = meta.get("val_loss")
         on = "validation" if len(fit_sets["val"]) else "training (no validation samples)"
-        which = (f"epoch {epoch} of {config.epochs}, the best on {on}"
-                 + (f" (loss {vl:.4g})" if isinstance(vl, (int, float)) else ""))
+        which = f"epoch {epoch} of {config.epochs}, the best on {on}" + (
+            f" (loss {vl:.4g})" if isinstance(vl, (int, float)) else ""
+        )
     print(f"model: {out / 'model.pt'} ({best.name}, {which}); figures in {out / 'eval.json'}", flush=True)
     return 0
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from .cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav train"))

@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.labels import BUMP_WINDOW, STAMP_TOLERANCE, window_variance
+from cropnav.planner.labels import BUMP_WINDOW, STAMP_TOLERANCE, window_variance
 
 from .bus_adapter import BusAdapter
 from .collection import Collector
@@ -125,12 +125,23 @@ class Agent:
         self.shaper = CommandShaper(driver.limits, dt=cfg.dt)
         self.gate = TeleopGate(deadman=cfg.deadman, tick=cfg.dt)
         self.watchdog = SensorWatchdog(timeout=cfg.sensor_timeout)
-        self.files = EpisodeRecorder(record_dir=cfg.record_dir, robot=cfg.robot, dt=cfg.dt,
-                                     keep_index=cfg.write_index, index_info={"world_seed": cfg.world_seed})
-        self.collector = Collector(world_seed=cfg.world_seed, episodes_per_world=cfg.episodes_per_world,
-                                   episode_seconds=cfg.episode_seconds, commands=cfg.commands,
-                                   command_seed=cfg.command_seed, first_episode=cfg.first_episode,
-                                   episodes=cfg.collect_episodes, dt=cfg.dt)
+        self.files = EpisodeRecorder(
+            record_dir=cfg.record_dir,
+            robot=cfg.robot,
+            dt=cfg.dt,
+            keep_index=cfg.write_index,
+            index_info={"world_seed": cfg.world_seed},
+        )
+        self.collector = Collector(
+            world_seed=cfg.world_seed,
+            episodes_per_world=cfg.episodes_per_world,
+            episode_seconds=cfg.episode_seconds,
+            commands=cfg.commands,
+            command_seed=cfg.command_seed,
+            first_episode=cfg.first_episode,
+            episodes=cfg.collect_episodes,
+            dt=cfg.dt,
+        )
         self.navigator = Navigator(planner, arrival_radius=cfg.arrival_radius, time_limit=cfg.navigate_time_limit)
         self.world_seed = int(cfg.world_seed)
         self.goal: np.ndarray | None = None
@@ -149,8 +160,9 @@ class Agent:
         self._closed = False
         self._bus: BusAdapter | None = None
         if bus is not None:
-            self._bus = BusAdapter(bus, handlers=self._handlers(), on_teleop=self._on_teleop,
-                                   request_timeout=cfg.request_timeout)
+            self._bus = BusAdapter(
+                bus, handlers=self._handlers(), on_teleop=self._on_teleop, request_timeout=cfg.request_timeout
+            )
 
     # --- properties -------------------------------------------------------------------
 
@@ -218,7 +230,9 @@ class Agent:
             SERVICES.SET_MODE: lambda req: self.set_mode(req.mode, client=req.client),
             SERVICES.ESTOP: lambda req: self.estop(),
             SERVICES.RELEASE: lambda req: self.release(),
-            SERVICES.GOAL: lambda req: self.set_goal((req.point.x, req.point.y, req.point.z), frame_id=req.header.frame_id),
+            SERVICES.GOAL: lambda req: self.set_goal(
+                (req.point.x, req.point.y, req.point.z), frame_id=req.header.frame_id
+            ),
             SERVICES.RESET: lambda req: self.reset_world(int(req.world_seed) if req.use_seed else None),
             SERVICES.RECORDING: lambda req: self.start_recording(req.label) if req.start else self.stop_recording(),
         }
@@ -298,7 +312,9 @@ class Agent:
             self.driver.send(self.applied)
 
     def set_goal(self, point: Sequence[float], *, frame_id: str = "odom") -> Reply:
-        goal, reply = validate_goal(point, frame_id=frame_id, pose=self.last_pose, max_distance=self.config.max_goal_distance)
+        goal, reply = validate_goal(
+            point, frame_id=frame_id, pose=self.last_pose, max_distance=self.config.max_goal_distance
+        )
         if goal is not None:
             self.goal = goal
             self.navigator.fault = None
@@ -372,8 +388,15 @@ class Agent:
         self._status_due = self.driver.time
 
     def _open_recording(self, *, kind: str, label: str, index: int | None = None) -> Path:
-        return self.files.open(kind=kind, mode=self.modes.mode.value, label=label, world_seed=self.world_seed,
-                               driver=self.driver.name, start=self.driver.time, index=index)
+        return self.files.open(
+            kind=kind,
+            mode=self.modes.mode.value,
+            label=label,
+            world_seed=self.world_seed,
+            driver=self.driver.name,
+            start=self.driver.time,
+            index=index,
+        )
 
     def _end_episode(self, ended_by: str) -> EpisodeSummary | None:
         return self.files.close(ended_by, now=self.driver.time, stamp_offset=self._offset)
@@ -447,9 +470,14 @@ class Agent:
             return self.collector.command(self.last_pose)
         if mode is Mode.NAVIGATE:
             stale = bool(self.watchdog.stale(t, ahead=self.config.dt))
-            return self.navigator.command(t, stale=stale, has_goal=self.goal is not None,
-                                          observe=lambda: self._observation(t), faults=faults,
-                                          publish=lambda message: self._publish_plan(message, t))
+            return self.navigator.command(
+                t,
+                stale=stale,
+                has_goal=self.goal is not None,
+                observe=lambda: self._observation(t),
+                faults=faults,
+                publish=lambda message: self._publish_plan(message, t),
+            )
         return None  # idle, estop
 
     def _observation(self, t: float) -> Observation:
@@ -473,7 +501,9 @@ class Agent:
 
     def _ingest(self, readings: list[Reading]) -> None:
         if self._bus is not None or self.recording:  # nobody listens otherwise (lockstep evaluation)
-            shifted = [dataclasses.replace(r, stamp=self._stamp(r.stamp)) for r in readings] if self._offset else readings
+            shifted = (
+                [dataclasses.replace(r, stamp=self._stamp(r.stamp)) for r in readings] if self._offset else readings
+            )
             for topic, message in reading_messages(shifted, self.driver.camera):
                 self._emit(topic, message, _msg_stamp(message))
         for r in readings:  # our own state stays on the driver's clock
@@ -507,8 +537,9 @@ class Agent:
                     self.goal = None
 
     def _finish_navigation(self, outcome: str, success: bool, reason: str) -> None:
-        self.navigator.finish(outcome, success, reason, t=self.driver.time,
-                              distance=goal_distance(self.goal, self.last_pose))
+        self.navigator.finish(
+            outcome, success, reason, t=self.driver.time, distance=goal_distance(self.goal, self.last_pose)
+        )
         # an operator's (or the evaluation's) mode change is no failure: it is not warned about
         (log.info if success or outcome == "cancelled" else log.warning)("navigate ended: %s", reason)
 

@@ -24,63 +24,107 @@ from .agent import Agent, AgentConfig
 from .collect import DEFAULT_DRIVER, _resolve
 from .wire import DEFAULT_ENDPOINT, Bus
 
-log = logging.getLogger("robot_agent.agent_main")
+log = logging.getLogger("cropnav.robot_agent.agent_main")
 
 DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "robot_agent.synthetic_driver:SyntheticDriver"}  # --driver's names
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner.cli_args import (ArgumentParser, endpoint, nonnegative_int, positive_float, positive_int)
+    from cropnav.planner.cli_args import ArgumentParser, endpoint, nonnegative_int, positive_float, positive_int
 
     p = ArgumentParser(prog="cropnav agent", description=__doc__.split("\n\n")[0])
     p.add_argument("--world-seed", type=nonnegative_int, default=0, help="the simulated world (default 0)")
-    p.add_argument("--listen", action="append", type=endpoint, default=None, metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
+    p.add_argument(
+        "--listen",
+        action="append",
+        type=endpoint,
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
+    )
     p.add_argument("--lockstep", action="store_true", help="run as fast as possible instead of in real time (tests)")
-    p.add_argument("--record-dir", default="recordings",
-                   help="episode files go to RECORD_DIR/<start time>/ (default recordings)")
-    p.add_argument("--deadman", type=positive_float, default=0.5,
-                   help="teleop: stop after this long without a valid command, s")
-    p.add_argument("--sensor-timeout", type=positive_float, default=0.5,
-                   help="navigate: stop when the camera is this stale, s")
-    p.add_argument("--max-goal-distance", type=positive_float, default=50.0, help="farthest accepted goal from the robot, m")
+    p.add_argument(
+        "--record-dir", default="recordings", help="episode files go to RECORD_DIR/<start time>/ (default recordings)"
+    )
+    p.add_argument(
+        "--deadman", type=positive_float, default=0.5, help="teleop: stop after this long without a valid command, s"
+    )
+    p.add_argument(
+        "--sensor-timeout", type=positive_float, default=0.5, help="navigate: stop when the camera is this stale, s"
+    )
+    p.add_argument(
+        "--max-goal-distance", type=positive_float, default=50.0, help="farthest accepted goal from the robot, m"
+    )
     p.add_argument("--episode-seconds", type=positive_float, default=60.0, help="collect mode: longest episode, s")
-    p.add_argument("--episodes-per-world", type=positive_int, default=4,
-                   help="collect mode: episodes from the start pose of one world before the next world (default 4)")
+    p.add_argument(
+        "--episodes-per-world",
+        type=positive_int,
+        default=4,
+        help="collect mode: episodes from the start pose of one world before the next world (default 4)",
+    )
     p.add_argument("--mode", default="idle", choices=("idle", "collect"), help="mode at start (default idle)")
-    p.add_argument("--model", default=None, metavar="PATH|NAME",
-                   help="navigate with this dynamics model: a model file, a shipped name (crop_lstm, badgr_modified: "
-                        "planner/weights/NAME.pt), bicycle (terrain-blind) or oracle (the simulator itself)")
-    p.add_argument("--samples", type=positive_int, default=None,
-                   help="navigate: sampled sequences K (default 1024; oracle 256)")
+    p.add_argument(
+        "--model",
+        default=None,
+        metavar="PATH|NAME",
+        help="navigate with this dynamics model: a model file, a shipped name (crop_lstm, badgr_modified: "
+        "planner/weights/NAME.pt), bicycle (terrain-blind) or oracle (the simulator itself)",
+    )
+    p.add_argument(
+        "--samples", type=positive_int, default=None, help="navigate: sampled sequences K (default 1024; oracle 256)"
+    )
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="navigate: sampler (default mppi)")
-    p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1",
-                   help="navigate: Eq. 4 weights (unnamed ones keep their defaults)")
-    p.add_argument("--navigate-time-limit", type=positive_float, default=None,
-                   help="navigate: give up (failure 'timeout') after this many seconds")
-    p.add_argument("--plan-samples", type=positive_int, default=None,
-                   help="navigate: trajectories per Plan message, the cheapest (default: all K)")
-    p.add_argument("--threads", type=nonnegative_int, default=2,
-                   help="torch CPU threads for the planner (0: torch's default; default 2)")
-    p.add_argument("--seconds", type=positive_float, default=None, help="exit after this many seconds of driving (tests)")
-    p.add_argument("--driver", default="sim", metavar="sim|synthetic|MODULE:CLASS",
-                   help="the robot: sim (MuJoCo, the default), synthetic (a flat course drawn without a simulator, "
-                        "robot_agent.synthetic_driver: light, for the dashboard), or a Driver class")
+    p.add_argument(
+        "--cost-weights",
+        default="",
+        metavar="goal=12,bumpy=1,ori=0.5,z=1",
+        help="navigate: Eq. 4 weights (unnamed ones keep their defaults)",
+    )
+    p.add_argument(
+        "--navigate-time-limit",
+        type=positive_float,
+        default=None,
+        help="navigate: give up (failure 'timeout') after this many seconds",
+    )
+    p.add_argument(
+        "--plan-samples",
+        type=positive_int,
+        default=None,
+        help="navigate: trajectories per Plan message, the cheapest (default: all K)",
+    )
+    p.add_argument(
+        "--threads",
+        type=nonnegative_int,
+        default=2,
+        help="torch CPU threads for the planner (0: torch's default; default 2)",
+    )
+    p.add_argument(
+        "--seconds", type=positive_float, default=None, help="exit after this many seconds of driving (tests)"
+    )
+    p.add_argument(
+        "--driver",
+        default="sim",
+        metavar="sim|synthetic|MODULE:CLASS",
+        help="the robot: sim (MuJoCo, the default), synthetic (a flat course drawn without a simulator, "
+        "robot_agent.synthetic_driver: light, for the dashboard), or a Driver class",
+    )
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from planner.cli_args import one_line, usage_error
-    from planner.cost import CostWeights
+    from cropnav.planner.cli_args import one_line, usage_error
+    from cropnav.planner.cost import CostWeights
 
     args = build_parser().parse_args(argv)
     try:
         CostWeights.parse(args.cost_weights)
     except (TypeError, ValueError) as exc:
         return usage_error("cropnav agent", f"--cost-weights {args.cost_weights!r}: {exc}")
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     listen = args.listen or [DEFAULT_ENDPOINT]
     run_dir = Path(args.record_dir) / datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     model = None
@@ -92,7 +136,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"cropnav agent: error: cannot load the model {args.model}: {one_line(exc)}", file=sys.stderr)
             return 1
     try:
-        driver = _resolve(DRIVERS.get(args.driver, args.driver))(world_seed=args.world_seed, realtime=not args.lockstep, render=True)
+        driver = _resolve(DRIVERS.get(args.driver, args.driver))(
+            world_seed=args.world_seed, realtime=not args.lockstep, render=True
+        )
     except Exception as exc:  # noqa: BLE001 - say why there is no robot
         print(f"cropnav agent: error: cannot start the driver {args.driver}: {one_line(exc)}", file=sys.stderr)
         return 1
@@ -132,9 +178,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if not reply.ok:
                     print(f"cropnav agent: {reply.message}", file=sys.stderr)
                     return 1
-            print(f"cropnav agent: {driver.name} world {args.world_seed}, listening on {', '.join(listen)}, "
-                  f"{'lockstep' if args.lockstep else 'real time'}, mode {agent.mode.value}"
-                  f"{', planner ' + planner.name if planner is not None else ''}", flush=True)
+            print(
+                f"cropnav agent: {driver.name} world {args.world_seed}, listening on {', '.join(listen)}, "
+                f"{'lockstep' if args.lockstep else 'real time'}, mode {agent.mode.value}"
+                f"{', planner ' + planner.name if planner is not None else ''}",
+                flush=True,
+            )
             try:
                 agent.run(seconds=args.seconds, realtime=not args.lockstep, stop=stop)
             finally:
@@ -143,8 +192,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
         driver.close()
-    print(f"cropnav agent: stopped after {agent.steps if agent else 0} ticks; "
-          f"{len(agent.episodes) if agent else 0} episode(s) in {run_dir}", flush=True)
+    print(
+        f"cropnav agent: stopped after {agent.steps if agent else 0} ticks; "
+        f"{len(agent.episodes) if agent else 0} episode(s) in {run_dir}",
+        flush=True,
+    )
     return 0
 
 
@@ -152,7 +204,7 @@ def _load_model(args: argparse.Namespace):
     """The dynamics model (None for the oracle, whose model is the driver); imports torch."""
     import torch
 
-    import planner.models  # noqa: F401  (torchvision now, before any rendering)
+    import cropnav.planner.models  # noqa: F401  (torchvision now, before any rendering)
 
     from .navigation import load_dynamics_model
 
@@ -161,8 +213,9 @@ def _load_model(args: argparse.Namespace):
     return None if args.model == "oracle" else load_dynamics_model(args.model)
 
 
-def build_planner(spec: str, *, config=None, driver: Any = None, weights_dir: str | Path | None = None,
-                  wheelbase: float | None = None):
+def build_planner(
+    spec: str, *, config=None, driver: Any = None, weights_dir: str | Path | None = None, wheelbase: float | None = None
+):
     """A navigation planner by name (see ``--model``): ``oracle`` needs the SimDriver
     (``driver``); ``bicycle`` takes the wheelbase from ``driver.car_params`` when given."""
     # torch is imported only when a planner is wanted
@@ -183,12 +236,13 @@ def build_planner(spec: str, *, config=None, driver: Any = None, weights_dir: st
 def _make_planner(args: argparse.Namespace, model, driver):
     import dataclasses
 
-    from planner.cost import CostWeights
+    from cropnav.planner.cost import CostWeights
 
     from .navigation import NavigationConfig, NavigationPlanner
 
-    config = NavigationConfig(sampler=args.sampler, weights=CostWeights.parse(args.cost_weights),
-                              message_samples=args.plan_samples)
+    config = NavigationConfig(
+        sampler=args.sampler, weights=CostWeights.parse(args.cost_weights), message_samples=args.plan_samples
+    )
     if args.model == "oracle":
         from .oracle import ORACLE_SAMPLES
 
@@ -205,6 +259,6 @@ def _make_planner(args: argparse.Namespace, model, driver):
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     sys.exit(run_main(main, prog="cropnav agent"))

@@ -28,8 +28,14 @@ log = logging.getLogger(__name__)
 class BusAdapter:
     """Declares the agent's topics and services on ``bus``; ``handlers`` answer the services."""
 
-    def __init__(self, bus: Bus, *, handlers: dict[Service, Callable[[Any], Reply]],
-                 on_teleop: Callable[[Any], None], request_timeout: float):
+    def __init__(
+        self,
+        bus: Bus,
+        *,
+        handlers: dict[Service, Callable[[Any], Reply]],
+        on_teleop: Callable[[Any], None],
+        request_timeout: float,
+    ):
         self.request_timeout = request_timeout
         self.loop_thread: int | None = None  # the thread that steps the agent, while it runs
         self.accepting = True  # False once the loop has stopped or the agent closes

@@ -171,8 +171,13 @@ def collect(
 
     # The bar counts the episode budget (episodes x seconds): an episode that ends
     # early counts in full. The postfix says what was really simulated.
-    bar = tqdm(total=episodes * seconds, desc="collect", disable=not progress, dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s budget [{elapsed}<{remaining}{postfix}]")
+    bar = tqdm(
+        total=episodes * seconds,
+        desc="collect",
+        disable=not progress,
+        dynamic_ncols=True,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s budget [{elapsed}<{remaining}{postfix}]",
+    )
     simulated = [0.0]
 
     def postfix() -> str:
@@ -228,7 +233,10 @@ def _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode) -> 
         tasks.put(world)
     for _ in range(jobs):
         tasks.put(None)
-    procs = [ctx.Process(target=_worker, args=(driver, world_seed, config, tasks, results, w), daemon=True) for w in range(jobs)]
+    procs = [
+        ctx.Process(target=_worker, args=(driver, world_seed, config, tasks, results, w), daemon=True)
+        for w in range(jobs)
+    ]
     for p in procs:
         p.start()
     limits: dict[int, tuple[str, dict]] = {}
@@ -268,8 +276,14 @@ def _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode) -> 
 
 
 def build_parser():
-    from planner.cli_args import (ArgumentParser, nonnegative_float, nonnegative_int, positive_float, positive_int,
-                                  probability)
+    from cropnav.planner.cli_args import (
+        ArgumentParser,
+        nonnegative_float,
+        nonnegative_int,
+        positive_float,
+        positive_int,
+        probability,
+    )
 
     parser = ArgumentParser(
         prog="cropnav collect",
@@ -277,37 +291,64 @@ def build_parser():
         "Writes OUT/episodes/ep_NNNNN.mcap and OUT/index.json (+ index.csv).",
     )
     parser.add_argument("--episodes", type=positive_int, default=40, help="number of episodes (default 40)")
-    parser.add_argument("--seconds", type=positive_float, default=60.0,
-                        help="longest episode, simulated seconds (default 60)")
-    parser.add_argument("--world-seed", type=nonnegative_int, default=0,
-                        help="episode i runs in world WORLD_SEED + i // EPISODES_PER_WORLD (default 0)")
-    parser.add_argument("--episodes-per-world", type=positive_int, default=4,
-                        help="episodes in one world, each from the start pose, before the next world (default 4)")
-    parser.add_argument("--command-seed", type=nonnegative_int, default=None,
-                        help="seed of the random commands (default: the world seed)")
+    parser.add_argument(
+        "--seconds", type=positive_float, default=60.0, help="longest episode, simulated seconds (default 60)"
+    )
+    parser.add_argument(
+        "--world-seed",
+        type=nonnegative_int,
+        default=0,
+        help="episode i runs in world WORLD_SEED + i // EPISODES_PER_WORLD (default 0)",
+    )
+    parser.add_argument(
+        "--episodes-per-world",
+        type=positive_int,
+        default=4,
+        help="episodes in one world, each from the start pose, before the next world (default 4)",
+    )
+    parser.add_argument(
+        "--command-seed",
+        type=nonnegative_int,
+        default=None,
+        help="seed of the random commands (default: the world seed)",
+    )
     parser.add_argument("--out", default="data/collect", help="output folder (default data/collect)")
-    parser.add_argument("--jobs", type=positive_int, default=min(2, os.cpu_count() or 1),
-                        help="worker processes, one simulator each (default: min(2, CPUs))")
-    parser.add_argument("--overwrite", action="store_true", help="write into an output folder that already holds episodes")
-    parser.add_argument("--min-speed", type=nonnegative_float, default=RandomCommandConfig.min_speed,
-                        help="slowest random speed, m/s")
-    parser.add_argument("--max-speed", type=positive_float, default=None,
-                        help="fastest random speed, m/s (default: the car's limit)")
+    parser.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes, one simulator each (default: min(2, CPUs))",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="write into an output folder that already holds episodes"
+    )
+    parser.add_argument(
+        "--min-speed", type=nonnegative_float, default=RandomCommandConfig.min_speed, help="slowest random speed, m/s"
+    )
+    parser.add_argument(
+        "--max-speed", type=positive_float, default=None, help="fastest random speed, m/s (default: the car's limit)"
+    )
     parser.add_argument("--reverse-probability", type=probability, default=RandomCommandConfig.reverse_probability)
     parser.add_argument("--stop-probability", type=probability, default=RandomCommandConfig.stop_probability)
-    parser.add_argument("--min-hold", type=positive_float, default=RandomCommandConfig.min_hold,
-                        help="shortest hold of a command, s")
-    parser.add_argument("--max-hold", type=positive_float, default=RandomCommandConfig.max_hold,
-                        help="longest hold of a command, s")
-    parser.add_argument("--heading-gain", type=nonnegative_float, default=RandomCommandConfig.heading_gain,
-                        help="heading guard, rad of steering per rad of heading error (0: pure uniform random)")
+    parser.add_argument(
+        "--min-hold", type=positive_float, default=RandomCommandConfig.min_hold, help="shortest hold of a command, s"
+    )
+    parser.add_argument(
+        "--max-hold", type=positive_float, default=RandomCommandConfig.max_hold, help="longest hold of a command, s"
+    )
+    parser.add_argument(
+        "--heading-gain",
+        type=nonnegative_float,
+        default=RandomCommandConfig.heading_gain,
+        help="heading guard, rad of steering per rad of heading error (0: pure uniform random)",
+    )
     parser.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from planner.cli_args import debug_enabled, one_line, usage_error
+    from cropnav.planner.cli_args import debug_enabled, one_line, usage_error
 
     args = build_parser().parse_args(argv)
     try:
@@ -362,6 +403,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     sys.exit(run_main(main, prog="cropnav collect"))

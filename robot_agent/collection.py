@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from planner.geometry import yaw_of_quat
+from cropnav.planner.geometry import yaw_of_quat
 
 from .driver import Command, CommandLimits, Termination, VioPose
 from .random_commands import RandomCommandConfig, RandomCommands
@@ -45,9 +45,18 @@ class CollectEpisode:
 class Collector:
     """The state of collect mode between and during its episodes."""
 
-    def __init__(self, *, world_seed: int, episodes_per_world: int, episode_seconds: float,
-                 commands: RandomCommandConfig, command_seed: int | None, first_episode: int = 0,
-                 episodes: int | None = None, dt: float = 0.1):
+    def __init__(
+        self,
+        *,
+        world_seed: int,
+        episodes_per_world: int,
+        episode_seconds: float,
+        commands: RandomCommandConfig,
+        command_seed: int | None,
+        first_episode: int = 0,
+        episodes: int | None = None,
+        dt: float = 0.1,
+    ):
         self.world_seed = int(world_seed)
         self.episodes_per_world = max(1, int(episodes_per_world))
         self.episode_seconds = float(episode_seconds)
@@ -86,8 +95,9 @@ class Collector:
         same_world = self._last == i - 1 and i % self.episodes_per_world != 0 and current_world == seed
         self._last = i
         self._yaw0 = None
-        self._random = RandomCommands(limits, self.commands, seed=np.random.SeedSequence([self.command_seed, i]),
-                                      dt=self.dt)
+        self._random = RandomCommands(
+            limits, self.commands, seed=np.random.SeedSequence([self.command_seed, i]), dt=self.dt
+        )
         return CollectEpisode(index=i, world_seed=seed, same_world=same_world)
 
     def stop(self) -> None:

@@ -48,9 +48,10 @@ from typing import Any
 
 import numpy as np
 
-from planner.geometry import CameraModel, camera_from_dict, quat_to_matrix
-from planner.labels import EpisodeStreams, LabelConfig, Samples, hold_after_termination, make_samples
-from robot_agent.wire import TOPICS, LogError, LogMessage, LogReader, decode_color, decode_depth
+from cropnav.planner.geometry import CameraModel, camera_from_dict, quat_to_matrix
+from cropnav.planner.labels import EpisodeStreams, LabelConfig, Samples, hold_after_termination, make_samples
+
+from .wire import TOPICS, LogError, LogMessage, LogReader, decode_color, decode_depth
 
 __all__ = [
     "DEFAULT_HEIGHT",
@@ -143,7 +144,8 @@ def _decoded(log: LogReader, topics: Iterable[str]) -> Iterator[tuple[str, int, 
             decoded = m.decode()
         except Exception as exc:  # noqa: BLE001 - everything before it is good
             log.damage = (log.damage + "; " if log.damage else "") + (
-                f"{m.topic} at {m.log_time:.3f} s does not decode ({type(exc).__name__}: {exc})")
+                f"{m.topic} at {m.log_time:.3f} s does not decode ({type(exc).__name__}: {exc})"
+            )
             return
         yield m.topic, m.log_time_ns, decoded
 
@@ -208,8 +210,14 @@ def camera_from_log(info: Any, tf_messages: Sequence[Any]) -> CameraModel:
     if k.size != 9 or k[0] <= 0 or k[4] <= 0 or int(info.width) <= 0 or int(info.height) <= 0:
         raise EpisodeError(f"camera_info has no usable intrinsics (k={k.tolist()}, {info.width}x{info.height})")
     return CameraModel(
-        width=int(info.width), height=int(info.height), fx=float(k[0]), fy=float(k[4]), cx=float(k[2]),
-        cy=float(k[5]), T_base_camera=T, frame_id=frame,
+        width=int(info.width),
+        height=int(info.height),
+        fx=float(k[0]),
+        fy=float(k[4]),
+        cx=float(k[2]),
+        cy=float(k[5]),
+        T_base_camera=T,
+        frame_id=frame,
     )
 
 
@@ -364,10 +372,16 @@ def read_streams(log: LogReader, robot: str, cfg: BuildConfig) -> Streams:
         return ns
 
     odom_ns, imu_ns, cmd_ns = stamps(odom_ns, odom_log), stamps(imu_ns, imu_log), stamps(cmd_ns, cmd_log)
-    color_from_log, depth_from_log = color_ns is not stamps(color_ns, color_log), depth_ns is not stamps(depth_ns, depth_log)
+    color_from_log, depth_from_log = (
+        color_ns is not stamps(color_ns, color_log),
+        depth_ns is not stamps(depth_ns, depth_log),
+    )
     color_ns, depth_ns = stamps(color_ns, color_log), stamps(depth_ns, depth_log)
-    missing = [f"/{robot}/{TOPIC_NAMES[k]}" for k, ns in
-               (("color", color_ns), ("depth", depth_ns), ("imu", imu_ns), ("odom", odom_ns), ("cmd", cmd_ns)) if not ns]
+    missing = [
+        f"/{robot}/{TOPIC_NAMES[k]}"
+        for k, ns in (("color", color_ns), ("depth", depth_ns), ("imu", imu_ns), ("odom", odom_ns), ("cmd", cmd_ns))
+        if not ns
+    ]
     if missing:
         raise EpisodeError(f"no messages on {', '.join(missing)}" + (f" ({log.damage})" if log.damage else ""))
     origin = min(min(odom_ns), min(imu_ns), min(cmd_ns), min(color_ns))
@@ -401,9 +415,18 @@ def read_streams(log: LogReader, robot: str, cfg: BuildConfig) -> Streams:
         cmd_speed=c_v,
         cmd_steering=c_s,
     )
-    return Streams(origin_ns=int(origin), streams=streams, color_ns=col, depth_ns=best, damaged=log.damage,
-                   first_color=first_color, first_depth=first_depth, camera_changes=camera_changes,
-                   color_from_log=color_from_log, depth_from_log=depth_from_log)
+    return Streams(
+        origin_ns=int(origin),
+        streams=streams,
+        color_ns=col,
+        depth_ns=best,
+        damaged=log.damage,
+        first_color=first_color,
+        first_depth=first_depth,
+        camera_changes=camera_changes,
+        color_from_log=color_from_log,
+        depth_from_log=depth_from_log,
+    )
 
 
 def _spans_gap(stamps: np.ndarray, max_gap: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -418,8 +441,9 @@ def _spans_gap(stamps: np.ndarray, max_gap: float, lo: np.ndarray, hi: np.ndarra
     return bad
 
 
-def filter_samples(samples: Samples, streams: EpisodeStreams, label: LabelConfig, cfg: BuildConfig,
-                   *, damaged: bool) -> tuple[Samples, dict[str, int]]:
+def filter_samples(
+    samples: Samples, streams: EpisodeStreams, label: LabelConfig, cfg: BuildConfig, *, damaged: bool
+) -> tuple[Samples, dict[str, int]]:
     """Drop samples that make_samples accepts but a gap or a damaged end makes doubtful.
 
     make_samples already refuses interpolation across an odometry gap longer
@@ -461,10 +485,15 @@ def filter_samples(samples: Samples, streams: EpisodeStreams, label: LabelConfig
     return kept, {k: v for k, v in counts.items() if v}
 
 
-TERMINATIONS_HELD = ("stuck", "collision")  # the car stays where it stopped (not off_map, flipped: no ground truth of that)
+TERMINATIONS_HELD = (
+    "stuck",
+    "collision",
+)  # the car stays where it stopped (not off_map, flipped: no ground truth of that)
 
 
-def episode_samples(streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = "") -> tuple[Samples, dict[str, int]]:
+def episode_samples(
+    streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = ""
+) -> tuple[Samples, dict[str, int]]:
     """Label one episode's streams: make_samples, then :func:`filter_samples`.
 
     With ``cfg.hold_after_termination`` an intact episode that ended by a
@@ -499,15 +528,23 @@ def _check_images(streams: Streams, camera: CameraModel) -> None:
         )
 
 
-def iter_frames(log: LogReader, robot: str, streams: Streams, frames: np.ndarray, cfg: BuildConfig,
-                bad: set[int], *, shape: tuple[int, int]) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+def iter_frames(
+    log: LogReader,
+    robot: str,
+    streams: Streams,
+    frames: np.ndarray,
+    cfg: BuildConfig,
+    bad: set[int],
+    *,
+    shape: tuple[int, int],
+) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """Pass 2: (frame index, rgb, depth_mm) at model resolution for each of ``frames``, in frame order.
 
     Frames arrive in log order; a small reorder buffer hands them out sorted.
     A frame whose image cannot be decoded (or has another size) is added to
     ``bad`` and skipped.
     """
-    from planner.data import resize_rgbd
+    from cropnav.planner.data import resize_rgbd
 
     need = set(int(i) for i in frames)
     by_color = {int(ns): int(i) for i, ns in enumerate(streams.color_ns) if int(i) in need}
@@ -589,9 +626,11 @@ class EpisodeReport:
         if self.status == "skipped":
             return head + f"skipped: {self.reason}"
         drops = ", ".join(f"{k} {v}" for k, v in self.dropped.items())
-        s = (f"{self.samples} samples from {self.frames} frames, {self.duration_s:.1f} s"
-             + (f", world {self.world_seed}" if self.world_seed is not None else "")
-             + (f" (dropped: {drops})" if drops else ""))
+        s = (
+            f"{self.samples} samples from {self.frames} frames, {self.duration_s:.1f} s"
+            + (f", world {self.world_seed}" if self.world_seed is not None else "")
+            + (f" (dropped: {drops})" if drops else "")
+        )
         if self.status == "truncated":
             s += f"; TRUNCATED, used up to the damage: {self.reason}"
         elif self.reason:
@@ -682,7 +721,7 @@ def build(
 def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
     from tqdm import tqdm
 
-    from planner.data import ShardDataset, ShardWriter, split_indices
+    from cropnav.planner.data import ShardDataset, ShardWriter, split_indices
 
     label = label or LabelConfig()
     cfg = config or BuildConfig()
@@ -714,8 +753,10 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         else:
             diff = camera_difference(camera, cam)
             if diff:
-                raise ValueError(f"{path}: its camera differs from {camera_src}'s ({diff}); "
-                                 "a data set holds one camera: build them separately")
+                raise ValueError(
+                    f"{path}: its camera differs from {camera_src}'s ({diff}); "
+                    "a data set holds one camera: build them separately"
+                )
         logs[i] = (log, robot, cam)
     for rep in reports:
         if rep.status == "skipped":
@@ -724,8 +765,8 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         raise ValueError("no usable episode: " + "; ".join(f"{r.file}: {r.reason}" for r in reports))
 
     metadata = {
-        "builder": "robot_agent.dataset",
-        "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "builder": "cropnav.robot_agent.dataset",
+        "built_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "inputs": [str(p) for p in inputs],
         "labels": dataclasses.asdict(label),
         "build": dataclasses.asdict(cfg),
@@ -737,9 +778,18 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         metadata["software_version"] = version("cropnav")
     except Exception:  # noqa: BLE001
         metadata["software_version"] = "0+unknown"
-    writer = ShardWriter(out, image_width=cfg.width, image_height=cfg.height, camera=camera, horizon=label.horizon,
-                         dt=label.dt, shard_size=cfg.shard_size, depth_max=cfg.depth_max, metadata=metadata,
-                         overwrite=overwrite)
+    writer = ShardWriter(
+        out,
+        image_width=cfg.width,
+        image_height=cfg.height,
+        camera=camera,
+        horizon=label.horizon,
+        dt=label.dt,
+        shard_size=cfg.shard_size,
+        depth_max=cfg.depth_max,
+        metadata=metadata,
+        overwrite=overwrite,
+    )
     root = Path(out)
     bar = tqdm(total=len(files), unit="ep", desc="dataset", disable=not progress, dynamic_ncols=True, file=sys.stderr)
     bar.update(len(files) - len(logs))
@@ -750,7 +800,9 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
             try:
                 streams = read_streams(log, robot, cfg)
                 if streams.camera_changes:
-                    raise EpisodeError(f"camera_info changes within the episode ({streams.camera_changes} messages differ)")
+                    raise EpisodeError(
+                        f"camera_info changes within the episode ({streams.camera_changes} messages differ)"
+                    )
                 _check_images(streams, cam)
                 samples, dropped = episode_samples(streams, label, cfg, ended_by=rep.episode_end.get("ended_by", ""))
             except EpisodeError as exc:
@@ -766,14 +818,24 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
                 k = 0
                 pos = {int(f): n for n, f in enumerate(samples.frame_index)}
                 origin = streams.origin_ns * 1e-9
-                for frame, rgb, depth in iter_frames(log, robot, streams, samples.frame_index, cfg, bad,
-                                                     shape=(cam.height, cam.width)):
+                for frame, rgb, depth in iter_frames(
+                    log, robot, streams, samples.frame_index, cfg, bad, shape=(cam.height, cam.width)
+                ):
                     n = pos[frame]
-                    writer.add({
-                        "rgb": rgb, "depth_mm": depth, "state": samples.state[n], "actions": samples.actions[n],
-                        "dp": samples.dp[n], "dr": samples.dr[n], "bump": samples.bump[n],
-                        "positions": samples.positions[n], "episode": i, "stamp": origin + float(samples.stamp[n]),
-                    })
+                    writer.add(
+                        {
+                            "rgb": rgb,
+                            "depth_mm": depth,
+                            "state": samples.state[n],
+                            "actions": samples.actions[n],
+                            "dp": samples.dp[n],
+                            "dr": samples.dr[n],
+                            "bump": samples.bump[n],
+                            "positions": samples.positions[n],
+                            "episode": i,
+                            "stamp": origin + float(samples.stamp[n]),
+                        }
+                    )
                     k += 1
                 if bad:
                     rep.dropped["bad_image"] = len(bad)
@@ -806,7 +868,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         "seed": 0,
         "counts": {k: int(len(v)) for k, v in split.items()},
         "how": "planner.data.split_indices(episodes, test_episodes=test_episodes, val_fraction=val_fraction); "
-               "`cropnav train` holds out the last episode by default, which is rule 'last'",
+        "`cropnav train` holds out the last episode by default, which is rule 'last'",
     }
     metadata["summary"] = {
         "episodes": len(reports),
@@ -831,7 +893,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
 
 def _print_info(root: Path) -> int:
     path = root / "index.json"
-    from planner.cli_args import usage_error
+    from cropnav.planner.cli_args import usage_error
 
     if not path.exists():
         return usage_error("cropnav dataset info", f"{root} holds no data set (no index.json)")
@@ -843,9 +905,11 @@ def _print_info(root: Path) -> int:
         return usage_error("cropnav dataset info", f"{path} is not a cropnav data set")
     md = idx.get("metadata", {})
     cam = camera_from_dict(idx["camera"])
-    print(f"{root}: {idx['count']} samples in {len(idx['shards'])} shard(s), "
-          f"images {idx['image_width']}x{idx['image_height']} (camera {cam.width}x{cam.height}, "
-          f"fx {cam.fx:.1f} fy {cam.fy:.1f}), H = {idx['horizon']} x {idx['dt']} s")
+    print(
+        f"{root}: {idx['count']} samples in {len(idx['shards'])} shard(s), "
+        f"images {idx['image_width']}x{idx['image_height']} (camera {cam.width}x{cam.height}, "
+        f"fx {cam.fx:.1f} fy {cam.fy:.1f}), H = {idx['horizon']} x {idx['dt']} s"
+    )
     lab = md.get("labels")
     if lab:
         print("labeller: " + ", ".join(f"{k}={v}" for k, v in lab.items()))
@@ -855,62 +919,100 @@ def _print_info(root: Path) -> int:
         for s in sources:
             w = "" if s.get("world_seed") is None else str(s["world_seed"])
             status = s["status"] + ("" if not s.get("reason") else "*")
-            print(f"{s['id']:>4} {s['samples']:>7} {s['frames']:>6} {s['duration_s']:>7.1f} {w:>5}  {status:10s} {s['file']}")
+            print(
+                f"{s['id']:>4} {s['samples']:>7} {s['frames']:>6} {s['duration_s']:>7.1f} {w:>5}  {status:10s} {s['file']}"
+            )
         notes = [s for s in sources if s.get("reason")]
         for s in notes:
             print(f"  * [{s['id']}] {s['reason']}")
     split = md.get("split")
     if split:
         c = split.get("counts", {})
-        print(f"split: test episode(s) {split['test_episodes']} (rule {split['rule']}); "
-              f"train {c.get('train')}, val {c.get('val')}, test {c.get('test')} samples")
+        print(
+            f"split: test episode(s) {split['test_episodes']} (rule {split['rule']}); "
+            f"train {c.get('train')}, val {c.get('val')}, test {c.get('test')} samples"
+        )
     st = idx.get("stats", {})
     if st.get("dp", {}).get("count"):
         dp, bump = st["dp"], st["bump"]
-        print("dp mean " + ", ".join(f"{x:.3f}" for x in dp["mean"]) + " m; bump mean "
-              f"{bump['mean'][0]:.3g} std {bump['std'][0]:.3g}")
+        print(
+            "dp mean " + ", ".join(f"{x:.3f}" for x in dp["mean"]) + " m; bump mean "
+            f"{bump['mean'][0]:.3g} std {bump['std'][0]:.3g}"
+        )
     sm = md.get("summary")
     if sm:
-        print(f"built in {sm['wall_seconds']} s ({sm['samples_per_second']} samples/s), "
-              f"{sm['bytes_written'] / 1e6:.1f} MB")
+        print(
+            f"built in {sm['wall_seconds']} s ({sm['samples_per_second']} samples/s), "
+            f"{sm['bytes_written'] / 1e6:.1f} MB"
+        )
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner.cli_args import ArgumentParser, float_range, positive_float, positive_int
+    from cropnav.planner.cli_args import ArgumentParser, float_range, positive_float, positive_int
 
     w, h = DEFAULT_WIDTH, DEFAULT_HEIGHT
     lc = LabelConfig()
     p = ArgumentParser(prog="cropnav dataset", description="Labelled data sets from recorded episodes.")
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True)
-    b = sub.add_parser("build", help="label MCAP episodes and write a sharded data set",
-                       description="Label MCAP episodes (files, or folders searched for *.mcap) and write a "
-                                   "sharded data set (planner.data format). See docs/DATASET.md.")
+    b = sub.add_parser(
+        "build",
+        help="label MCAP episodes and write a sharded data set",
+        description="Label MCAP episodes (files, or folders searched for *.mcap) and write a "
+        "sharded data set (planner.data format). See docs/DATASET.md.",
+    )
     b.add_argument("logs", nargs="+", metavar="LOGS", help="MCAP files or folders of them")
     b.add_argument("-o", "--out", required=True, metavar="DATA", help="data set folder to write")
     b.add_argument("--width", type=positive_int, default=w, help=f"image width at model resolution (default {w})")
     b.add_argument("--height", type=positive_int, default=h, help=f"image height at model resolution (default {h})")
     b.add_argument("--horizon", type=positive_int, default=lc.horizon, help=f"steps per sample (default {lc.horizon})")
     b.add_argument("--dt", type=positive_float, default=lc.dt, help=f"seconds per step (default {lc.dt})")
-    b.add_argument("--stride", type=positive_int, default=lc.stride, help="use every N-th camera frame as a sample start")
-    b.add_argument("--action-mode", choices=("mean", "start"), default=lc.action_mode,
-                   help="command per step: time average over the step, or the one at its start")
-    b.add_argument("--max-odom-gap", type=positive_float, default=lc.max_odom_gap,
-                   help=f"s; no sample spans a longer odometry gap (default {lc.max_odom_gap})")
-    b.add_argument("--max-cmd-age", type=positive_float, default=lc.max_cmd_age,
-                   help=f"s; no sample spans a longer gap in the applied commands (default {lc.max_cmd_age})")
-    b.add_argument("--max-imu-gap", type=positive_float, default=BuildConfig.max_imu_gap,
-                   help=f"s; no bump window spans a longer IMU gap (default {BuildConfig.max_imu_gap})")
+    b.add_argument(
+        "--stride", type=positive_int, default=lc.stride, help="use every N-th camera frame as a sample start"
+    )
+    b.add_argument(
+        "--action-mode",
+        choices=("mean", "start"),
+        default=lc.action_mode,
+        help="command per step: time average over the step, or the one at its start",
+    )
+    b.add_argument(
+        "--max-odom-gap",
+        type=positive_float,
+        default=lc.max_odom_gap,
+        help=f"s; no sample spans a longer odometry gap (default {lc.max_odom_gap})",
+    )
+    b.add_argument(
+        "--max-cmd-age",
+        type=positive_float,
+        default=lc.max_cmd_age,
+        help=f"s; no sample spans a longer gap in the applied commands (default {lc.max_cmd_age})",
+    )
+    b.add_argument(
+        "--max-imu-gap",
+        type=positive_float,
+        default=BuildConfig.max_imu_gap,
+        help=f"s; no bump window spans a longer IMU gap (default {BuildConfig.max_imu_gap})",
+    )
     b.add_argument("--depth-max", type=positive_float, default=BuildConfig.depth_max, help="m (default 10)")
     b.add_argument("--robot", default=None, help="topic prefix (default: from the episode metadata, else raicart)")
-    b.add_argument("--test-episode", default="last",
-                   help="held-out test episode: last (default, what `cropnav train` assumes), longest, none, or an id")
-    b.add_argument("--hold-after-termination", type=float_range(0.0, 30.0, unit="s"),
-                   default=BuildConfig.hold_after_termination, metavar="S",
-                   help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
-                        f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
-                        "0: off; see docs/DATASET.md)")
-    b.add_argument("--shard-size", type=positive_int, default=BuildConfig.shard_size, help="samples per shard (default 512)")
+    b.add_argument(
+        "--test-episode",
+        default="last",
+        help="held-out test episode: last (default, what `cropnav train` assumes), longest, none, or an id",
+    )
+    b.add_argument(
+        "--hold-after-termination",
+        type=float_range(0.0, 30.0, unit="s"),
+        default=BuildConfig.hold_after_termination,
+        metavar="S",
+        help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
+        f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
+        "0: off; see docs/DATASET.md)",
+    )
+    b.add_argument(
+        "--shard-size", type=positive_int, default=BuildConfig.shard_size, help="samples per shard (default 512)"
+    )
     b.add_argument("--overwrite", action="store_true", help="replace a data set already in DATA")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="print what a data set holds")
@@ -919,7 +1021,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import usage_error
+    from cropnav.planner.cli_args import usage_error
 
     args = build_parser().parse_args(argv)
     if args.cmd == "info":
@@ -928,16 +1030,32 @@ def main(argv: list[str] | None = None) -> int:
         try:
             int(args.test_episode)
         except ValueError:
-            return usage_error("cropnav dataset build", "--test-episode must be last, longest, none or an id, "
-                                                        f"not {args.test_episode!r}")
-    label = LabelConfig(horizon=args.horizon, dt=args.dt, stride=args.stride, action_mode=args.action_mode,
-                        max_odom_gap=args.max_odom_gap, max_cmd_age=args.max_cmd_age)
-    cfg = BuildConfig(width=args.width, height=args.height, depth_max=args.depth_max, robot=args.robot,
-                      max_imu_gap=args.max_imu_gap, shard_size=args.shard_size, test_episode=args.test_episode,
-                      hold_after_termination=args.hold_after_termination)
+            return usage_error(
+                "cropnav dataset build",
+                f"--test-episode must be last, longest, none or an id, not {args.test_episode!r}",
+            )
+    label = LabelConfig(
+        horizon=args.horizon,
+        dt=args.dt,
+        stride=args.stride,
+        action_mode=args.action_mode,
+        max_odom_gap=args.max_odom_gap,
+        max_cmd_age=args.max_cmd_age,
+    )
+    cfg = BuildConfig(
+        width=args.width,
+        height=args.height,
+        depth_max=args.depth_max,
+        robot=args.robot,
+        max_imu_gap=args.max_imu_gap,
+        shard_size=args.shard_size,
+        test_episode=args.test_episode,
+        hold_after_termination=args.hold_after_termination,
+    )
     try:
-        index = build(args.logs, args.out, label=label, config=cfg, overwrite=args.overwrite,
-                      progress=not args.no_progress)
+        index = build(
+            args.logs, args.out, label=label, config=cfg, overwrite=args.overwrite, progress=not args.no_progress
+        )
     except FileExistsError as exc:
         return usage_error("cropnav dataset build", f"{exc}; pass --overwrite or another -o")
     except (FileNotFoundError, ValueError) as exc:
@@ -955,6 +1073,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav dataset"))

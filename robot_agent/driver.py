@@ -17,7 +17,7 @@ import enum
 
 import numpy as np
 
-from planner.geometry import CameraModel
+from cropnav.planner.geometry import CameraModel
 
 __all__ = [
     "CameraFrame",

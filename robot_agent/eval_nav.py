@@ -34,7 +34,7 @@ every trial. The markdown goes to ``--out``, the rows to the same name
 from __future__ import annotations
 
 # torch/torchvision before any MuJoCo renderer draws (importing them afterwards crashes the process)
-import planner.models  # noqa: F401  isort: skip
+import cropnav.planner.models  # noqa: F401  isort: skip
 
 import argparse
 import collections
@@ -53,8 +53,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DelayedDriver", "DelayedPlanner", "TrialResult", "run_trial", "bumpiness_experienced",
-           "summarize", "main"]
+__all__ = ["DelayedDriver", "DelayedPlanner", "TrialResult", "run_trial", "bumpiness_experienced", "summarize", "main"]
 
 PLANNERS = ("crop_lstm", "badgr_modified", "oracle", "bicycle")
 EPS = 1e-9
@@ -181,8 +180,9 @@ def bumpiness_experienced(trace: dict[str, np.ndarray], t0: float, t1: float, wi
     return float(np.mean(vs)) if vs else float(np.var(a))
 
 
-def straw_share(trace: dict[str, np.ndarray], course: Any, t0: float, t1: float, *, wheelbase: float = 0.5,
-                min_speed: float = 0.05) -> float:
+def straw_share(
+    trace: dict[str, np.ndarray], course: Any, t0: float, t1: float, *, wheelbase: float = 0.5, min_speed: float = 0.05
+) -> float:
     """Share of the moving time in (t0, t1] with the car's centre (mid-wheelbase) on the straw blanket."""
     t = trace["t"]
     sel = (t > t0 + EPS) & (t <= t1 + EPS) & (np.abs(trace["speed"]) > min_speed)
@@ -218,13 +218,22 @@ def sign_test_p(wins: int, losses: int) -> float:
     if n == 0:
         return 1.0
     k = min(wins, losses)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
     return min(1.0, 2.0 * tail)
 
 
-def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, trial: int, time_limit: float,
-              fixed_latency: float | None = None, arrival_radius: float = 1.0,
-              record_dir: Path | None = None) -> TrialResult:
+def run_trial(
+    sim: Any,
+    planner: Any,
+    *,
+    planner_name: str,
+    distance: float,
+    trial: int,
+    time_limit: float,
+    fixed_latency: float | None = None,
+    arrival_radius: float = 1.0,
+    record_dir: Path | None = None,
+) -> TrialResult:
     """One point-goal trial from the start of the sim's current world (reset here)."""
     from .agent import Agent, AgentConfig
     from .modes import Mode
@@ -236,8 +245,13 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
     delayed = DelayedPlanner(planner, drv, fixed_latency=fixed_latency)
     # The agent's own (VIO) arrival radius is half the success radius, so that the true 1 m decides
     # (VIO drifts a few cm over 15 m; at 1 m exactly a trial would end at 1.03 m true, a failure).
-    cfg = AgentConfig(world_seed=seed, arrival_radius=0.5 * arrival_radius, navigate_time_limit=time_limit,
-                      max_goal_distance=max(50.0, distance + 10.0), record_dir=record_dir)
+    cfg = AgentConfig(
+        world_seed=seed,
+        arrival_radius=0.5 * arrival_radius,
+        navigate_time_limit=time_limit,
+        max_goal_distance=max(50.0, distance + 10.0),
+        record_dir=record_dir,
+    )
     agent = Agent(drv, config=cfg, planner=delayed)
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
@@ -280,13 +294,21 @@ def run_trial(sim: Any, planner: Any, *, planner_name: str, distance: float, tri
         t1 = sim.time
         lat = list(getattr(planner, "latencies", []))
         return TrialResult(
-            planner=planner_name, distance=float(distance), world_seed=seed, trial=trial, outcome=outcome,
-            success=outcome == "arrived", reason=reason, seconds=round(t1 - t0, 3),
-            distance_driven=round(float(gt.odometer - gt0.odometer), 3), progress=round(float(gt.s), 3),
+            planner=planner_name,
+            distance=float(distance),
+            world_seed=seed,
+            trial=trial,
+            outcome=outcome,
+            success=outcome == "arrived",
+            reason=reason,
+            seconds=round(t1 - t0, 3),
+            distance_driven=round(float(gt.odometer - gt0.odometer), 3),
+            progress=round(float(gt.s), 3),
             final_goal_distance=round(float(math.hypot(gt.position[0] - gx, gt.position[1] - gy)), 3),
             bumpiness=round(bumpiness_experienced(sim.ground_truth_trace(), t0, t1), 5),
-            straw_share=round(straw_share(sim.ground_truth_trace(), sim.course, t0, t1,
-                                          wheelbase=float(sim.car_params.wheelbase)), 4),
+            straw_share=round(
+                straw_share(sim.ground_truth_trace(), sim.course, t0, t1, wheelbase=float(sim.car_params.wheelbase)), 4
+            ),
             plans=len(delayed.applied),
             latency_median_ms=round(statistics.median(lat) * 1e3, 2) if lat else float("nan"),
             latency_applied_ms=round(statistics.median(delayed.applied) * 1e3, 2) if delayed.applied else float("nan"),
@@ -311,14 +333,18 @@ def _setup(opts: dict) -> None:
 def _planner_for(name: str, opts: dict, sim: Any):
     import dataclasses as dc
 
-    from planner.cost import CostWeights
+    from cropnav.planner.cost import CostWeights
 
     from .navigation import NavigationConfig, NavigationPlanner, load_dynamics_model
     from .oracle import OraclePlanner
 
     # fixed K (no anytime budget): a benchmark's plans must not depend on the machine's load
-    cfg = NavigationConfig(sampler=opts["sampler"], weights=CostWeights.parse(opts["cost_weights"]),
-                           seed=int(opts["sampler_seed"]), budget_share=None)
+    cfg = NavigationConfig(
+        sampler=opts["sampler"],
+        weights=CostWeights.parse(opts["cost_weights"]),
+        seed=int(opts["sampler_seed"]),
+        budget_share=None,
+    )
     if name == "oracle":
         cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["oracle_samples"]))
         key = ("oracle", id(sim))
@@ -329,8 +355,7 @@ def _planner_for(name: str, opts: dict, sim: Any):
     key = ("model", name)
     if key not in _CACHE:
         spec = opts["weights"].get(name, name)
-        model = load_dynamics_model(spec, weights_dir=opts["weights_dir"],
-                                    wheelbase=float(sim.car_params.wheelbase))
+        model = load_dynamics_model(spec, weights_dir=opts["weights_dir"], wheelbase=float(sim.car_params.wheelbase))
         planner = _CACHE[key] = NavigationPlanner(model, config=cfg, name=name)
         _warm_up(planner)
     return _CACHE[key]
@@ -340,8 +365,8 @@ def _warm_up(planner: Any) -> None:
     """Two plans on a blank input, so the first trial's latency is not torch's start-up."""
     import torch
 
-    from planner.planning import plan_step
-    from planner.sampler import make_sampler
+    from cropnav.planner.planning import plan_step
+    from cropnav.planner.sampler import make_sampler
 
     model = planner.model
     image = None
@@ -349,8 +374,13 @@ def _warm_up(planner: Any) -> None:
         c = model.config
         image = torch.zeros(1, 4, c.image_height, c.image_width)
     for _ in range(2):
-        plan_step(model, image=image, state=np.zeros(8, np.float32), goal=[10.0, 0.0, 0.0],
-                  sampler=make_sampler(planner.config.sampler, planner.config.samples))
+        plan_step(
+            model,
+            image=image,
+            state=np.zeros(8, np.float32),
+            goal=[10.0, 0.0, 0.0],
+            sampler=make_sampler(planner.config.sampler, planner.config.samples),
+        )
 
 
 def _sim_for(seed: int, opts: dict):
@@ -361,8 +391,13 @@ def _sim_for(seed: int, opts: dict):
     if sim is None:
         appearance = Appearance.two_months_later() if opts["appearance"] == "two_months_later" else Appearance()
         terms = TerminationParams.paper() if opts["protocol"] == "paper" else TerminationParams()
-        sim = _CACHE["sim"] = SimDriver(world_seed=seed, appearance=appearance, render=True,
-                                        course_params=FAMILIES[opts["course"]], termination_params=terms)
+        sim = _CACHE["sim"] = SimDriver(
+            world_seed=seed,
+            appearance=appearance,
+            render=True,
+            course_params=FAMILIES[opts["course"]],
+            termination_params=terms,
+        )
     elif sim.world_seed != seed:
         sim.reset(seed=seed)
     return sim
@@ -387,9 +422,16 @@ def run_seed(task: tuple[int, list[tuple[str, float, int]], dict], progress=None
             planner.latencies.clear()
         limit = distance / opts["timeout_speed"] + opts["timeout_margin"]
         record = Path(opts["record_dir"]) / f"{name}_{distance:g}m_seed{seed}" if opts["record_dir"] else None
-        r = run_trial(sim, planner, planner_name=name, distance=distance, trial=trial, time_limit=limit,
-                      fixed_latency=opts["oracle_latency"] if name == "oracle" else opts["latency"],
-                      record_dir=record)
+        r = run_trial(
+            sim,
+            planner,
+            planner_name=name,
+            distance=distance,
+            trial=trial,
+            time_limit=limit,
+            fixed_latency=opts["oracle_latency"] if name == "oracle" else opts["latency"],
+            record_dir=record,
+        )
         rows.append(r.to_dict())
         if progress is not None:
             progress(r)
@@ -416,47 +458,64 @@ def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence
     for r in rows:
         by[(r["planner"], float(r["distance"]))].append(r)
     out = [header] if header else []
-    out += ["## Success rate (Table 2 analogue)", "",
-            "successes/trials (rate, Wilson 95 % interval)", "",
-            "| planner | " + " | ".join(f"{d:g} m" for d in distances) + " | all |",
-            "|---|" + "---|" * (len(distances) + 1)]
+    out += [
+        "## Success rate (Table 2 analogue)",
+        "",
+        "successes/trials (rate, Wilson 95 % interval)",
+        "",
+        "| planner | " + " | ".join(f"{d:g} m" for d in distances) + " | all |",
+        "|---|" + "---|" * (len(distances) + 1),
+    ]
     for p in planners:
         cells = [_rate(by.get((p, float(d)), [])) for d in distances]
         cells.append(_rate([r for r in rows if r["planner"] == p]))
         out.append(f"| {p} | " + " | ".join(cells) + " |")
+
     def split(name: str) -> tuple[str, str]:
         base, _, look = name.partition(", ")
         return base, look
 
     # planners under the same appearance, and each planner against itself under another one
-    pairs = [(a, b) for i, a in enumerate(planners) for b in planners[i + 1:]
-             if split(a)[1] == split(b)[1] or split(a)[0] == split(b)[0]]
+    pairs = [
+        (a, b)
+        for i, a in enumerate(planners)
+        for b in planners[i + 1 :]
+        if split(a)[1] == split(b)[1] or split(a)[0] == split(b)[0]
+    ]
     if pairs:
-        out += ["", "## Paired comparisons (same distance and world)", "",
-                "| A | B | paired trials | A succeeded, B failed | B succeeded, A failed | sign test p |",
-                "|---|---|---|---|---|---|"]
+        out += [
+            "",
+            "## Paired comparisons (same distance and world)",
+            "",
+            "| A | B | paired trials | A succeeded, B failed | B succeeded, A failed | sign test p |",
+            "|---|---|---|---|---|---|",
+        ]
         for a, b in pairs:
             n, wa, wb = paired_outcomes(rows, a, b)
             if n:
                 out.append(f"| {a} | {b} | {n} | {wa} | {wb} | {sign_test_p(wa, wb):.3f} |")
-    out += ["", "## Bumpiness and distance driven (Table 3 analogue, all trials)", "",
-            "| planner | trials | bumpiness (m/s²)² ↓ | distance driven (m) ↑ | time on the straw ↑ | time (s) "
-            "| plan latency median (ms) | delay applied (ms) |",
-            "|---|---|---|---|---|---|---|---|"]
+    out += [
+        "",
+        "## Bumpiness and distance driven (Table 3 analogue, all trials)",
+        "",
+        "| planner | trials | bumpiness (m/s²)² ↓ | distance driven (m) ↑ | time on the straw ↑ | time (s) "
+        "| plan latency median (ms) | delay applied (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for p in planners:
         rs = [r for r in rows if r["planner"] == p]
         if not rs:
             continue
 
-        def mean(key: str) -> float:
+        def mean(key: str, rs: list[dict] = rs) -> float:
             v = [float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))]
             return float(np.mean(v)) if v else float("nan")
 
-        def median(key: str) -> float:
+        def median(key: str, rs: list[dict] = rs) -> float:
             v = [float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))]
             return float(np.median(v)) if v else float("nan")
 
-        def ci(key: str) -> str:
+        def ci(key: str, rs: list[dict] = rs) -> str:
             v = np.array([float(r[key]) for r in rs if r.get(key) is not None and math.isfinite(float(r[key]))])
             if len(v) < 2:
                 return ""
@@ -464,90 +523,175 @@ def summarize(rows: Sequence[dict], planners: Sequence[str], distances: Sequence
             return f" ± {half:.{2 if key != 'bumpiness' else 3}f}"
 
         share = mean("straw_share")
-        out.append(f"| {p} | {len(rs)} | {_fmt(mean('bumpiness'))}{ci('bumpiness')} | "
-                   f"{_fmt(mean('distance_driven'), 2)}{ci('distance_driven')} | "
-                   f"{'n/a' if not math.isfinite(share) else f'{100 * share:.0f} %'} | "
-                   f"{_fmt(mean('seconds'), 1)} | {_fmt(median('latency_median_ms'), 0)} | "
-                   f"{_fmt(median('latency_applied_ms'), 0)} |")
+        out.append(
+            f"| {p} | {len(rs)} | {_fmt(mean('bumpiness'))}{ci('bumpiness')} | "
+            f"{_fmt(mean('distance_driven'), 2)}{ci('distance_driven')} | "
+            f"{'n/a' if not math.isfinite(share) else f'{100 * share:.0f} %'} | "
+            f"{_fmt(mean('seconds'), 1)} | {_fmt(median('latency_median_ms'), 0)} | "
+            f"{_fmt(median('latency_applied_ms'), 0)} |"
+        )
     out += ["", "(± : 95 % interval of the mean, 1.96 standard errors over trials)"]
     outcomes = sorted({r["outcome"] for r in rows}, key=lambda o: (o != "arrived", o))
-    out += ["", "## Termination reasons", "", "| planner | " + " | ".join(outcomes) + " |",
-            "|---|" + "---|" * len(outcomes)]
+    out += [
+        "",
+        "## Termination reasons",
+        "",
+        "| planner | " + " | ".join(outcomes) + " |",
+        "|---|" + "---|" * len(outcomes),
+    ]
     for p in planners:
         rs = [r for r in rows if r["planner"] == p]
         if rs:
             c = collections.Counter(r["outcome"] for r in rs)
             out.append(f"| {p} | " + " | ".join(str(c.get(o, 0)) for o in outcomes) + " |")
-    out += ["", "## Throughput", "", "| planner | trials | wall per trial (s, median) | trials per hour (one process) |",
-            "|---|---|---|---|"]
+    out += [
+        "",
+        "## Throughput",
+        "",
+        "| planner | trials | wall per trial (s, median) | trials per hour (one process) |",
+        "|---|---|---|---|",
+    ]
     for p in planners:
         w = [float(r["wall_seconds"]) for r in rows if r["planner"] == p]
         if w:
             out.append(f"| {p} | {len(w)} | {np.median(w):.0f} | {3600.0 / max(np.mean(w), 1e-9):.0f} |")
-    out += ["", "## Trials", "",
-            "| planner | goal (m) | world | outcome | time (s) | driven (m) | along course (m) | left (m) "
-            "| bumpiness | on straw | plans | latency (ms) | wall (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (list(planners).index(r["planner"]) if r["planner"] in planners else 99,
-                                         r["distance"], r["world_seed"])):
+    out += [
+        "",
+        "## Trials",
+        "",
+        "| planner | goal (m) | world | outcome | time (s) | driven (m) | along course (m) | left (m) "
+        "| bumpiness | on straw | plans | latency (ms) | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        rows,
+        key=lambda r: (
+            list(planners).index(r["planner"]) if r["planner"] in planners else 99,
+            r["distance"],
+            r["world_seed"],
+        ),
+    ):
         share = r.get("straw_share", float("nan"))
         share = "n/a" if share is None or not math.isfinite(float(share)) else f"{100 * float(share):.0f} %"
-        out.append(f"| {r['planner']} | {r['distance']:g} | {r['world_seed']} | {r['outcome']} | {r['seconds']:.1f} | "
-                   f"{r['distance_driven']:.2f} | {r['progress']:.1f} | {r['final_goal_distance']:.2f} | "
-                   f"{_fmt(r['bumpiness'])} | {share} | {r['plans']} | {_fmt(r['latency_median_ms'], 0)} | "
-                   f"{r['wall_seconds']:.0f} |")
+        out.append(
+            f"| {r['planner']} | {r['distance']:g} | {r['world_seed']} | {r['outcome']} | {r['seconds']:.1f} | "
+            f"{r['distance_driven']:.2f} | {r['progress']:.1f} | {r['final_goal_distance']:.2f} | "
+            f"{_fmt(r['bumpiness'])} | {share} | {r['plans']} | {_fmt(r['latency_median_ms'], 0)} | "
+            f"{r['wall_seconds']:.0f} |"
+        )
     return "\n".join(out) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner.cli_args import ArgumentParser, nonnegative_float, nonnegative_int, positive_float, positive_int
+    from cropnav.planner.cli_args import (
+        ArgumentParser,
+        nonnegative_float,
+        nonnegative_int,
+        positive_float,
+        positive_int,
+    )
 
-    p = ArgumentParser(prog="cropnav eval nav",
-                       description="closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3)")
-    p.add_argument("--planner", nargs="+", default=list(PLANNERS),
-                   help="crop_lstm, badgr_modified (planner/weights/NAME.pt, or NAME=PATH), oracle, bicycle, "
-                        "or any model file")
-    p.add_argument("--distance", type=positive_float, nargs="+", default=[15.0, 25.0, 45.0], help="goal distances along the course, m")
-    p.add_argument("--trials", type=positive_int, nargs="+", default=[30, 30, 15],
-                   help="trials per distance (one number for all, or one per distance; default 30 30 15)")
-    p.add_argument("--world-seed", type=nonnegative_int, default=1000, help="trial i runs in world SEED + i (default 1000: not a training world)")
+    p = ArgumentParser(
+        prog="cropnav eval nav",
+        description="closed-loop point-goal trials in the simulator (the paper's Tables 2 and 3)",
+    )
+    p.add_argument(
+        "--planner",
+        nargs="+",
+        default=list(PLANNERS),
+        help="crop_lstm, badgr_modified (planner/weights/NAME.pt, or NAME=PATH), oracle, bicycle, or any model file",
+    )
+    p.add_argument(
+        "--distance",
+        type=positive_float,
+        nargs="+",
+        default=[15.0, 25.0, 45.0],
+        help="goal distances along the course, m",
+    )
+    p.add_argument(
+        "--trials",
+        type=positive_int,
+        nargs="+",
+        default=[30, 30, 15],
+        help="trials per distance (one number for all, or one per distance; default 30 30 15)",
+    )
+    p.add_argument(
+        "--world-seed",
+        type=nonnegative_int,
+        default=1000,
+        help="trial i runs in world SEED + i (default 1000: not a training world)",
+    )
     p.add_argument("--appearance", default="default", choices=("default", "two_months_later"))
-    p.add_argument("--course", default="test", choices=("test", "train"),
-                   help="course family: test (the v2 benchmark's: sharp bends, edge trees, obstacles; default) "
-                        "or train (the collection family)")
-    p.add_argument("--protocol", default="paper", choices=("paper", "legacy"),
-                   help="paper: leaving the straw blanket ends a trial (off_path; default); legacy: only stuck, "
-                        "collision, flipped and off_map do")
+    p.add_argument(
+        "--course",
+        default="test",
+        choices=("test", "train"),
+        help="course family: test (the v2 benchmark's: sharp bends, edge trees, obstacles; default) "
+        "or train (the collection family)",
+    )
+    p.add_argument(
+        "--protocol",
+        default="paper",
+        choices=("paper", "legacy"),
+        help="paper: leaving the straw blanket ends a trial (off_path; default); legacy: only stuck, "
+        "collision, flipped and off_map do",
+    )
     p.add_argument("--samples", type=positive_int, default=1024, help="K for the model planners (default 1024)")
-    p.add_argument("--oracle-samples", type=positive_int, default=256,
-                   help="K for the oracle (default 256: each is 3 s of physics, ~9 s a plan on 2 cores)")
+    p.add_argument(
+        "--oracle-samples",
+        type=positive_int,
+        default=256,
+        help="K for the oracle (default 256: each is 3 s of physics, ~9 s a plan on 2 cores)",
+    )
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
     p.add_argument("--sampler-seed", type=nonnegative_int, default=0)
     p.add_argument("--cost-weights", default="", metavar="goal=12,bumpy=1,ori=0.5,z=1")
-    p.add_argument("--latency", type=nonnegative_float, default=None,
-                   help="fixed delay for the model planners, s (default: each plan's measured wall time)")
-    p.add_argument("--oracle-latency", type=nonnegative_float, default=0.1, help="delay applied to the oracle's plans, s (default 0.1)")
-    p.add_argument("--timeout-speed", type=positive_float, default=0.5, help="time limit = distance / this + margin (m/s)")
+    p.add_argument(
+        "--latency",
+        type=nonnegative_float,
+        default=None,
+        help="fixed delay for the model planners, s (default: each plan's measured wall time)",
+    )
+    p.add_argument(
+        "--oracle-latency",
+        type=nonnegative_float,
+        default=0.1,
+        help="delay applied to the oracle's plans, s (default 0.1)",
+    )
+    p.add_argument(
+        "--timeout-speed", type=positive_float, default=0.5, help="time limit = distance / this + margin (m/s)"
+    )
     p.add_argument("--timeout-margin", type=nonnegative_float, default=20.0, help="s")
     p.add_argument("--weights-dir", default=None, help="where shipped names resolve (default planner/weights)")
     p.add_argument("--threads", type=nonnegative_int, default=2, help="torch threads per process (default 2)")
     p.add_argument("--jobs", type=positive_int, default=1, help="processes, one world seed at a time each (default 1)")
     p.add_argument("--record-dir", default=None, help="record every trial (MCAP, plans included) under this folder")
-    p.add_argument("--out", default=None,
-                   help="markdown report; rows go to the same name .json, and to .rows.jsonl as each trial ends "
-                        "(default: a fresh runs/eval_nav/<UTC time>/nav.md)")
-    p.add_argument("--resume", action="store_true",
-                   help="keep the trials already in --out's .rows.jsonl and run only the missing ones")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="markdown report; rows go to the same name .json, and to .rows.jsonl as each trial ends "
+        "(default: a fresh runs/eval_nav/<UTC time>/nav.md)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the trials already in --out's .rows.jsonl and run only the missing ones",
+    )
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
-                   help="run nothing: combine the rows of earlier runs' .json files (or the .rows.jsonl journal "
-                        "of a run not finished, default appearance) into one report")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="run nothing: combine the rows of earlier runs' .json files (or the .rows.jsonl journal "
+        "of a run not finished, default appearance) into one report",
+    )
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from planner.cli_args import model_file_problem, usage_error
-    from planner.cost import CostWeights
+    from cropnav.planner.cli_args import model_file_problem, usage_error
+    from cropnav.planner.cost import CostWeights
 
     args = build_parser().parse_args(argv)
     try:
@@ -563,8 +707,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif len(args.trials) == len(args.distance):
         trials = args.trials
     else:
-        return usage_error("cropnav eval nav", f"--trials takes one number or one per --distance "
-                                               f"({len(args.distance)}), got {len(args.trials)}")
+        return usage_error(
+            "cropnav eval nav",
+            f"--trials takes one number or one per --distance ({len(args.distance)}), got {len(args.trials)}",
+        )
     weights: dict[str, str] = {}
     planners: list[str] = []
     for spec in args.planner:
@@ -579,15 +725,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         path = weights_path(weights.get(name, name), args.weights_dir)
         if not path.exists():
-            return usage_error("cropnav eval nav", f"--planner: no model file for {name!r} ({path}); "
-                                                   f"train it or pass {name}=PATH")
+            return usage_error(
+                "cropnav eval nav", f"--planner: no model file for {name!r} ({path}); train it or pass {name}=PATH"
+            )
         problem = model_file_problem(path)
         if problem:
             return usage_error("cropnav eval nav", f"--planner {name}: {problem}")
     if args.out is None:
         if args.resume:
             return usage_error("cropnav eval nav", "--resume needs the --out of the run to resume")
-        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
         args.out = str(Path("runs") / "eval_nav" / stamp / "nav.md")
     out_path = Path(args.out) if args.out else None
     done: list[dict] = []
@@ -603,12 +750,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif journal.exists():
             journal.unlink()
     finished = {(r["planner"], float(r["distance"]), int(r["world_seed"])) for r in done}
-    opts = {"threads": args.threads, "sampler": args.sampler, "cost_weights": args.cost_weights,
-            "sampler_seed": args.sampler_seed, "samples": args.samples, "oracle_samples": args.oracle_samples,
-            "weights": weights, "weights_dir": args.weights_dir, "appearance": args.appearance,
-            "timeout_speed": args.timeout_speed, "timeout_margin": args.timeout_margin,
-            "latency": args.latency, "oracle_latency": args.oracle_latency, "record_dir": args.record_dir,
-            "course": args.course, "protocol": args.protocol}
+    opts = {
+        "threads": args.threads,
+        "sampler": args.sampler,
+        "cost_weights": args.cost_weights,
+        "sampler_seed": args.sampler_seed,
+        "samples": args.samples,
+        "oracle_samples": args.oracle_samples,
+        "weights": weights,
+        "weights_dir": args.weights_dir,
+        "appearance": args.appearance,
+        "timeout_speed": args.timeout_speed,
+        "timeout_margin": args.timeout_margin,
+        "latency": args.latency,
+        "oracle_latency": args.oracle_latency,
+        "record_dir": args.record_dir,
+        "course": args.course,
+        "protocol": args.protocol,
+    }
     per_seed: dict[int, list] = collections.defaultdict(list)
     for d, n in zip(args.distance, trials):
         for i in range(n):
@@ -651,29 +810,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     wall = time.perf_counter() - wall0
     import torch
 
-    head = "\n".join([
-        "# Closed-loop point-goal navigation (`cropnav eval nav`)", "",
-        f"- command: `cropnav eval nav {' '.join(argv if argv is not None else sys.argv[1:])}`",
-        f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; "
-        f"wall {wall:.0f} s on {os.cpu_count()} CPU(s) ({platform.processor() or platform.machine()}), "
-        f"torch {torch.__version__}, {args.threads} thread(s) x {args.jobs} job(s)",
-        f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
-        f"course family {args.course}, appearance {args.appearance}, protocol {args.protocol} "
-        f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
-        f"goal = course.point_along(distance), given in the start robot frame",
-        f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
-        f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
-        f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
-        f"(oracle {args.oracle_latency:g} s); time limit distance / {args.timeout_speed:g} m/s + "
-        f"{args.timeout_margin:g} s; success = true position within 1 m of the goal", "",
-    ])
+    head = "\n".join(
+        [
+            "# Closed-loop point-goal navigation (`cropnav eval nav`)",
+            "",
+            f"- command: `cropnav eval nav {' '.join(argv if argv is not None else sys.argv[1:])}`",
+            f"- date: {datetime.datetime.now(datetime.UTC).strftime('%Y-%m-%d %H:%M UTC')}; "
+            f"wall {wall:.0f} s on {os.cpu_count()} CPU(s) ({platform.processor() or platform.machine()}), "
+            f"torch {torch.__version__}, {args.threads} thread(s) x {args.jobs} job(s)",
+            f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
+            f"course family {args.course}, appearance {args.appearance}, protocol {args.protocol} "
+            f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
+            f"goal = course.point_along(distance), given in the start robot frame",
+            f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
+            f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
+            f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
+            f"(oracle {args.oracle_latency:g} s); time limit distance / {args.timeout_speed:g} m/s + "
+            f"{args.timeout_margin:g} s; success = true position within 1 m of the goal",
+            "",
+        ]
+    )
     report = summarize(rows, planners, args.distance, header=head)
     print(report)
     if out_path is not None:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         out_path.write_text(report)
-        out_path.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1,
-                                                            default=str))
+        out_path.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1, default=str))
         print(f"wrote {out_path} and {out_path.with_suffix('.json')}", file=sys.stderr)
     return 0
 
@@ -692,10 +854,27 @@ def _merge(args: argparse.Namespace) -> int:
             if appearance != "default" and "," not in r["planner"]:
                 r = dict(r, planner=f"{r['planner']}, {appearance.replace('_', ' ')}")
             rows.append(r)
-        heads.append(f"- {path}: " + ", ".join(f"{k}={v}" for k, v in d.get("args", {}).items()
-                                                if k in ("planner", "distance", "trials", "world_seed", "samples",
-                                                         "oracle_samples", "threads", "jobs", "appearance",
-                                                         "course", "protocol")))
+        heads.append(
+            f"- {path}: "
+            + ", ".join(
+                f"{k}={v}"
+                for k, v in d.get("args", {}).items()
+                if k
+                in (
+                    "planner",
+                    "distance",
+                    "trials",
+                    "world_seed",
+                    "samples",
+                    "oracle_samples",
+                    "threads",
+                    "jobs",
+                    "appearance",
+                    "course",
+                    "protocol",
+                )
+            )
+        )
     planners = list(dict.fromkeys(r["planner"] for r in rows))
     order = [p for p in PLANNERS if p in planners] + [p for p in planners if p not in PLANNERS]
     distances = sorted({float(r["distance"]) for r in rows})
@@ -711,6 +890,6 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav eval nav"))

@@ -33,7 +33,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from planner.geometry import quat_to_matrix
+from cropnav.planner.geometry import quat_to_matrix
 
 from .driver import CameraFrame, CameraModel, Command, CommandLimits, ImuSample, VioPose
 from .reply import Reply

@@ -53,11 +53,12 @@ from typing import Any
 
 import numpy as np
 
-from planner.cost import CostWeights
-from planner.geometry import quat_to_matrix
-from planner.labels import make_state
-from planner.planning import PlanOutput, SampleBudget, plan_step
-from planner.sampler import SamplerConfig, make_sampler
+from cropnav.planner.cost import CostWeights
+from cropnav.planner.geometry import quat_to_matrix
+from cropnav.planner.labels import make_state
+from cropnav.planner.planning import PlanOutput, SampleBudget, plan_step
+from cropnav.planner.sampler import SamplerConfig, make_sampler
+from cropnav.planner.shipped import weights_dir
 
 from .driver import Command, VioPose
 from .modes import Observation, PlanResult
@@ -75,7 +76,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "planner" / "weights"
+SHIPPED_WEIGHTS = weights_dir()
 PLANNER_NAMES = ("crop_lstm", "badgr_modified", "badgr_original", "crop_image", "bicycle", "oracle")
 
 
@@ -95,8 +96,9 @@ class NavigationConfig:
     min_samples: int = 64
 
 
-def goal_in_base(goal_odom: Sequence[float], position: Sequence[float], quat: Sequence[float], *,
-                 on_ground: bool = True) -> np.ndarray:
+def goal_in_base(
+    goal_odom: Sequence[float], position: Sequence[float], quat: Sequence[float], *, on_ground: bool = True
+) -> np.ndarray:
     """A goal in odom, in base_link of the pose (position, quaternion xyzw): R^T (g - p).
     ``on_ground``: the height is dropped (z = 0 in base_link)."""
     g = np.asarray(goal_odom, dtype=np.float64).reshape(3)
@@ -111,8 +113,9 @@ def goal_in_base(goal_odom: Sequence[float], position: Sequence[float], quat: Se
 class NavigationPlanner:
     """A dynamics model + sampler + Eq. 4 cost, behind the agent's Planner protocol."""
 
-    def __init__(self, model: Any, *, config: NavigationConfig | None = None, name: str | None = None,
-                 clock=time.perf_counter):
+    def __init__(
+        self, model: Any, *, config: NavigationConfig | None = None, name: str | None = None, clock=time.perf_counter
+    ):
         self.model = model
         self.config = cfg = config or NavigationConfig()
         self.name = name or str(getattr(model, "name", "model"))
@@ -130,8 +133,9 @@ class NavigationPlanner:
         self.plans = 0
         self.budget = None
         if cfg.budget_share:
-            self.budget = SampleBudget(seconds=cfg.budget_share * self.period, max_samples=cfg.samples.num_samples,
-                                       min_samples=cfg.min_samples)
+            self.budget = SampleBudget(
+                seconds=cfg.budget_share * self.period, max_samples=cfg.samples.num_samples, min_samples=cfg.min_samples
+            )
 
     # --- hooks (the oracle overrides them) ------------------------------------------
     def robot_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
@@ -146,8 +150,9 @@ class NavigationPlanner:
             frame = as_logged(obs.frame)  # the pixels training read from the logs, not the raw render
             image = self.model.prepare_image(frame.rgb, frame.depth)
         pose = obs.pose
-        state = make_state(linear_velocity=pose.linear_velocity, angular_velocity=pose.angular_velocity,
-                           quat=pose.orientation)
+        state = make_state(
+            linear_velocity=pose.linear_velocity, angular_velocity=pose.angular_velocity, quat=pose.orientation
+        )
         return image, state
 
     # --- the protocol -----------------------------------------------------------------
@@ -182,8 +187,17 @@ class NavigationPlanner:
         position, quat = self.robot_pose(obs)
         goal = goal_in_base(obs.goal, position, quat)
         image, state = self.model_input(obs)
-        out = plan_step(self.model, image=image, state=state, goal=goal, sampler=self.sampler,
-                        weights=self.config.weights, start=start, clock=self.clock, budget=self.budget)
+        out = plan_step(
+            self.model,
+            image=image,
+            state=state,
+            goal=goal,
+            sampler=self.sampler,
+            weights=self.config.weights,
+            start=start,
+            clock=self.clock,
+            budget=self.budget,
+        )
         seq = out.chosen_commands  # (H, 2)
         repeat = max(1, int(round(out.dt / self.config.command_dt)))
         commands = [Command(speed=float(s), steering=float(d)) for s, d in np.repeat(seq, repeat, axis=0)]
@@ -194,8 +208,11 @@ class NavigationPlanner:
         self.plans += 1
         # the message's latency counts from the camera frame (its age at the cycle, then the computation)
         age = max(0.0, obs.stamp - obs.frame.stamp) if obs.frame is not None else 0.0
-        return PlanResult(commands=commands, command_dt=self.config.command_dt,
-                          message=self.message(out, obs.stamp, latency=age + latency))
+        return PlanResult(
+            commands=commands,
+            command_dt=self.config.command_dt,
+            message=self.message(out, obs.stamp, latency=age + latency),
+        )
 
     def message(self, out: PlanOutput, stamp: float, *, latency: float | None = None) -> Any:
         """The cropnav_msgs/Plan of ``out`` (all K samples unless ``message_samples`` caps them:
@@ -208,11 +225,18 @@ class NavigationPlanner:
             idx = order
             chosen = 0  # argsort puts the argmin first
         return plan_message(
-            t=stamp, model=self.name, dt=out.dt,
-            positions=out.positions.numpy()[idx], orientations=out.rpy.numpy()[idx],
-            bumpiness=out.bump.numpy()[idx], commands=out.commands.numpy()[idx],
-            cost_names=out.cost_names, costs=out.costs.numpy()[idx], chosen=int(chosen),
-            goal=out.goal.numpy().tolist(), latency=out.latency if latency is None else latency,
+            t=stamp,
+            model=self.name,
+            dt=out.dt,
+            positions=out.positions.numpy()[idx],
+            orientations=out.rpy.numpy()[idx],
+            bumpiness=out.bump.numpy()[idx],
+            commands=out.commands.numpy()[idx],
+            cost_names=out.cost_names,
+            costs=out.costs.numpy()[idx],
+            chosen=int(chosen),
+            goal=out.goal.numpy().tolist(),
+            latency=out.latency if latency is None else latency,
             samples_used=out.num_samples,
         )
 
@@ -228,16 +252,17 @@ def weights_path(spec: str, weights_dir: str | Path | None = None) -> Path:
     return Path(weights_dir or SHIPPED_WEIGHTS) / f"{spec}.pt"
 
 
-def load_dynamics_model(spec: str, *, weights_dir: str | Path | None = None, wheelbase: float = 0.5,
-                        map_location: str = "cpu") -> Any:
+def load_dynamics_model(
+    spec: str, *, weights_dir: str | Path | None = None, wheelbase: float = 0.5, map_location: str = "cpu"
+) -> Any:
     """``bicycle`` or a model file / shipped name (planner.models.load_model)."""
     if spec == "bicycle":
-        from planner.bicycle import KinematicBicycle
+        from cropnav.planner.bicycle import KinematicBicycle
 
         return KinematicBicycle(wheelbase=wheelbase)
     path = weights_path(spec, weights_dir)
     if not path.exists():
         raise FileNotFoundError(f"no model file {path} (train one with `cropnav train`, or pass a path)")
-    from planner.models import load_model
+    from cropnav.planner.models import load_model
 
     return load_model(path, map_location=map_location)

@@ -63,8 +63,16 @@ class Navigator:
         """Drop the plan and plan again at ``t`` (a new goal, a gap in the sensors, a reset)."""
         self.plan, self.plan_due = None, t
 
-    def command(self, t: float, *, stale: bool, has_goal: bool, observe: Callable[[], Observation],
-                faults: list[str], publish: Callable[[Any], None]) -> Command | None:
+    def command(
+        self,
+        t: float,
+        *,
+        stale: bool,
+        has_goal: bool,
+        observe: Callable[[], Observation],
+        faults: list[str],
+        publish: Callable[[Any], None],
+    ) -> Command | None:
         """This tick's command (None: stop). ``observe`` builds the planner's observation;
         ``publish`` gets the plan's message."""
         if stale:
@@ -109,8 +117,9 @@ class Navigator:
         if result.message is not None:
             publish(result.message)
 
-    def ended(self, t: float, *, termination: Termination | None, goal: np.ndarray | None,
-              pose: VioPose | None) -> tuple[str, bool, str] | None:
+    def ended(
+        self, t: float, *, termination: Termination | None, goal: np.ndarray | None, pose: VioPose | None
+    ) -> tuple[str, bool, str] | None:
         """(outcome, success, reason) if the run ends after this tick, else None."""
         if termination is not None:
             return termination.value, False, f"termination: {termination.value}"
@@ -124,8 +133,9 @@ class Navigator:
 
     def finish(self, outcome: str, success: bool, reason: str, *, t: float, distance: float) -> None:
         """Record how the run ended (at driver time ``t``, ``distance`` m from the goal)."""
-        self.result = NavigationResult(outcome=outcome, success=success, reason=reason, seconds=t - self.start,
-                                       distance_to_goal=distance)
+        self.result = NavigationResult(
+            outcome=outcome, success=success, reason=reason, seconds=t - self.start, distance_to_goal=distance
+        )
 
 
 def goal_distance(goal: np.ndarray | None, pose: VioPose | None) -> float:

@@ -40,9 +40,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from planner.geometry import matrix_to_rotvec, quat_to_matrix
-from planner.labels import window_variance
-from planner.models.common import Prediction
+from cropnav.planner.geometry import matrix_to_rotvec, quat_to_matrix
+from cropnav.planner.labels import window_variance
+from cropnav.planner.models.common import Prediction
 
 from .modes import Observation
 from .navigation import NavigationConfig, NavigationPlanner
@@ -58,8 +58,16 @@ class SimRollout:
     name = "oracle"
     needs_image = False
 
-    def __init__(self, driver: Any, *, dt: float = 0.3, tick: float = 0.1, bump_window: float = 1.0,
-                 termination_bump: float = 5.0, nthread: int = 2):
+    def __init__(
+        self,
+        driver: Any,
+        *,
+        dt: float = 0.3,
+        tick: float = 0.1,
+        bump_window: float = 1.0,
+        termination_bump: float = 5.0,
+        nthread: int = 2,
+    ):
         from .sim.batch import BatchRollout
 
         self.driver = driver
@@ -93,8 +101,12 @@ class SimRollout:
     def encode(self, image: Any, state: Any) -> dict[str, Any]:
         drv = self.driver
         gt = drv.ground_truth()
-        return {"p0": np.asarray(gt.position, dtype=np.float64), "R0": quat_to_matrix(gt.orientation),
-                "command": drv.command, "t0": drv.time}
+        return {
+            "p0": np.asarray(gt.position, dtype=np.float64),
+            "R0": quat_to_matrix(gt.orientation),
+            "command": drv.command,
+            "t0": drv.time,
+        }
 
     def rollout(self, encoding: dict[str, Any], actions: torch.Tensor) -> Prediction:
         from .sim.batch import shape_commands
@@ -115,7 +127,7 @@ class SimRollout:
         if stopped.any():
             hs = np.minimum(res.termination_tick // n, H - 1)
             for i in np.nonzero(stopped)[0]:
-                B[i, hs[i]:] = max(B[i, hs[i]], self.termination_bump)
+                B[i, hs[i] :] = max(B[i, hs[i]], self.termination_bump)
         self.rollouts += k
         self.seconds.append(time.perf_counter() - t_wall)
         # one-step changes in the previous step's body frame (for completeness: the cost uses P, R, B)
@@ -125,24 +137,32 @@ class SimRollout:
         dp = np.einsum("khij,khj->khi", RpT, P - Pp)
         dr = matrix_to_rotvec((RpT @ R).reshape(-1, 3, 3)).reshape(k, H, 3)
         f = torch.float32
-        return Prediction(dp=torch.as_tensor(dp, dtype=f), dr=torch.as_tensor(dr, dtype=f),
-                          bump=torch.as_tensor(B, dtype=f), positions=torch.as_tensor(P, dtype=f),
-                          rotations=torch.as_tensor(R, dtype=f))
+        return Prediction(
+            dp=torch.as_tensor(dp, dtype=f),
+            dr=torch.as_tensor(dr, dtype=f),
+            bump=torch.as_tensor(B, dtype=f),
+            positions=torch.as_tensor(P, dtype=f),
+            rotations=torch.as_tensor(R, dtype=f),
+        )
 
 
 class OraclePlanner(NavigationPlanner):
     """The NavigationPlanner with the simulator as its model (K = ``ORACLE_SAMPLES`` by default)."""
 
-    def __init__(self, driver: Any, *, config: NavigationConfig | None = None, termination_bump: float = 5.0,
-                 nthread: int = 2):
+    def __init__(
+        self, driver: Any, *, config: NavigationConfig | None = None, termination_bump: float = 5.0, nthread: int = 2
+    ):
         if config is None:
             config = NavigationConfig()
             config.samples = dataclasses.replace(config.samples, num_samples=ORACLE_SAMPLES)
         # the upper bound always simulates all K samples: no anytime budget (its plans take seconds)
         config = dataclasses.replace(config, budget_share=None)
         self.driver = driver
-        super().__init__(SimRollout(driver, dt=config.samples.dt, termination_bump=termination_bump,
-                                    nthread=nthread), config=config, name="oracle")
+        super().__init__(
+            SimRollout(driver, dt=config.samples.dt, termination_bump=termination_bump, nthread=nthread),
+            config=config,
+            name="oracle",
+        )
 
     def robot_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         gt = self.driver.ground_truth()
@@ -163,15 +183,23 @@ def rolling_start(driver: Any, *, goal_along: float, speed: float = 1.0, seconds
     pose = [r for r in readings if isinstance(r, VioPose)][-1]
     imu = tuple(r for r in readings if hasattr(r, "linear_acceleration"))
     goal = np.array([*driver.course.point_along(goal_along), 0.0])
-    return lambda: Observation(stamp=driver.time, frame=None, pose=pose, imu=imu, goal=goal,
-                               last_command=driver.command, limits=driver.limits, camera=driver.camera)
+    return lambda: Observation(
+        stamp=driver.time,
+        frame=None,
+        pose=pose,
+        imu=imu,
+        goal=goal,
+        last_command=driver.command,
+        limits=driver.limits,
+        camera=driver.camera,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     """``cropnav bench oracle``: wall time of one oracle plan per K, on a test-family world."""
     import statistics
 
-    from planner.cli_args import ArgumentParser, nonnegative_int, positive_int
+    from cropnav.planner.cli_args import ArgumentParser, nonnegative_int, positive_int
 
     from .sim import SimDriver, TerminationParams
     from .sim.course import FAMILIES
@@ -182,11 +210,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--nthread", type=positive_int, default=2, help="MuJoCo rollout threads")
     p.add_argument("--world-seed", type=nonnegative_int, default=4000)
     args = p.parse_args(argv)
-    drv = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES["test"],
-                    termination_params=TerminationParams.paper())
+    drv = SimDriver(
+        world_seed=args.world_seed,
+        render=False,
+        course_params=FAMILIES["test"],
+        termination_params=TerminationParams.paper(),
+    )
     try:
         observe = rolling_start(drv, goal_along=25.0)
-        print(f"oracle plan, H = 10 x 0.3 s of physics per sample, {args.nthread} rollout thread(s), world {args.world_seed}")
+        print(
+            f"oracle plan, H = 10 x 0.3 s of physics per sample, {args.nthread} rollout thread(s), world {args.world_seed}"
+        )
         for k in args.ks:
             cfg = NavigationConfig(samples=dataclasses.replace(NavigationConfig().samples, num_samples=k))
             oracle = OraclePlanner(drv, config=cfg, nthread=args.nthread)
@@ -195,14 +229,16 @@ def main(argv: list[str] | None = None) -> int:
                 t = time.perf_counter()
                 oracle.plan(observe())
                 times.append(time.perf_counter() - t)
-            print(f"K = {k:5d}: {statistics.median(times):7.2f} s per plan (median of {len(times)}), "
-                  f"{statistics.median(times) / k * 1e3:.1f} ms per sample")
+            print(
+                f"K = {k:5d}: {statistics.median(times):7.2f} s per plan (median of {len(times)}), "
+                f"{statistics.median(times) / k * 1e3:.1f} ms per sample"
+            )
     finally:
         drv.close()
     return 0
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav bench oracle"))

@@ -29,7 +29,18 @@ __all__ = ["EpisodeRecorder", "EpisodeSummary", "write_index", "INDEX_FORMAT"]
 log = logging.getLogger(__name__)
 
 INDEX_FORMAT = "cropnav-episodes"
-CSV_FIELDS = ("file", "index", "kind", "world_seed", "duration_s", "sim_seconds", "frames", "messages", "bytes", "ended_by")
+CSV_FIELDS = (
+    "file",
+    "index",
+    "kind",
+    "world_seed",
+    "duration_s",
+    "sim_seconds",
+    "frames",
+    "messages",
+    "bytes",
+    "ended_by",
+)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -86,7 +97,7 @@ def write_index(root: Path, episodes: Iterable[EpisodeSummary | dict], *, info: 
         "format": INDEX_FORMAT,
         "version": 1,
         "software_version": software_version(),
-        "written_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "written_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         **(info or {}),
         "count": len(rows),
         "total_seconds": round(sum(d["duration_s"] for d in rows), 3),
@@ -109,8 +120,15 @@ def write_index(root: Path, episodes: Iterable[EpisodeSummary | dict], *, info: 
 class EpisodeRecorder:
     """Opens, writes and closes the agent's episode files under ``record_dir``."""
 
-    def __init__(self, *, record_dir: Path | None, robot: str, dt: float, keep_index: bool = False,
-                 index_info: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        *,
+        record_dir: Path | None,
+        robot: str,
+        dt: float,
+        keep_index: bool = False,
+        index_info: dict[str, Any] | None = None,
+    ):
         self.record_dir = None if record_dir is None else Path(record_dir)
         self.robot = robot
         self.dt = dt
@@ -122,8 +140,9 @@ class EpisodeRecorder:
         self.on_end: Callable[[EpisodeSummary], None] | None = None
         self._recordings = 0
 
-    def open(self, *, kind: str, mode: str, label: str, world_seed: int, driver: str, start: float,
-             index: int | None = None) -> Path:
+    def open(
+        self, *, kind: str, mode: str, label: str, world_seed: int, driver: str, start: float, index: int | None = None
+    ) -> Path:
         """Start an episode file (a collect episode needs its ``index``)."""
         assert self.record_dir is not None
         if kind == "collect":

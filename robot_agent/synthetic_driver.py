@@ -27,7 +27,7 @@ import time
 import cv2
 import numpy as np
 
-from planner.geometry import CameraModel, mount_transform
+from cropnav.planner.geometry import CameraModel, mount_transform
 
 from .driver import CameraFrame, Command, CommandLimits, Driver, ImuSample, Reading, Termination, VioPose
 
@@ -147,19 +147,25 @@ class SyntheticDriver(Driver):
                 t = self.time
                 off_path = min(abs(self.y) / (2 * PATH_HALF_WIDTH), 2.0)
                 noise = 0.2 + 1.5 * off_path * min(abs(self.v), 1.0)
-                out.append(ImuSample(
-                    stamp=t,
-                    linear_acceleration=np.array([0.0, self.v * yaw_rate, 9.81 + noise * float(self._rng.standard_normal())]),
-                    angular_velocity=np.array([0.0, 0.0, yaw_rate]),
-                ))
-                if (self._ms // 10) % 10 in (0, 3, 6):  # 30 Hz (every 30, 30, 40 ms)
-                    out.append(VioPose(
+                out.append(
+                    ImuSample(
                         stamp=t,
-                        position=np.array([self.x, self.y, 0.0]),
-                        orientation=_yaw_quat(self.yaw),
-                        linear_velocity=np.array([self.v, 0.0, 0.0]),
+                        linear_acceleration=np.array(
+                            [0.0, self.v * yaw_rate, 9.81 + noise * float(self._rng.standard_normal())]
+                        ),
                         angular_velocity=np.array([0.0, 0.0, yaw_rate]),
-                    ))
+                    )
+                )
+                if (self._ms // 10) % 10 in (0, 3, 6):  # 30 Hz (every 30, 30, 40 ms)
+                    out.append(
+                        VioPose(
+                            stamp=t,
+                            position=np.array([self.x, self.y, 0.0]),
+                            orientation=_yaw_quat(self.yaw),
+                            linear_velocity=np.array([self.v, 0.0, 0.0]),
+                            angular_velocity=np.array([0.0, 0.0, yaw_rate]),
+                        )
+                    )
                 if self._ms % 100 == 0 and self.render_enabled:
                     frames.append((t, (self.x, self.y, self.yaw)))
         if self.realtime:

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 
 import pytest
 
-from dashboard.headless import CHROMIUM, CHROMIUM_ARGS, WEBGL_ARGS
+from cropnav.dashboard.headless import CHROMIUM, CHROMIUM_ARGS, WEBGL_ARGS
 
 
 def require_chromium() -> None:
@@ -56,7 +56,14 @@ def offline_page(browser, *, viewport=(1400, 900)):
     page.on("request", on_request)
     page.on("websocket", lambda ws: on_request(ws) if not ws.url.startswith("ws://127.0.0.1") else None)
     # a 4xx answer is logged as "Failed to load resource"; that is the page working
-    page.on("console", lambda m: page.console_errors.append(m.text) if m.type == "error" and "Failed to load resource" not in m.text else None)
+    page.on(
+        "console",
+        lambda m: (
+            page.console_errors.append(m.text)
+            if m.type == "error" and "Failed to load resource" not in m.text
+            else None
+        ),
+    )
     page.on("pageerror", lambda e: page.console_errors.append(str(e)))
     return page
 

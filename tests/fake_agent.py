@@ -29,15 +29,14 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
-
-from planner.geometry import quat_to_matrix, yaw_of_quat
-from robot_agent.agent import Agent, AgentConfig
-from robot_agent.driver import Command
-from robot_agent.modes import Mode, Observation, PlanResult
-from robot_agent.synthetic_driver import PATH_HALF_WIDTH, SyntheticDriver
-from robot_agent.wire import TOPICS, Bus, plan_message
-
 from wire_helpers import free_endpoint, wait_for
+
+from cropnav.planner.geometry import quat_to_matrix, yaw_of_quat
+from cropnav.robot_agent.agent import Agent, AgentConfig
+from cropnav.robot_agent.driver import Command
+from cropnav.robot_agent.modes import Mode, Observation, PlanResult
+from cropnav.robot_agent.synthetic_driver import PATH_HALF_WIDTH, SyntheticDriver
+from cropnav.robot_agent.wire import TOPICS, Bus, plan_message
 
 __all__ = ["ArcPlanner", "FakeAgent", "RecordingBus", "START_POSE", "running_dashboard", "free_port"]
 
@@ -114,8 +113,9 @@ class ArcPlanner:
     name = "arcs"
     period = 0.5
 
-    def __init__(self, *, num_samples: int = 16, horizon: int = 10, dt: float = 0.3, speed: float = 1.2,
-                 wheelbase: float = 0.5):
+    def __init__(
+        self, *, num_samples: int = 16, horizon: int = 10, dt: float = 0.3, speed: float = 1.2, wheelbase: float = 0.5
+    ):
         self.K, self.H, self.dt, self.speed, self.wheelbase = num_samples, horizon, dt, speed, wheelbase
 
     def plan(self, observation: Observation) -> PlanResult:
@@ -140,18 +140,30 @@ class ArcPlanner:
         goal_base = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
         odom_y = p0[1] + s * pos[..., 0] + c * pos[..., 1]
         bump = (0.05 + 0.8 * np.clip(np.abs(odom_y) - PATH_HALF_WIDTH, 0, None)).astype(np.float32)
-        costs = np.stack([
-            np.hypot(pos[:, -1, 0] - goal_base[0], pos[:, -1, 1] - goal_base[1]),
-            2.0 * bump.mean(axis=1),
-            0.1 * np.abs(ori[:, -1, 0]),
-            0.05 * np.abs(pos[:, -1, 2]),
-        ], axis=1)
+        costs = np.stack(
+            [
+                np.hypot(pos[:, -1, 0] - goal_base[0], pos[:, -1, 1] - goal_base[1]),
+                2.0 * bump.mean(axis=1),
+                0.1 * np.abs(ori[:, -1, 0]),
+                0.05 * np.abs(pos[:, -1, 2]),
+            ],
+            axis=1,
+        )
         commands = np.stack([np.repeat(speed[:, None], H, 1), np.repeat(steer[:, None], H, 1)], axis=-1)
         chosen = int(np.argmin(costs.sum(axis=1)))
         message = plan_message(
-            t=observation.stamp, model=self.name, dt=dt, positions=pos, orientations=ori, bumpiness=bump,
-            commands=commands, cost_names=("goal", "bumpy", "ori", "z"), costs=costs, chosen=chosen,
-            goal=goal_base, latency=0.01,
+            t=observation.stamp,
+            model=self.name,
+            dt=dt,
+            positions=pos,
+            orientations=ori,
+            bumpiness=bump,
+            commands=commands,
+            cost_names=("goal", "bumpy", "ori", "z"),
+            costs=costs,
+            chosen=chosen,
+            goal=goal_base,
+            latency=0.01,
         )
         drive = Command(speed=float(speed[chosen]), steering=float(steer[chosen]))
         return PlanResult(commands=[drive] * H, command_dt=dt, message=message)
@@ -196,8 +208,9 @@ class FakeAgent:
 
     def _run(self) -> None:
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self.agent.run, kwargs=dict(realtime=True, stop=self._stop),
-                                        name="agent-under-test", daemon=True)
+        self._thread = threading.Thread(
+            target=self.agent.run, kwargs=dict(realtime=True, stop=self._stop), name="agent-under-test", daemon=True
+        )
         self._thread.start()
 
     def _halt(self) -> None:
@@ -348,14 +361,16 @@ def free_port() -> int:
 
 
 @contextmanager
-def running_dashboard(endpoint: str, *, wait_camera: bool = True, bind: str = "127.0.0.1", **kw: Any) -> Iterator[tuple[str, Any]]:
+def running_dashboard(
+    endpoint: str, *, wait_camera: bool = True, bind: str = "127.0.0.1", **kw: Any
+) -> Iterator[tuple[str, Any]]:
     """The real app under a real uvicorn on a free 127.0.0.1 port, in a thread.
     Yields (base URL, app) once it serves (and, by default, knows the camera).
     ``bind="0.0.0.0"``: the "beyond loopback" server (clients still use 127.0.0.1)."""
     import httpx
     import uvicorn
 
-    from dashboard.server import create_app
+    from cropnav.dashboard.server import create_app
 
     app = create_app(connect=endpoint, **kw)
     port = free_port()
@@ -372,7 +387,8 @@ def running_dashboard(endpoint: str, *, wait_camera: bool = True, bind: str = "1
                 return httpx.get(base + "/api/state", timeout=2, headers=auth).json()
 
             assert wait_for(lambda: state()["camera"] is not None and state()["status"] is not None, 10, 0.1), (
-                "the dashboard got no camera or status from the agent")
+                "the dashboard got no camera or status from the agent"
+            )
             if not state()["has_plan"] and endpoint in _LIVE:
                 _LIVE[endpoint].fresh_plan()  # the agent plans only while it navigates
             assert wait_for(lambda: state()["has_plan"], 10, 0.1), "the dashboard got no plan from the agent"

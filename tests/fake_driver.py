@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from robot_agent.driver import (
+from cropnav.robot_agent.driver import (
     CameraFrame,
     CameraModel,
     Command,

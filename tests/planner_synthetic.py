@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.data import ShardWriter, resize_rgbd
-from planner.geometry import CameraModel, matrices_to_quats, mount_transform, rpy_to_matrix
-from planner.labels import EpisodeStreams, LabelConfig, make_samples
+from cropnav.planner.data import ShardWriter, resize_rgbd
+from cropnav.planner.geometry import CameraModel, matrices_to_quats, mount_transform, rpy_to_matrix
+from cropnav.planner.labels import EpisodeStreams, LabelConfig, make_samples
 
 G = 9.81
 
@@ -132,8 +132,14 @@ def write_synthetic_dataset(
     root = Path(root)
     camera = make_camera()
     rng = np.random.default_rng(seed)
-    with ShardWriter(root, image_width=width, image_height=height, camera=camera, shard_size=shard_size,
-                     metadata={"source": "tests/planner_synthetic.py"}) as w:
+    with ShardWriter(
+        root,
+        image_width=width,
+        image_height=height,
+        camera=camera,
+        shard_size=shard_size,
+        metadata={"source": "tests/planner_synthetic.py"},
+    ) as w:
         for ep in range(episodes):
             streams, terrain = simulate_episode(seed=seed * 100 + ep, duration=duration)
             s = make_samples(streams, config=LabelConfig())
@@ -141,9 +147,18 @@ def write_synthetic_dataset(
                 # The terrain 1 s ahead decides what the camera sees.
                 rgb, depth = render(int(terrain(s.stamp[i] + 1.0)), width=2 * width, height=2 * height, rng=rng)
                 rgb_s, depth_mm = resize_rgbd(rgb, depth, width=width, height=height)
-                w.add({
-                    "rgb": rgb_s, "depth_mm": depth_mm, "state": s.state[i], "actions": s.actions[i],
-                    "dp": s.dp[i], "dr": s.dr[i], "bump": s.bump[i], "positions": s.positions[i],
-                    "episode": ep, "stamp": s.stamp[i],
-                })
+                w.add(
+                    {
+                        "rgb": rgb_s,
+                        "depth_mm": depth_mm,
+                        "state": s.state[i],
+                        "actions": s.actions[i],
+                        "dp": s.dp[i],
+                        "dr": s.dr[i],
+                        "bump": s.bump[i],
+                        "positions": s.positions[i],
+                        "episode": ep,
+                        "stamp": s.stamp[i],
+                    }
+                )
     return root

@@ -2,12 +2,11 @@
 predicted one agree on the same IMU trace (all three call planner.labels.window_variance)."""
 
 import numpy as np
-
-from planner.labels import EpisodeStreams, LabelConfig, make_samples
-from robot_agent.agent import Agent, AgentConfig
-from robot_agent.driver import CameraFrame, ImuSample, VioPose
-
 from fake_driver import FakeDriver
+
+from cropnav.planner.labels import EpisodeStreams, LabelConfig, make_samples
+from cropnav.robot_agent.agent import Agent, AgentConfig
+from cropnav.robot_agent.driver import CameraFrame, ImuSample, VioPose
 
 T0 = 2.0  # the frame whose labels are compared
 H, DT = 10, 0.3
@@ -16,7 +15,9 @@ H, DT = 10, 0.3
 def trace(t):
     """z acceleration: a little vibration, and a root crossed between 2.6 and 3.2 s."""
     t = np.asarray(t, float)
-    return 9.81 + 0.03 * np.sin(2 * np.pi * 7 * t) + np.where((t > 2.6) & (t < 3.2), 1.5 * np.sin(2 * np.pi * 11 * t), 0)
+    return (
+        9.81 + 0.03 * np.sin(2 * np.pi * 7 * t) + np.where((t > 2.6) & (t < 3.2), 1.5 * np.sin(2 * np.pi * 11 * t), 0)
+    )
 
 
 class TraceDriver(FakeDriver):
@@ -59,10 +60,13 @@ def test_labels_agent_and_oracle_agree_on_one_trace():
     sent = driver.sent
     streams = EpisodeStreams(
         camera_stamps=np.array([r.stamp for r in rs if isinstance(r, CameraFrame)]),
-        odom_stamps=np.array([r.stamp for r in odom]), odom_positions=np.array([r.position for r in odom]),
+        odom_stamps=np.array([r.stamp for r in odom]),
+        odom_positions=np.array([r.position for r in odom]),
         odom_quats=np.array([r.orientation for r in odom]),
-        imu_stamps=np.array([r.stamp for r in imu]), imu_accel_z=np.array([r.linear_acceleration[2] for r in imu]),
-        cmd_stamps=np.array([t for t, _ in sent]), cmd_speed=np.array([c.speed for _, c in sent]),
+        imu_stamps=np.array([r.stamp for r in imu]),
+        imu_accel_z=np.array([r.linear_acceleration[2] for r in imu]),
+        cmd_stamps=np.array([t for t, _ in sent]),
+        cmd_speed=np.array([c.speed for _, c in sent]),
         cmd_steering=np.array([c.steering for _, c in sent]),
     )
     samples = make_samples(streams, config=LabelConfig(horizon=H, dt=DT))
@@ -74,8 +78,8 @@ def test_labels_agent_and_oracle_agree_on_one_trace():
     agent_b = np.array([measured[int(round((T0 + DT * h) * 1000))] for h in range(1, H + 1)])
 
     # 3. the oracle's prediction from the history at T0, had its rollout felt exactly the trace
-    from robot_agent.oracle import SimRollout
-    from robot_agent.sim import SimDriver
+    from cropnav.robot_agent.oracle import SimRollout
+    from cropnav.robot_agent.sim import SimDriver
 
     sim = SimDriver(world_seed=0, render=False)
     try:
@@ -92,6 +96,6 @@ def test_labels_agent_and_oracle_agree_on_one_trace():
 
 
 def _teleop(seq):
-    from robot_agent.wire import teleop_message
+    from cropnav.robot_agent.wire import teleop_message
 
     return teleop_message(seq=seq, client="op", speed=1.0, steering=0.1, t=0.0)

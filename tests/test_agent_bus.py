@@ -10,9 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
+from fake_driver import FakeDriver
+from wire_helpers import free_endpoint, wait_for
 
-from robot_agent.agent import Agent, AgentConfig
-from robot_agent.wire import (
+from cropnav.robot_agent.agent import Agent, AgentConfig
+from cropnav.robot_agent.wire import (
     SERVICES,
     TOPICS,
     Bus,
@@ -24,9 +26,6 @@ from robot_agent.wire import (
     set_mode_request,
     teleop_message,
 )
-
-from fake_driver import FakeDriver
-from wire_helpers import free_endpoint, wait_for
 
 TESTS = Path(__file__).parent
 
@@ -57,7 +56,16 @@ def live(tmp_path):
 
 def test_every_topic_at_its_rate_and_status_at_2hz(live):
     agent, client, _ = live
-    topics = [TOPICS.COLOR, TOPICS.DEPTH, TOPICS.CAMERA_INFO, TOPICS.TF_STATIC, TOPICS.IMU, TOPICS.ODOM, TOPICS.CMD_APPLIED, TOPICS.STATUS]
+    topics = [
+        TOPICS.COLOR,
+        TOPICS.DEPTH,
+        TOPICS.CAMERA_INFO,
+        TOPICS.TF_STATIC,
+        TOPICS.IMU,
+        TOPICS.ODOM,
+        TOPICS.CMD_APPLIED,
+        TOPICS.STATUS,
+    ]
     subs = {t.name: client.subscribe(t) for t in topics}
     time.sleep(0.5)
     start = {name: s.received for name, s in subs.items()}
@@ -145,9 +153,25 @@ def test_agent_command_runs_and_shuts_down_cleanly_on_sigterm(tmp_path):
     endpoint = free_endpoint()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "robot_agent.agent_main", "--driver", "fake_driver:FakeDriver", "--listen", endpoint,
-         "--record-dir", str(tmp_path), "--world-seed", "4", "--log-level", "WARNING"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        [
+            sys.executable,
+            "-m",
+            "cropnav.robot_agent.agent_main",
+            "--driver",
+            "fake_driver:FakeDriver",
+            "--listen",
+            endpoint,
+            "--record-dir",
+            str(tmp_path),
+            "--world-seed",
+            "4",
+            "--log-level",
+            "WARNING",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
     )
     try:
         line = proc.stdout.readline()

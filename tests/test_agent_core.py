@@ -4,15 +4,14 @@ import math
 
 import numpy as np
 import pytest
-
-from robot_agent.control import CommandError, CommandShaper, validate_command
-from robot_agent.driver import Command, CommandLimits
-from robot_agent.modes import Mode, ModeMachine, PlanResult, validate_goal
-from robot_agent.random_commands import RandomCommandConfig, RandomCommands
-from robot_agent.safety import SensorWatchdog, TeleopGate
-from robot_agent.wire import deserialize, serialize, teleop_message
-
 from fake_driver import LIMITS, FakeDriver
+
+from cropnav.robot_agent.control import CommandError, CommandShaper, validate_command
+from cropnav.robot_agent.driver import Command, CommandLimits
+from cropnav.robot_agent.modes import Mode, ModeMachine, PlanResult, validate_goal
+from cropnav.robot_agent.random_commands import RandomCommandConfig, RandomCommands
+from cropnav.robot_agent.safety import SensorWatchdog, TeleopGate
+from cropnav.robot_agent.wire import deserialize, serialize, teleop_message
 
 # --- control ---------------------------------------------------------------------------
 
@@ -82,7 +81,9 @@ def test_gate_rejects_non_finite_and_they_do_not_refresh_the_deadman():
     assert gate.offer(_msg(1), now=0.0) is None
     for i, bad in enumerate([float("nan"), float("inf"), -float("inf")]):
         # through CDR, as they would arrive: float32 keeps NaN and inf
-        m = deserialize(serialize(_msg(2 + i, speed=bad), "cropnav_msgs/msg/TeleopCommand"), "cropnav_msgs/msg/TeleopCommand")
+        m = deserialize(
+            serialize(_msg(2 + i, speed=bad), "cropnav_msgs/msg/TeleopCommand"), "cropnav_msgs/msg/TeleopCommand"
+        )
         assert gate.offer(m, now=0.3) == "non_finite"
     assert gate.offer(_msg(9, steering=float("nan")), now=0.3) == "non_finite"
     assert gate.command(0.3) == Command(speed=1.0, steering=pytest.approx(0.1))  # still the last good one
@@ -187,7 +188,7 @@ def test_goal_validation():
     goal, r = validate_goal((1.0, 0.0, 0.0), frame_id="map")
     assert goal is None and "not supported" in r.message
     # base_link: rotated and offset by the pose
-    from robot_agent.driver import VioPose
+    from cropnav.robot_agent.driver import VioPose
 
     pose = VioPose(
         stamp=0.0,
@@ -224,6 +225,8 @@ def test_random_commands_ranges_holds_and_seed():
 
 
 def test_random_commands_reverse_when_asked():
-    gen = RandomCommands(FakeDriver().limits, RandomCommandConfig(reverse_probability=0.5, stop_probability=0.0), seed=0)
+    gen = RandomCommands(
+        FakeDriver().limits, RandomCommandConfig(reverse_probability=0.5, stop_probability=0.0), seed=0
+    )
     speeds = np.array([gen.next().speed for _ in range(3000)])
     assert (speeds < 0).mean() > 0.3 and speeds.min() >= -1.0 and np.all(np.abs(speeds) >= 0.3)

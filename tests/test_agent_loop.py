@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
-
-from robot_agent.agent import Agent, AgentConfig, status_message
-from robot_agent.driver import Command
-from robot_agent.modes import Mode, PlanResult
-from robot_agent.wire import TOPICS, LogReader, deserialize, serialize, teleop_message
-
 from fake_driver import FakeDriver
+
+from cropnav.robot_agent.agent import Agent, AgentConfig, status_message
+from cropnav.robot_agent.driver import Command
+from cropnav.robot_agent.modes import Mode, PlanResult
+from cropnav.robot_agent.wire import TOPICS, LogReader, deserialize, serialize, teleop_message
 
 
 def _agent(tmp_path=None, **kw):
@@ -175,8 +174,14 @@ def test_collection_goes_on_after_a_termination_and_reset(tmp_path):
         speeds = [m.decode().drive.speed for m in log.messages(topics=["raicart/cmd/applied"])]
         assert len(speeds) == 10 and max(speeds) > 0  # it drove
     # different episodes: different random commands
-    first = [m.decode().drive.steering_angle for m in LogReader(agent.episodes[0].file).messages(topics=["raicart/cmd/applied"])]
-    second = [m.decode().drive.steering_angle for m in LogReader(agent.episodes[1].file).messages(topics=["raicart/cmd/applied"])]
+    first = [
+        m.decode().drive.steering_angle
+        for m in LogReader(agent.episodes[0].file).messages(topics=["raicart/cmd/applied"])
+    ]
+    second = [
+        m.decode().drive.steering_angle
+        for m in LogReader(agent.episodes[1].file).messages(topics=["raicart/cmd/applied"])
+    ]
     assert first != second
 
 
@@ -236,7 +241,9 @@ def test_navigate_refuses_without_planner_then_drives_and_stops_on_stale_camera(
         t = driver.time
         if agent.step().speed == 0.0 and stopped_at is None:
             stopped_at = t
-    assert stopped_at is not None and stopped_at - lost <= 0.5 + 1e-9  # the last driving tick ends within 0.5 s of the last frame
+    assert (
+        stopped_at is not None and stopped_at - lost <= 0.5 + 1e-9
+    )  # the last driving tick ends within 0.5 s of the last frame
     assert "stale_camera" in agent.faults and agent.mode is Mode.NAVIGATE
     driver.camera_on = True
     for _ in range(3):
@@ -303,11 +310,13 @@ def test_episodes_per_world_reset_to_the_start_without_a_new_world(tmp_path):
 
 
 def test_heading_guard_steers_back_towards_the_start_heading(tmp_path):
-    from robot_agent.random_commands import RandomCommandConfig
+    from cropnav.robot_agent.random_commands import RandomCommandConfig
 
     results = {}
     for gain in (0.0, 1.5):
-        agent, driver = _agent(tmp_path / str(gain), episode_seconds=30.0, commands=RandomCommandConfig(heading_gain=gain))
+        agent, driver = _agent(
+            tmp_path / str(gain), episode_seconds=30.0, commands=RandomCommandConfig(heading_gain=gain)
+        )
         agent.set_mode("collect")
         yaws = []
         for _ in range(300):

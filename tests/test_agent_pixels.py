@@ -1,23 +1,22 @@
 """The planner sees exactly the pixels training saw: a recorded frame, read back by the
 dataset builder, equals what the navigation planner handed its model for that frame."""
 
-import planner.models  # noqa: F401  isort: skip  (torchvision before any renderer)
+import cropnav.planner.models  # noqa: F401  isort: skip  (torchvision before any renderer)
 
 import json
 
 import numpy as np
 import torch
-
-from planner.bicycle import KinematicBicycle
-from planner.data import resize_rgbd
-from planner.sampler import SamplerConfig
-from robot_agent.agent import Agent, AgentConfig
-from robot_agent.dataset import BuildConfig, build
-from robot_agent.modes import Mode
-from robot_agent.navigation import NavigationConfig, NavigationPlanner
-from robot_agent.wire import as_logged
-
 from fake_driver import FakeDriver
+
+from cropnav.planner.bicycle import KinematicBicycle
+from cropnav.planner.data import resize_rgbd
+from cropnav.planner.sampler import SamplerConfig
+from cropnav.robot_agent.agent import Agent, AgentConfig
+from cropnav.robot_agent.dataset import BuildConfig, build
+from cropnav.robot_agent.modes import Mode
+from cropnav.robot_agent.navigation import NavigationConfig, NavigationPlanner
+from cropnav.robot_agent.wire import as_logged
 
 torch.set_num_threads(1)
 
@@ -40,7 +39,7 @@ def _camera_image(h: int, w: int) -> np.ndarray:
     """A render-like image: smooth gradients, an edge and a little noise (JPEG changes it)."""
     y, x = np.mgrid[0:h, 0:w]
     img = np.stack([x * 255 / w, y * 255 / h, 128 + 60 * np.sin(x / 5.0)], axis=-1)
-    img[:, w // 2:] *= 0.5
+    img[:, w // 2 :] *= 0.5
     img += np.random.default_rng(0).normal(0, 6, img.shape)
     return img.clip(0, 255).astype(np.uint8)
 
@@ -73,8 +72,10 @@ def test_the_planner_is_given_the_pixels_the_dataset_builder_reads_back(tmp_path
     out = tmp_path / "data"
     build([agent.episodes[0].file], out, config=cfg, progress=False, echo=lambda *_: None)
     info = json.loads((out / "index.json").read_text())
-    data = {f: np.concatenate([np.load(out / s["dir"] / f"{f}.npy") for s in info["shards"]])
-            for f in ("rgb", "depth_mm", "stamp")}
+    data = {
+        f: np.concatenate([np.load(out / s["dir"] / f"{f}.npy") for s in info["shards"]])
+        for f in ("rgb", "depth_mm", "stamp")
+    }
     row = {int(round(t * 1000)): i for i, t in enumerate(data["stamp"])}
 
     raw = resize_rgbd(driver._rgb, driver._depth, width=cfg.width, height=cfg.height, depth_max=cfg.depth_max)
@@ -83,8 +84,9 @@ def test_the_planner_is_given_the_pixels_the_dataset_builder_reads_back(tmp_path
         i = row.get(int(round(stamp * 1000)))
         if i is None:  # a frame too close to the log's end to be a sample
             continue
-        planner_rgb, planner_depth = resize_rgbd(rgb, depth, width=cfg.width, height=cfg.height,
-                                                 depth_max=cfg.depth_max)
+        planner_rgb, planner_depth = resize_rgbd(
+            rgb, depth, width=cfg.width, height=cfg.height, depth_max=cfg.depth_max
+        )
         # identical: one round trip, shared by the recorder, the builder and the planner
         assert np.array_equal(planner_rgb, data["rgb"][i]), np.abs(planner_rgb.astype(int) - data["rgb"][i]).max()
         assert np.array_equal(planner_depth, data["depth_mm"][i])
@@ -97,8 +99,15 @@ def test_the_planner_is_given_the_pixels_the_dataset_builder_reads_back(tmp_path
 def test_as_logged_is_the_log_round_trip_and_costs_little():
     import time
 
-    from robot_agent.driver import CameraFrame
-    from robot_agent.wire import color_message, decode_color, decode_depth, depth_message, deserialize, serialize
+    from cropnav.robot_agent.driver import CameraFrame
+    from cropnav.robot_agent.wire import (
+        color_message,
+        decode_color,
+        decode_depth,
+        depth_message,
+        deserialize,
+        serialize,
+    )
 
     rgb = _camera_image(188, 336)
     depth = np.random.default_rng(1).uniform(0.3, 12.0, (188, 336)).astype(np.float32)
@@ -106,9 +115,13 @@ def test_as_logged_is_the_log_round_trip_and_costs_little():
     frame = CameraFrame(stamp=1.0, rgb=rgb, depth=depth)
     logged = as_logged(frame)
     # what a log hands back: the messages through CDR bytes, decoded
-    color = deserialize(serialize(color_message(frame, frame_id="cam"), "sensor_msgs/msg/CompressedImage"),
-                        "sensor_msgs/msg/CompressedImage")
-    dmsg = deserialize(serialize(depth_message(frame, frame_id="cam"), "sensor_msgs/msg/Image"), "sensor_msgs/msg/Image")
+    color = deserialize(
+        serialize(color_message(frame, frame_id="cam"), "sensor_msgs/msg/CompressedImage"),
+        "sensor_msgs/msg/CompressedImage",
+    )
+    dmsg = deserialize(
+        serialize(depth_message(frame, frame_id="cam"), "sensor_msgs/msg/Image"), "sensor_msgs/msg/Image"
+    )
     assert np.array_equal(logged.rgb, decode_color(color)) and np.array_equal(logged.depth, decode_depth(dmsg))
     assert logged.stamp == frame.stamp and 0 < np.abs(logged.rgb.astype(int) - rgb).mean() < 8  # JPEG q90
     t0 = time.perf_counter()

@@ -6,14 +6,22 @@ import time
 
 import numpy as np
 import pytest
-
-from robot_agent.agent import Agent, AgentConfig
-from robot_agent.collect import collect
-from robot_agent.modes import Mode
-from robot_agent.sim import CourseParams, SimDriver
-from robot_agent.wire import SERVICES, TOPICS, Bus, LogReader, decode_color, decode_depth, set_mode_request, teleop_message
-
 from wire_helpers import free_endpoint, wait_for
+
+from cropnav.robot_agent.agent import Agent, AgentConfig
+from cropnav.robot_agent.collect import collect
+from cropnav.robot_agent.modes import Mode
+from cropnav.robot_agent.sim import CourseParams, SimDriver
+from cropnav.robot_agent.wire import (
+    SERVICES,
+    TOPICS,
+    Bus,
+    LogReader,
+    decode_color,
+    decode_depth,
+    set_mode_request,
+    teleop_message,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +62,9 @@ def test_teleop_deadman_on_the_sim_car(sim, monkeypatch):
 
 def test_collect_on_the_sim_records_every_topic_and_goes_on_after_resets(tmp_path):
     factory = functools.partial(SimDriver, course_params=SMALL)
-    result = collect(tmp_path, episodes=2, seconds=2.0, world_seed=3, episodes_per_world=2, driver=factory, progress=False)
+    result = collect(
+        tmp_path, episodes=2, seconds=2.0, world_seed=3, episodes_per_world=2, driver=factory, progress=False
+    )
     idx = result.index
     assert idx["count"] == 2 and [e["world_seed"] for e in idx["episodes"]] == [3, 3]
     for e in idx["episodes"]:
@@ -102,7 +112,9 @@ def test_live_agent_on_the_sim_over_the_bus(sim, tmp_path):
             stop.set()
 
     with Bus(listen=[endpoint]) as agent_bus, Bus(connect=[endpoint]) as client:
-        agent = Agent(sim, bus=agent_bus, config=AgentConfig(record_dir=tmp_path, wall_stamps=True), clock=time.monotonic)
+        agent = Agent(
+            sim, bus=agent_bus, config=AgentConfig(record_dir=tmp_path, wall_stamps=True), clock=time.monotonic
+        )
         thread = threading.Thread(target=operator, args=(client,), daemon=True)
         thread.start()
         try:

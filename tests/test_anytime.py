@@ -1,6 +1,6 @@
 """Anytime planning: under a time budget the planner lowers K instead of its rate, and says which K it used."""
 
-import planner.models  # noqa: F401  isort: skip  (torchvision before any MuJoCo renderer)
+import cropnav.planner.models  # noqa: F401  isort: skip  (torchvision before any MuJoCo renderer)
 
 import dataclasses
 import math
@@ -9,18 +9,17 @@ import time
 import numpy as np
 import pytest
 import torch
+from fake_driver import LIMITS, small_camera
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from planner.bicycle import KinematicBicycle
-from planner.planning import SampleBudget, plan_step
-from planner.sampler import MPPI, RandomShooting, SamplerConfig
-from robot_agent.driver import Command, VioPose
-from robot_agent.modes import Observation
-from robot_agent.navigation import NavigationConfig, NavigationPlanner
-from robot_agent.wire import plan_message, plan_view
-from robot_agent.wire._types import MSG_DIR, deserialize, serialize
-
-from fake_driver import LIMITS, small_camera
+from cropnav.planner.bicycle import KinematicBicycle
+from cropnav.planner.planning import SampleBudget, plan_step
+from cropnav.planner.sampler import MPPI, RandomShooting, SamplerConfig
+from cropnav.robot_agent.driver import Command, VioPose
+from cropnav.robot_agent.modes import Observation
+from cropnav.robot_agent.navigation import NavigationConfig, NavigationPlanner
+from cropnav.robot_agent.wire import plan_message, plan_view
+from cropnav.robot_agent.wire._types import MSG_DIR, deserialize, serialize
 
 torch.set_num_threads(1)
 
@@ -40,10 +39,23 @@ class SlowBicycle(KinematicBicycle):
 
 
 def _obs(stamp):
-    pose = VioPose(stamp=stamp, position=np.array([0.5 * stamp, 0.0, 0.0]), orientation=np.array([0.0, 0.0, 0.0, 1.0]),
-                   linear_velocity=np.array([1.0, 0.0, 0.0]), angular_velocity=np.zeros(3))
-    return Observation(stamp=stamp, frame=None, pose=pose, imu=(), goal=np.array([10.0, 2.0, 0.0]),
-                       last_command=Command(speed=1.0, steering=0.0), limits=LIMITS, camera=small_camera())
+    pose = VioPose(
+        stamp=stamp,
+        position=np.array([0.5 * stamp, 0.0, 0.0]),
+        orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+        linear_velocity=np.array([1.0, 0.0, 0.0]),
+        angular_velocity=np.zeros(3),
+    )
+    return Observation(
+        stamp=stamp,
+        frame=None,
+        pose=pose,
+        imu=(),
+        goal=np.array([10.0, 2.0, 0.0]),
+        last_command=Command(speed=1.0, steering=0.0),
+        limits=LIMITS,
+        camera=small_camera(),
+    )
 
 
 def _planner(model, *, k=1024, share=0.4, **kw):
@@ -80,15 +92,17 @@ def test_plan_step_draws_the_budgets_k_and_measures_it():
     for sampler in (MPPI(SamplerConfig(num_samples=1024), seed=0), RandomShooting(SamplerConfig(num_samples=1024))):
         ks = []
         for _ in range(3):
-            out = plan_step(model, image=None, state=np.array([1.0] + [0] * 7), goal=[5.0, 1.0, 0.0],
-                            sampler=sampler, budget=budget)
+            out = plan_step(
+                model, image=None, state=np.array([1.0] + [0] * 7), goal=[5.0, 1.0, 0.0], sampler=sampler, budget=budget
+            )
             ks.append(out.num_samples)
             assert out.commands.shape == (ks[-1], 10, 2) and out.positions.shape == (ks[-1], 10, 3)
             assert 0 <= out.chosen < ks[-1]
         assert ks[-1] < 1024 and ks[-1] >= 64 and model.ks[-1] == ks[-1]
     # without a budget: the sampler's K
-    out = plan_step(model, image=None, state=np.zeros(8), goal=[5.0, 0.0, 0.0],
-                    sampler=MPPI(SamplerConfig(num_samples=96), seed=0))
+    out = plan_step(
+        model, image=None, state=np.zeros(8), goal=[5.0, 0.0, 0.0], sampler=MPPI(SamplerConfig(num_samples=96), seed=0)
+    )
     assert out.num_samples == 96
 
 
@@ -173,14 +187,25 @@ def test_k_comes_back_when_the_load_goes_and_stays_without_a_budget():
 def test_plans_from_logs_without_samples_used_still_read():
     """A Plan recorded with the definition before ``samples_used`` decodes, with 0 for it."""
     text = (MSG_DIR / "cropnav_msgs" / "msg" / "Plan.msg").read_text()
-    old_text = text[:text.index("# K: how many sequences")]
+    old_text = text[: text.index("# K: how many sequences")]
     assert "samples_used" not in old_text and "latency" in old_text
     store = get_typestore(Stores.ROS2_HUMBLE)
     store.register(get_types_from_msg(old_text, "cropnav_msgs/msg/Plan"))
-    new = plan_message(t=2.0, model="crop_lstm", dt=0.3, positions=np.ones((3, 10, 3)),
-                       orientations=np.zeros((3, 10, 3)), bumpiness=np.zeros((3, 10)),
-                       commands=np.ones((3, 10, 2)), cost_names=["goal", "bumpy"], costs=np.ones((3, 2)),
-                       chosen=1, goal=[1.0, 2.0, 0.0], latency=0.05, samples_used=1024)
+    new = plan_message(
+        t=2.0,
+        model="crop_lstm",
+        dt=0.3,
+        positions=np.ones((3, 10, 3)),
+        orientations=np.zeros((3, 10, 3)),
+        bumpiness=np.zeros((3, 10)),
+        commands=np.ones((3, 10, 2)),
+        cost_names=["goal", "bumpy"],
+        costs=np.ones((3, 2)),
+        chosen=1,
+        goal=[1.0, 2.0, 0.0],
+        latency=0.05,
+        samples_used=1024,
+    )
     fields = {f.name: getattr(new, f.name) for f in dataclasses.fields(store.types["cropnav_msgs/msg/Plan"])}
     old = store.types["cropnav_msgs/msg/Plan"](**fields)
     data = bytes(store.serialize_cdr(old, "cropnav_msgs/msg/Plan"))
@@ -189,16 +214,27 @@ def test_plans_from_logs_without_samples_used_still_read():
     assert v.positions.shape == (3, 10, 3) and math.isclose(v.goal[1], 2.0)
     # today's messages carry it; a default message says all of its samples
     assert plan_view(deserialize(serialize(new, "cropnav_msgs/msg/Plan"), "cropnav_msgs/msg/Plan")).samples_used == 1024
-    d = plan_message(t=2.0, model="m", dt=0.3, positions=np.ones((3, 10, 3)), orientations=np.zeros((3, 10, 3)),
-                     bumpiness=np.zeros((3, 10)), commands=np.ones((3, 10, 2)), cost_names=["goal"],
-                     costs=np.ones((3, 1)), chosen=0, goal=[1.0, 0.0, 0.0], latency=0.05)
+    d = plan_message(
+        t=2.0,
+        model="m",
+        dt=0.3,
+        positions=np.ones((3, 10, 3)),
+        orientations=np.zeros((3, 10, 3)),
+        bumpiness=np.zeros((3, 10)),
+        commands=np.ones((3, 10, 2)),
+        cost_names=["goal"],
+        costs=np.ones((3, 1)),
+        chosen=0,
+        goal=[1.0, 0.0, 0.0],
+        latency=0.05,
+    )
     assert plan_view(d).samples_used == 3
-    with pytest.raises(Exception):  # other damage is still an error
+    with pytest.raises(Exception):  # noqa: B017  other damage is still an error, whichever the decoder raises
         deserialize(data[:-8], "cropnav_msgs/msg/Plan")
 
 
 def test_the_bench_reports_k_under_busy_loops_and_stops_them(capsys, tmp_path):
-    from planner import bench_plan
+    from cropnav.planner import bench_plan
 
     with bench_plan.busy_loops(2, seconds=30) as busy:
         assert len(busy.procs) == 2 and all(p.poll() is None for p in busy.procs)
@@ -206,15 +242,53 @@ def test_the_bench_reports_k_under_busy_loops_and_stops_them(capsys, tmp_path):
     assert all(p.poll() is not None for p in procs)  # stopped on leaving, long before their 30 s
     tiny = ["image_width=64", "image_height=36", "hidden=32"]
     out = tmp_path / "b.json"
-    assert bench_plan.main(["--models", "crop_lstm", "--ks", "256", "--threads", "1", "--set", *tiny,
-                            "--budget", "0.5", "--busy", "0", "1", "--plans", "2", "--json", str(out)]) == 0
+    assert (
+        bench_plan.main(
+            [
+                "--models",
+                "crop_lstm",
+                "--ks",
+                "256",
+                "--threads",
+                "1",
+                "--set",
+                *tiny,
+                "--budget",
+                "0.5",
+                "--busy",
+                "0",
+                "1",
+                "--plans",
+                "2",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "anytime K" in text and "load average" in text
     import json
 
     rows = json.loads(out.read_text())["budget"]
     assert [r["busy"] for r in rows] == [0, 1] and all(64 <= r["K_median"] <= 256 for r in rows)
-    assert bench_plan.main(["--models", "crop_lstm", "badgr_modified", "--ks", "130", "--threads", "1",
-                            "--repeats", "1", "--set", *tiny]) == 0
+    assert (
+        bench_plan.main(
+            [
+                "--models",
+                "crop_lstm",
+                "badgr_modified",
+                "--ks",
+                "130",
+                "--threads",
+                "1",
+                "--repeats",
+                "1",
+                "--set",
+                *tiny,
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "ref/plan" in text and text.count("crop_lstm") >= 1 and "badgr_modified" in text

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-import planner
-from planner.labels import make_state
-from planner.planning import plan_step
-from planner.sampler import SamplerConfig, make_sampler
+from cropnav import planner
+from cropnav.planner.labels import make_state
+from cropnav.planner.planning import plan_step
+from cropnav.planner.sampler import SamplerConfig, make_sampler
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"

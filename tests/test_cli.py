@@ -4,18 +4,20 @@ import re
 import subprocess
 import sys
 
-from dashboard import cli
+from cropnav.dashboard import cli
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "dashboard.cli", *args], capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "cropnav.dashboard.cli", *args], capture_output=True, text=True, timeout=60
+    )
 
 
 def test_help_lists_existing_commands_only():
     out = run("--help")
     assert out.returncode == 0
     assert "bench" in out.stdout
-    for name, (module, _) in cli.COMMANDS.items():
+    for name in cli.COMMANDS:
         listed = re.search(rf"^\s+{name}\b", out.stdout, re.M) is not None
         assert listed == (name in cli._available(cli.COMMANDS)), name
 

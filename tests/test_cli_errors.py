@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from dashboard import cli
-from planner import cli_args
+from cropnav.dashboard import cli
+from cropnav.planner import cli_args
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,9 +117,14 @@ def test_a_bad_invocation_is_one_line_naming_the_value(argv, code, names, files,
 
 
 def test_help_shows_the_defaults(capsys):
-    for argv, shown in ((["train", "--help"], "(default: 32)"), (["eval", "nav", "--help"], "s (default: 20.0)"),
-                        (["collect", "--help"], "(default: 0.05)"), (["bench", "oracle", "--help"], "(default: 2)"),
-                        (["replay", "--help"], "(default: warning)"), (["agent", "--help"], "(default: INFO)")):
+    for argv, shown in (
+        (["train", "--help"], "(default: 32)"),
+        (["eval", "nav", "--help"], "s (default: 20.0)"),
+        (["collect", "--help"], "(default: 0.05)"),
+        (["bench", "oracle", "--help"], "(default: 2)"),
+        (["replay", "--help"], "(default: warning)"),
+        (["agent", "--help"], "(default: INFO)"),
+    ):
         code, out, _ = _call(argv, capsys)
         assert code == 0 and shown in " ".join(out.split()) and "--debug" in out, argv
 
@@ -149,11 +154,21 @@ def test_argument_types():
     assert cli_args.port("8080") == 8080 and cli_args.any_port("0") == 0
     assert cli_args.endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:7447"
     assert cli_args.endpoint("tcp/[::1]:7447") and cli_args.endpoint("unixsock-stream//tmp/zenoh.sock")
-    for fn, bad in ((cli_args.positive_int, "0"), (cli_args.positive_int, "1.5"), (cli_args.nonnegative_int, "-1"),
-                    (cli_args.positive_float, "0"), (cli_args.finite_float, "nan"), (cli_args.finite_float, "-inf"),
-                    (cli_args.nonnegative_float, "-0.1"), (cli_args.probability, "1.01"), (cli_args.port, "0"),
-                    (cli_args.any_port, "65536"), (cli_args.endpoint, "127.0.0.1:7447"),
-                    (cli_args.endpoint, "tcp/127.0.0.1"), (cli_args.endpoint, "tcp/:7447")):
+    for fn, bad in (
+        (cli_args.positive_int, "0"),
+        (cli_args.positive_int, "1.5"),
+        (cli_args.nonnegative_int, "-1"),
+        (cli_args.positive_float, "0"),
+        (cli_args.finite_float, "nan"),
+        (cli_args.finite_float, "-inf"),
+        (cli_args.nonnegative_float, "-0.1"),
+        (cli_args.probability, "1.01"),
+        (cli_args.port, "0"),
+        (cli_args.any_port, "65536"),
+        (cli_args.endpoint, "127.0.0.1:7447"),
+        (cli_args.endpoint, "tcp/127.0.0.1"),
+        (cli_args.endpoint, "tcp/:7447"),
+    ):
         with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(bad))):
             fn(bad)
 
@@ -161,22 +176,28 @@ def test_argument_types():
 def _sub(*args, env=None):
     import os
 
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=120, cwd=ROOT,
-                          env={**os.environ, "MUJOCO_GL": "egl", **(env or {})})
+    return subprocess.run(
+        [sys.executable, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**os.environ, "MUJOCO_GL": "egl", **(env or {})},
+    )
 
 
 def test_end_to_end_one_line_and_debug_shows_the_traceback(tmp_path):
     # through the `cropnav` entry point: a usage error, and a runtime failure (a missing --merge file)
-    r = _sub("-m", "dashboard.cli", "eval", "nav", "--distance", "nan")
+    r = _sub("-m", "cropnav.dashboard.cli", "eval", "nav", "--distance", "nan")
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     merge = ["eval", "nav", "--merge", str(tmp_path / "missing.json"), "--out", ""]
-    r = _sub("-m", "dashboard.cli", *merge)
+    r = _sub("-m", "cropnav.dashboard.cli", *merge)
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "missing.json" in r.stderr
-    r = _sub("-m", "dashboard.cli", "--debug", *merge)
+    r = _sub("-m", "cropnav.dashboard.cli", "--debug", *merge)
     assert r.returncode == 1 and "Traceback" in r.stderr and "FileNotFoundError" in r.stderr
     # a module run directly (python -m) keeps the rule
-    r = _sub("-m", "planner.train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run"))
+    r = _sub("-m", "cropnav.planner.train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run"))
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "missing" in r.stderr, r.stderr
 
 
@@ -186,13 +207,38 @@ def test_end_to_end_one_line_and_debug_shows_the_traceback(tmp_path):
 def test_train_ends_with_the_model_path_and_its_validation_figures(tmp_path, capsys):
     from planner_synthetic import write_synthetic_dataset
 
-    from planner.train import main
+    from cropnav.planner.train import main
 
     ds = write_synthetic_dataset(tmp_path / "ds", episodes=2, duration=12.0)
     run = tmp_path / "run"
-    assert main(["--model", "badgr_original", "--data", str(ds), "--out", str(run), "--epochs", "1", "--batch-size",
-                 "8", "--max-steps", "1", "--no-progress", "--threads", "1", "--set", "hidden=16", "image_embed=16",
-                 "state_embed=8", "action_embed=8", "head_hidden=16"]) == 0
+    assert (
+        main(
+            [
+                "--model",
+                "badgr_original",
+                "--data",
+                str(ds),
+                "--out",
+                str(run),
+                "--epochs",
+                "1",
+                "--batch-size",
+                "8",
+                "--max-steps",
+                "1",
+                "--no-progress",
+                "--threads",
+                "1",
+                "--set",
+                "hidden=16",
+                "image_embed=16",
+                "state_embed=8",
+                "action_embed=8",
+                "head_hidden=16",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].startswith(f"model: {run / 'model.pt'} (badgr_original, epoch 1 of 1, the best on validation")
     val = [ln for ln in out if ln.split()[0] == "val"]
@@ -203,19 +249,20 @@ def test_train_ends_with_the_model_path_and_its_validation_figures(tmp_path, cap
 def test_stopping_navigate_after_arrival_is_not_warned_as_a_failure(caplog):
     from fake_driver import FakeDriver
 
-    from planner.bicycle import KinematicBicycle
-    from planner.sampler import SamplerConfig
-    from robot_agent.agent import Agent, AgentConfig
-    from robot_agent.navigation import NavigationConfig, NavigationPlanner
+    from cropnav.planner.bicycle import KinematicBicycle
+    from cropnav.planner.sampler import SamplerConfig
+    from cropnav.robot_agent.agent import Agent, AgentConfig
+    from cropnav.robot_agent.navigation import NavigationConfig, NavigationPlanner
 
-    planner = NavigationPlanner(KinematicBicycle(wheelbase=0.5),
-                                config=NavigationConfig(samples=SamplerConfig(num_samples=16)), name="bicycle")
+    planner = NavigationPlanner(
+        KinematicBicycle(wheelbase=0.5), config=NavigationConfig(samples=SamplerConfig(num_samples=16)), name="bicycle"
+    )
     agent = Agent(FakeDriver(), config=AgentConfig(), planner=planner)
     agent.step()
     agent.set_goal((10.0, 0.0, 0.0))
     agent.set_mode("navigate")
     agent.step()
-    with caplog.at_level(logging.INFO, logger="robot_agent.agent"):
+    with caplog.at_level(logging.INFO, logger="cropnav.robot_agent.agent"):
         agent.set_mode("idle")  # what eval nav does once the true position has arrived
     assert agent.navigation.outcome == "cancelled"
     ended = [r for r in caplog.records if "navigate ended" in r.getMessage()]
@@ -224,9 +271,9 @@ def test_stopping_navigate_after_arrival_is_not_warned_as_a_failure(caplog):
 
 
 def test_bench_verdicts_say_what_they_measured_and_too_short_is_not_a_no():
-    from dashboard.bench import latency_verdict
-    from robot_agent.sim.terrain_check import verdict as terrain_verdict
-    from robot_agent.wire.bench import verdict as bus_verdict
+    from cropnav.dashboard.bench import latency_verdict
+    from cropnav.robot_agent.sim.terrain_check import verdict as terrain_verdict
+    from cropnav.robot_agent.wire.bench import verdict as bus_verdict
 
     line, code = terrain_verdict({"straw": [0.1] * 3, "root": [], "ditch": [2.0] * 8}, seconds=2, speed=1.5)
     assert code == 0 and "too short to judge" in line and "NO" not in line and "2 s per lane" in line

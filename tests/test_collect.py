@@ -4,22 +4,24 @@ import csv
 import json
 
 import pytest
-
-from robot_agent.collect import collect, main
-from robot_agent.wire import LogReader
-
 from fake_driver import StuckAfterOneSecond
+
+from cropnav.robot_agent.collect import collect, main
+from cropnav.robot_agent.wire import LogReader
 
 
 def _applied(path):
-    return [(m.log_time, m.decode().drive.speed, m.decode().drive.steering_angle)
-            for m in LogReader(path).messages(topics=["raicart/cmd/applied"])]
+    return [
+        (m.log_time, m.decode().drive.speed, m.decode().drive.steering_angle)
+        for m in LogReader(path).messages(topics=["raicart/cmd/applied"])
+    ]
 
 
 def test_collect_goes_on_after_terminations_and_indexes_every_episode(tmp_path):
     out = tmp_path / "run"
-    result = collect(out, episodes=3, seconds=3.0, world_seed=20, episodes_per_world=1, driver=StuckAfterOneSecond,
-                     progress=False)
+    result = collect(
+        out, episodes=3, seconds=3.0, world_seed=20, episodes_per_world=1, driver=StuckAfterOneSecond, progress=False
+    )
     index = json.loads((out / "index.json").read_text())
     assert index == result.index and index["complete"] and index["count"] == 3
     assert index["ended_by"] == {"stuck": 3}
@@ -29,8 +31,14 @@ def test_collect_goes_on_after_terminations_and_indexes_every_episode(tmp_path):
         log = LogReader(out / e["file"])
         assert log.duration == pytest.approx(1.0) == pytest.approx(e["duration_s"])
         assert e["frames"] == 10 and log.end_metadata["ended_by"] == "stuck"
-        assert {"/raicart/camera/color/compressed", "/raicart/imu", "/raicart/odom", "/raicart/cmd/applied",
-                "/raicart/status", "/raicart/tf_static"} <= set(log.topics)
+        assert {
+            "/raicart/camera/color/compressed",
+            "/raicart/imu",
+            "/raicart/odom",
+            "/raicart/cmd/applied",
+            "/raicart/status",
+            "/raicart/tf_static",
+        } <= set(log.topics)
         for m in log.messages():
             m.decode()
     rows = list(csv.DictReader(open(out / "index.csv")))
@@ -41,8 +49,19 @@ def test_collect_goes_on_after_terminations_and_indexes_every_episode(tmp_path):
 
 def test_cli_parallel_jobs_give_the_same_episodes_as_one(tmp_path, capsys):
     one, two = tmp_path / "one", tmp_path / "two"
-    common = ["--episodes", "4", "--episodes-per-world", "2", "--seconds", "1.5", "--world-seed", "5",
-              "--driver", "fake_driver:FakeDriver", "--no-progress"]
+    common = [
+        "--episodes",
+        "4",
+        "--episodes-per-world",
+        "2",
+        "--seconds",
+        "1.5",
+        "--world-seed",
+        "5",
+        "--driver",
+        "fake_driver:FakeDriver",
+        "--no-progress",
+    ]
     assert main([*common, "--out", str(one), "--jobs", "1"]) == 0
     assert main([*common, "--out", str(two), "--jobs", "2"]) == 0
     printed = capsys.readouterr().out

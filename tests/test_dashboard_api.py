@@ -11,14 +11,13 @@ import time
 import httpx
 import numpy as np
 import pytest
-
-from dashboard.live import ClientSlot, decode_frame_header
-from dashboard.overlay import Pixels, cost_colors, plan_payload
-from robot_agent.synthetic_driver import ground_depth
-from robot_agent.wire import plan_view
-
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import free_endpoint, wait_for
+
+from cropnav.dashboard.live import ClientSlot, decode_frame_header
+from cropnav.dashboard.overlay import Pixels, cost_colors, plan_payload
+from cropnav.robot_agent.synthetic_driver import ground_depth
+from cropnav.robot_agent.wire import plan_view
 
 A = {"X-Client-Id": "browserA1"}
 B = {"X-Client-Id": "browserB2"}
@@ -91,7 +90,9 @@ def test_bad_requests_get_4xx_with_a_message_and_reach_nothing(env, path, body, 
     assert [t for t in agent.teleops() if t.drive.speed != 0] == []
 
 
-@pytest.mark.parametrize("raw", [b'{"x": NaN, "y": 0}', b'{"x": Infinity, "y": 0}', b'{"x": 1, "y": -Infinity}', b"not json"])
+@pytest.mark.parametrize(
+    "raw", [b'{"x": NaN, "y": 0}', b'{"x": Infinity, "y": 0}', b'{"x": 1, "y": -Infinity}', b"not json"]
+)
 def test_non_finite_json_numbers_are_refused(env, raw):
     agent, http, _ = env
     r = post(http, "/api/goal", raw=raw, headers=take(http))
@@ -172,7 +173,12 @@ def test_one_browser_holds_control(env):
     assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0)  # release sends a zero
     HB = take(http, B)
     assert post(http, "/api/teleop", {"seq": 1, "speed": 0.5, "steering": 0.0}, headers=HB).status_code == 200
-    assert post(http, "/api/teleop", {"seq": 2, "speed": 0.5, "steering": 0.0}, headers={"X-Client-Id": "bad id!"}).status_code == 400
+    assert (
+        post(
+            http, "/api/teleop", {"seq": 2, "speed": 0.5, "steering": 0.0}, headers={"X-Client-Id": "bad id!"}
+        ).status_code
+        == 400
+    )
 
 
 def test_estop_keeps_control_with_its_holder_and_sends_a_zero_first(env):
@@ -213,7 +219,10 @@ def test_collection_starts_and_stops_collect_mode(env):
     agent.clear(record_dir=None)  # an agent started without --record-dir
     app.state.control.set(None)
     r = post(http, "/api/collection", {"start": True}, headers=take(http))
-    assert r.status_code == 409 and r.json()["detail"] == "cannot collect: no record directory is configured (--record-dir)"
+    assert (
+        r.status_code == 409
+        and r.json()["detail"] == "cannot collect: no record directory is configured (--record-dir)"
+    )
 
 
 def test_recording_start_and_stop(env):
@@ -297,7 +306,9 @@ def test_other_sites_cannot_drive(env):
     agent, http, _ = env
     r = http.post("/api/estop", json={})  # no X-Client-Id: a cross-site "simple" request looks like this
     assert r.status_code == 400
-    r = http.post("/api/estop", content=b"{}", headers={**A, "Origin": "http://evil.example", "Content-Type": "text/plain"})
+    r = http.post(
+        "/api/estop", content=b"{}", headers={**A, "Origin": "http://evil.example", "Content-Type": "text/plain"}
+    )
     assert r.status_code == 403 and "cross-origin" in r.json()["detail"]
     r = http.get("/api/state", headers={"Host": "evil.example:8080"})  # DNS rebinding
     assert r.status_code == 400

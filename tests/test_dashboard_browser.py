@@ -8,14 +8,13 @@ import time
 
 import numpy as np
 import pytest
-
-from dashboard.overlay import cost_colors
-from robot_agent.synthetic_driver import ground_depth
-from robot_agent.wire import plan_view
-
 from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import wait_for
+
+from cropnav.dashboard.overlay import cost_colors
+from cropnav.robot_agent.synthetic_driver import ground_depth
+from cropnav.robot_agent.wire import plan_view
 
 pytestmark = pytest.mark.browser
 
@@ -39,7 +38,9 @@ def env(stack):
         if init_script:
             page.add_init_script(init_script)
         page.goto(base + "/")
-        page.wait_for_function("window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000)
+        page.wait_for_function(
+            "window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000
+        )
         pages.append(page)
         return page
 
@@ -70,7 +71,9 @@ def test_the_page_shows_frames_that_change(env):
     page = open_page()
     seq0 = page.evaluate("__dash.seq")
     shot0 = page.evaluate("document.getElementById('camera').toDataURL()")
-    page.wait_for_function(f"__dash.seq >= {seq0 + 4}", timeout=10000)  # 10 Hz: 4 frames take 0.4 s; the margin is for a loaded machine
+    page.wait_for_function(
+        f"__dash.seq >= {seq0 + 4}", timeout=10000
+    )  # 10 Hz: 4 frames take 0.4 s; the margin is for a loaded machine
     shot1 = page.evaluate("document.getElementById('camera').toDataURL()")
     assert shot0 != shot1
     # a loaded browser may skip frames (the newest wins), but it keeps painting, in order
@@ -223,7 +226,9 @@ def test_one_browser_drives_the_others_watch(env):
     driver, watcher = open_page(), open_page()
     driver.click("#take")
     agent.wait_request("srv/set_mode", 1)
-    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('watching')", timeout=10000)
+    watcher.wait_for_function(
+        "document.getElementById('control-state').textContent.startsWith('watching')", timeout=10000
+    )
     watcher.locator("#camera").click(modifiers=["Alt"])
     watcher.keyboard.down("w")
     watcher.locator("#notices li.error").first.wait_for(timeout=10000)
@@ -236,7 +241,9 @@ def test_one_browser_drives_the_others_watch(env):
     assert len(agent.requests("srv/set_mode")) == 1
     # the holder closes its page: control is free, and the watcher can take it
     driver.context.close()
-    watcher.wait_for_function("document.getElementById('control-state').textContent.startsWith('nobody')", timeout=10000)
+    watcher.wait_for_function(
+        "document.getElementById('control-state').textContent.startsWith('nobody')", timeout=10000
+    )
     watcher.click("#take")
     watcher.wait_for_function("__dash.holds()", timeout=10000)
     assert agent.mode == "teleop" and agent.controller == app.state.wire_client
@@ -285,11 +292,15 @@ def test_gamepad_drives_its_centre_stops_and_b_is_estop(env):
     page = open_page(FAKE_GAMEPAD)
     page.wait_for_function("document.getElementById('gamepad').textContent.includes('Test Pad')", timeout=10000)
     page.evaluate("__pad.axes[1] = -0.8; __pad.axes[2] = 0.5")  # left stick forward, right stick right
-    assert wait_for(lambda: any(t.drive.speed > 0 and t.drive.steering_angle < 0 for t in agent.teleops()), 5), agent.teleops()
+    assert wait_for(lambda: any(t.drive.speed > 0 and t.drive.steering_angle < 0 for t in agent.teleops()), 5), (
+        agent.teleops()
+    )
     (mode,) = [m for m in agent.requests("srv/set_mode") if m.mode == "teleop"]  # (a closed page's idle may come late)
     assert mode.mode == "teleop"
     page.evaluate("__pad.axes[1] = 0.05; __pad.axes[2] = 0")  # back to the centre (inside the dead zone)
-    assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0 and agent.teleops()[-1].drive.steering_angle == 0.0, 3)
+    assert wait_for(
+        lambda: agent.teleops()[-1].drive.speed == 0.0 and agent.teleops()[-1].drive.steering_angle == 0.0, 3
+    )
     assert agent.requests("srv/estop") == []
     page.evaluate("__pad.buttons[1].pressed = true")
     agent.wait_request("srv/estop", 1)
@@ -324,7 +335,7 @@ def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):
         agent.driver.place(x=x + 0.8 * np.cos(yaw), y=y + 0.8 * np.sin(yaw), yaw=yaw)
         # seen from 0.8 m further on, every planned point is 0.8 m nearer
         expected, ok = agent.camera.project_base(view.positions[k] - np.array([0.8, 0.0, 0.0]))
-        assert ok[-3:].all() and ok[ok.argmax():].all()  # the first points may now lie behind the camera
+        assert ok[-3:].all() and ok[ok.argmax() :].all()  # the first points may now lie behind the camera
         expected = expected[ok]
 
         def redrawn_from_the_new_pose():

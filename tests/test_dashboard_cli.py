@@ -11,13 +11,12 @@ import time
 
 import httpx
 import pytest
-
-from dashboard.demo import agent_command
-from dashboard.server import build_parser
-
 from browser import require_chromium
 from fake_agent import free_port
 from wire_helpers import free_endpoint, wait_for
+
+from cropnav.dashboard.demo import agent_command
+from cropnav.dashboard.server import build_parser
 
 
 def test_servers_bind_loopback_by_default():
@@ -26,31 +25,76 @@ def test_servers_bind_loopback_by_default():
     assert args.connect is None  # -> DEFAULT_ENDPOINT, tcp/127.0.0.1:7447
     import inspect
 
-    from dashboard.scene import Scene
+    from cropnav.dashboard.scene import Scene
 
     assert inspect.signature(Scene.__init__).parameters["host"].default == "127.0.0.1"
 
 
 def test_demo_starts_the_agent_command():
-    assert agent_command("sim", "tcp/127.0.0.1:7447", [])[1:] == ["-m", "robot_agent.agent_main", "--model", "crop_lstm"]
+    assert agent_command("sim", "tcp/127.0.0.1:7447", [])[1:] == [
+        "-m",
+        "cropnav.robot_agent.agent_main",
+        "--model",
+        "crop_lstm",
+    ]
     cmd = agent_command("sim", "tcp/127.0.0.1:9999", ["--world-seed", "3"])
-    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--listen", "tcp/127.0.0.1:9999", "--model", "crop_lstm", "--world-seed", "3"]
+    assert cmd[1:] == [
+        "-m",
+        "cropnav.robot_agent.agent_main",
+        "--listen",
+        "tcp/127.0.0.1:9999",
+        "--model",
+        "crop_lstm",
+        "--world-seed",
+        "3",
+    ]
     cmd = agent_command("sim", "tcp/127.0.0.1:7447", ["--model", "oracle"])  # the user's model wins
-    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--model", "oracle"]
+    assert cmd[1:] == ["-m", "cropnav.robot_agent.agent_main", "--model", "oracle"]
     # --agent synthetic: the same agent, on the synthetic driver, planning with the bicycle
     cmd = agent_command("synthetic", "tcp/127.0.0.1:9999", [])
-    assert cmd[1:9] == ["-m", "robot_agent.agent_main", "--driver", "synthetic", "--listen", "tcp/127.0.0.1:9999",
-                        "--model", "bicycle"]
+    assert cmd[1:9] == [
+        "-m",
+        "cropnav.robot_agent.agent_main",
+        "--driver",
+        "synthetic",
+        "--listen",
+        "tcp/127.0.0.1:9999",
+        "--model",
+        "bicycle",
+    ]
     assert cmd[9] == "--record-dir" and len(cmd) == 11
     cmd = agent_command("synthetic", "tcp/127.0.0.1:7447", ["--model", "oracle", "--record-dir", "/tmp/x"])
-    assert cmd[1:] == ["-m", "robot_agent.agent_main", "--driver", "synthetic", "--model", "oracle", "--record-dir", "/tmp/x"]
+    assert cmd[1:] == [
+        "-m",
+        "cropnav.robot_agent.agent_main",
+        "--driver",
+        "synthetic",
+        "--model",
+        "oracle",
+        "--record-dir",
+        "/tmp/x",
+    ]
 
 
 def test_demo_serves_and_stops_on_ctrl_c():
     endpoint, port = free_endpoint(), free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dashboard.demo", "--agent", "synthetic", "--endpoint", endpoint, "--port", str(port), "--no-scene"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "cropnav.dashboard.demo",
+            "--agent",
+            "synthetic",
+            "--endpoint",
+            endpoint,
+            "--port",
+            str(port),
+            "--no-scene",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
     )
     try:
         base = f"http://127.0.0.1:{port}"
@@ -84,8 +128,25 @@ def test_bench_dashboard_reports_latency_and_cpu(tmp_path):
     out = tmp_path / "bench.json"
     t0 = time.monotonic()
     r = subprocess.run(
-        [sys.executable, "-m", "dashboard.bench", "--seconds", "3", "--warmup", "0.5", "--clients", "2", "--no-scene", "--samples", "32", "--json", str(out)],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "cropnav.dashboard.bench",
+            "--seconds",
+            "3",
+            "--warmup",
+            "0.5",
+            "--clients",
+            "2",
+            "--no-scene",
+            "--samples",
+            "32",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())

@@ -13,14 +13,13 @@ import time
 
 import numpy as np
 import pytest
-
-from dashboard.bench_replay import make_log
-from robot_agent.synthetic_driver import ground_depth
-
 from browser import eventually, offline_page
 from test_dashboard_browser import canvas_point, stack  # noqa: F401 - stack: the fake agent, the dashboard, Chromium
 from test_replay_browser import running_replay
 from wire_helpers import wait_for
+
+from cropnav.dashboard.bench_replay import make_log
+from cropnav.robot_agent.synthetic_driver import ground_depth
 
 pytestmark = pytest.mark.browser
 
@@ -51,7 +50,9 @@ class Fingers:
         self.down_at: dict[int, tuple[float, float]] = {}
 
     def _send(self, kind: str) -> None:
-        points = [{"x": x, "y": y, "id": i, "radiusX": 8, "radiusY": 8, "force": 1} for i, (x, y) in self.down_at.items()]
+        points = [
+            {"x": x, "y": y, "id": i, "radiusX": 8, "radiusY": 8, "force": 1} for i, (x, y) in self.down_at.items()
+        ]
         self.cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": points})
 
     def down(self, finger: int, x: float, y: float) -> None:
@@ -97,7 +98,9 @@ def touch(stack):  # noqa: F811 - the imported fixture
     def open_page(viewport):
         page = offline_page(TouchScreen(browser), viewport=viewport)
         page.goto(base + "/")
-        page.wait_for_function("window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000)
+        page.wait_for_function(
+            "window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000
+        )
         pages.append(page)
         return page
 
@@ -144,7 +147,9 @@ def settle(page) -> None:
 
 def scroll_to(page, y: float) -> None:
     page.evaluate(f"window.scrollTo(0, {y})")
-    page.wait_for_function(f"Math.abs(scrollY - Math.min({y}, document.documentElement.scrollHeight - innerHeight)) < 2", timeout=5000)
+    page.wait_for_function(
+        f"Math.abs(scrollY - Math.min({y}, document.documentElement.scrollHeight - innerHeight)) < 2", timeout=5000
+    )
 
 
 def estop_on_screen(m: dict, viewport) -> None:
@@ -153,7 +158,9 @@ def estop_on_screen(m: dict, viewport) -> None:
     assert 0 <= e["left"] and e["right"] <= w and 0 <= e["top"] and e["bottom"] <= h, (e, viewport, m["scrollY"])
 
 
-@pytest.mark.parametrize("viewport", [pytest.param((360, 740), id="phone-360"), *DEVICES, pytest.param((1024, 768), id="tablet-1024")])
+@pytest.mark.parametrize(
+    "viewport", [pytest.param((360, 740), id="phone-360"), *DEVICES, pytest.param((1024, 768), id="tablet-1024")]
+)
 def test_no_sideways_scrolling_and_the_estop_always_on_screen(touch, viewport):
     agent, open_page = touch
     page = open_page(viewport)
@@ -166,7 +173,9 @@ def test_no_sideways_scrolling_and_the_estop_always_on_screen(touch, viewport):
     # the mode buttons are on screen too (they wrap), big enough for a finger
     for b in page.locator("#modes button").all():
         box = b.bounding_box()
-        assert box["x"] >= 0 and box["x"] + box["width"] <= w and box["y"] + box["height"] <= h and box["height"] >= 36, box
+        assert (
+            box["x"] >= 0 and box["x"] + box["width"] <= w and box["y"] + box["height"] <= h and box["height"] >= 36
+        ), box
     # the camera comes first; below 1000 px it takes the width, keeping the image's shape
     cam = page.locator("#camera").bounding_box()
     assert cam["y"] < min(page.locator(s).bounding_box()["y"] for s in ("#pad", "#scene-wrap", "#plots"))
@@ -217,14 +226,18 @@ def test_a_finger_on_the_stick_drives_a_second_changes_nothing_and_lifting_stops
     fingers.move(1, cx, cy - 0.4 * box["height"])  # up = forward
     assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 5), agent.teleops()
     (mode,) = [m for m in agent.requests("srv/set_mode") if m.mode == "teleop"]  # (a closed page's idle may come late)
-    assert mode.mode == "teleop" and mode.client.startswith("dash-") and page.evaluate("__dash.holds()")  # the touch took control
+    assert (
+        mode.mode == "teleop" and mode.client.startswith("dash-") and page.evaluate("__dash.holds()")
+    )  # the touch took control
     # a second finger on the stick, dragged to the right and lifted, neither steers nor stops
     fingers.down(2, cx + 0.4 * box["width"], cy)
     fingers.move(2, cx + 0.45 * box["width"], cy + 0.3 * box["height"])
     fingers.up(2)
     n = len(agent.teleops())
     assert wait_for(lambda: len(agent.teleops()) >= n + 3, 5)  # still driving at 10 Hz
-    assert all(t.drive.speed > 0 and abs(t.drive.steering_angle) < 0.05 for t in agent.teleops()[n - 1:]), agent.teleops()[n - 1:]
+    assert all(t.drive.speed > 0 and abs(t.drive.steering_angle) < 0.05 for t in agent.teleops()[n - 1 :]), (
+        agent.teleops()[n - 1 :]
+    )
     assert page.evaluate("scrollY") == scroll_y  # dragging the stick does not scroll the page
     # lifting the driving finger stops: the zero goes in the same event, and the agent has it within its deadman
     page.evaluate("""() => { window.__lift = null;
@@ -317,12 +330,17 @@ def test_a_drag_or_a_pinch_in_the_3d_scene_does_not_move_the_page_and_zoomed_the
             return [[r.left, r.top, r.right, r.bottom],
                     [visualViewport.offsetLeft, visualViewport.offsetTop, visualViewport.width, visualViewport.height, visualViewport.scale]]; }""")
         left, top, width, height, scale = v
-        assert left - 0.5 <= e[0] and e[2] <= left + width + 0.5 and top - 0.5 <= e[1] and e[3] <= top + height + 0.5, (e, v)
+        assert left - 0.5 <= e[0] and e[2] <= left + width + 0.5 and top - 0.5 <= e[1] and e[3] <= top + height + 0.5, (
+            e,
+            v,
+        )
         assert (e[3] - e[1]) * scale >= 56, (e, v)
         return e, v
 
     e, (left, top, _, _, _) = eventually(estop_in_the_zoomed_view)
-    page.touchscreen.tap((e[0] + e[2]) / 2 - left, (e[1] + e[3]) / 2 - top)  # (touches are placed in the zoomed view's CSS pixels)
+    page.touchscreen.tap(
+        (e[0] + e[2]) / 2 - left, (e[1] + e[3]) / 2 - top
+    )  # (touches are placed in the zoomed view's CSS pixels)
     agent.wait_request("srv/estop", 1)
 
 

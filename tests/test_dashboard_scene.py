@@ -9,14 +9,13 @@ import time
 import httpx
 import numpy as np
 import pytest
-
-from dashboard.scene import FOLLOW_OFFSET, SCENE_FOLDER, depth_points
-from robot_agent.synthetic_driver import ground_depth, synthetic_camera
-
 from browser import chromium, eventually, offline_page
 from fake_agent import FakeAgent, running_dashboard
 from test_dashboard_mobile import PHONE, TouchScreen
 from wire_helpers import wait_for
+
+from cropnav.dashboard.scene import FOLLOW_OFFSET, SCENE_FOLDER, depth_points
+from cropnav.robot_agent.synthetic_driver import ground_depth, synthetic_camera
 
 
 def test_depth_points_land_on_the_ground():
@@ -95,11 +94,16 @@ def test_the_page_embeds_the_scene(stack):
                     look, pos = np.asarray(client.camera.look_at), np.asarray(client.camera.position)
                 except AssertionError:  # no camera reported yet
                     return False
-                if not (np.allclose(look, scene.robot.position, atol=0.05) and abs(np.linalg.norm(pos - look) - np.linalg.norm(FOLLOW_OFFSET)) < 0.05):
+                if not (
+                    np.allclose(look, scene.robot.position, atol=0.05)
+                    and abs(np.linalg.norm(pos - look) - np.linalg.norm(FOLLOW_OFFSET)) < 0.05
+                ):
                     return False
             return True
 
-        assert wait_for(looks_at_the_robot, 15), [(c.camera.position, c.camera.look_at) for c in scene.server.get_clients().values()]
+        assert wait_for(looks_at_the_robot, 15), [
+            (c.camera.position, c.camera.look_at) for c in scene.server.get_clients().values()
+        ]
         assert page.outside == []
         page.context.close()
 
@@ -169,6 +173,7 @@ def test_on_a_phone_the_scene_panel_leaves_the_view_clear_and_its_controls_open_
         # viser's notice shows only where WebGL runs in software (here: SwiftShader); its x closes it
         renderer = (scene_frame.evaluate(WEBGL_RENDERER_JS) or "").lower()
         if any(s in renderer for s in ("swiftshader", "llvmpipe", "softpipe", "software")):
+
             def notice() -> dict:
                 (n,) = boxes()["notices"]
                 assert "Software WebGL rendering detected" in n["text"] and n["close"] is not None, n
@@ -184,7 +189,7 @@ def test_on_a_phone_the_scene_panel_leaves_the_view_clear_and_its_controls_open_
             assert boxes()["notices"] == [], renderer
         last[0] = None
         m = eventually(settled, interval=0.3)
-        (x, y, w, h), (vw, vh) = m["sheet"], m["view"]
+        (_, _, w, h), (vw, vh) = m["sheet"], m["view"]
         assert m["notices"] == [] and w * h <= 0.25 * vw * vh, m
         # the scene's controls are one tap away: collapsed, not removed
         assert m["label"][3] == 0, m  # "Follow robot" is in the shut folder

@@ -15,7 +15,6 @@ import time
 import httpx
 import numpy as np
 import pytest
-
 from fake_agent import FakeAgent, running_dashboard
 from test_dashboard_api import take
 from wire_helpers import free_endpoint, wait_for
@@ -29,8 +28,13 @@ BEARER = {"Authorization": f"Bearer {TOKEN}"}
 @pytest.fixture(scope="module")
 def exposed():
     """A dashboard bound to 0.0.0.0 (with its token), with the 3D scene."""
-    with FakeAgent() as agent, running_dashboard(agent.endpoint, bind="0.0.0.0", token=TOKEN, allowed_hosts=["*"],
-                                                 viser_port=0) as (base, app):
+    with (
+        FakeAgent() as agent,
+        running_dashboard(agent.endpoint, bind="0.0.0.0", token=TOKEN, allowed_hosts=["*"], viser_port=0) as (
+            base,
+            app,
+        ),
+    ):
         yield agent, base, app
 
 
@@ -69,8 +73,16 @@ def test_beyond_loopback_every_route_needs_the_token_whatever_the_host(xenv, hos
         r = http.request(method, path, json=body, headers=headers)
         assert r.status_code == 401, (path, r.status_code, r.text)
         assert "token" in r.json()["detail"]
-        r = http.request(method, path, json=body, headers={**headers, "Cookie": "cropnav_token_1=wrong; x=y",
-                                                           "Authorization": "Bearer wrong-token-xxxxxxxxxxxx"})
+        r = http.request(
+            method,
+            path,
+            json=body,
+            headers={
+                **headers,
+                "Cookie": "cropnav_token_1=wrong; x=y",
+                "Authorization": "Bearer wrong-token-xxxxxxxxxxxx",
+            },
+        )
         assert r.status_code == 401, path
     time.sleep(0.2)
     assert agent.received.requests == [] and agent.teleops() == []
@@ -98,12 +110,16 @@ def post_ok(http, path, body, headers) -> bool:
 
 
 def test_websockets_need_the_token(exposed):
-    from websockets.sync.client import connect
     from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
 
     _, base, _ = exposed
     url = base.replace("http", "ws") + "/ws?client=wsclient01"
-    for headers in ({}, {"Host": "rebind.evil.example", "Origin": "http://rebind.evil.example"}, {"Authorization": "Bearer nope-nope-nope-nope"}):
+    for headers in (
+        {},
+        {"Host": "rebind.evil.example", "Origin": "http://rebind.evil.example"},
+        {"Authorization": "Bearer nope-nope-nope-nope"},
+    ):
         with pytest.raises(InvalidStatus) as err:
             with connect(url, additional_headers=headers, open_timeout=5):
                 pass
@@ -113,8 +129,8 @@ def test_websockets_need_the_token(exposed):
 
 
 def test_the_3d_scene_is_reachable_only_through_the_entrance(exposed):
-    from websockets.sync.client import connect
     from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
 
     agent, base, app = exposed
     scene = app.state.scene
@@ -126,7 +142,7 @@ def test_the_3d_scene_is_reachable_only_through_the_entrance(exposed):
     refused = scene.refused
     with connect(f"ws://127.0.0.1:{scene.port}/", subprotocols=[_viser_protocol()], open_timeout=5) as ws:
         assert wait_for(lambda: scene.refused > refused, 5)
-        with pytest.raises(Exception):
+        with pytest.raises(Exception):  # noqa: B017  closed: websockets raises its ConnectionClosed family
             for _ in range(200):
                 ws.recv(timeout=5)
     # through the entrance, with the token: the page and the bridged WebSocket work
@@ -159,7 +175,10 @@ def test_an_observed_client_id_cannot_drive(xenv):
     state = http.get("/api/state", headers=BEARER).json()
     holder = state["control"]["holder"]
     assert holder == A["X-Client-Id"]
-    assert H["X-Control"] not in json.dumps(state) and H["X-Control"] not in http.get("/api/debug/cpu", headers=BEARER).text
+    assert (
+        H["X-Control"] not in json.dumps(state)
+        and H["X-Control"] not in http.get("/api/debug/cpu", headers=BEARER).text
+    )
     forged = {"X-Client-Id": holder, **BEARER}
     agent.received.teleop.clear()
     for body in ({"seq": 99, "speed": 1.48, "steering": 0.0},):
@@ -175,12 +194,16 @@ def test_an_observed_client_id_cannot_drive(xenv):
 def test_a_huge_seq_cannot_lock_the_holder_out(xenv):
     agent, http, _ = xenv
     H = take(http, {**A, **BEARER})
-    assert http.post("/api/teleop", json={"seq": 4294967295, "speed": 0.0, "steering": 0.0}, headers=H).status_code == 200
+    assert (
+        http.post("/api/teleop", json={"seq": 4294967295, "speed": 0.0, "steering": 0.0}, headers=H).status_code == 200
+    )
     assert http.post("/api/teleop", json={"seq": 5, "speed": 0.5, "steering": 0.0}, headers=H).status_code == 409
     H2 = take(http, H)  # the holder takes afresh: a new capability, seq from 0
     assert H2["X-Control"] != H["X-Control"]
     assert http.post("/api/teleop", json={"seq": 1, "speed": 0.5, "steering": 0.0}, headers=H2).status_code == 200
-    assert http.post("/api/teleop", json={"seq": 2, "speed": 0.5, "steering": 0.0}, headers=H).status_code == 409  # the old one is void
+    assert (
+        http.post("/api/teleop", json={"seq": 2, "speed": 0.5, "steering": 0.0}, headers=H).status_code == 409
+    )  # the old one is void
     assert wait_for(lambda: any(t.drive.speed == pytest.approx(0.5) for t in agent.teleops()))
 
 
@@ -189,9 +212,17 @@ def test_watchers_cannot_command_but_can_press_estop(xenv):
     H = take(http, {**A, **BEARER})
     agent.received.requests.clear()
     watcher = {**B, **BEARER}
-    for path, body in [("/api/mode", {"mode": "navigate"}), ("/api/mode", {"mode": "collect"}), ("/api/goal", {"x": 3.0, "y": 0.0}),
-                       ("/api/reset", {"world_seed": 5}), ("/api/recording", {"start": True}), ("/api/collection", {"start": True}),
-                       ("/api/control/release", {}), ("/api/release", {}), ("/api/control/take", {})]:
+    for path, body in [
+        ("/api/mode", {"mode": "navigate"}),
+        ("/api/mode", {"mode": "collect"}),
+        ("/api/goal", {"x": 3.0, "y": 0.0}),
+        ("/api/reset", {"world_seed": 5}),
+        ("/api/recording", {"start": True}),
+        ("/api/collection", {"start": True}),
+        ("/api/control/release", {}),
+        ("/api/release", {}),
+        ("/api/control/take", {}),
+    ]:
         r = http.post(path, json=body, headers=watcher)
         assert r.status_code == 409, (path, r.text)
         assert "control" in r.json()["detail"]
@@ -206,7 +237,11 @@ def test_watchers_cannot_command_but_can_press_estop(xenv):
 
 
 def test_one_controller_per_agent_even_with_two_dashboards():
-    with FakeAgent() as agent, running_dashboard(agent.endpoint) as (base1, app1), running_dashboard(agent.endpoint) as (base2, app2):
+    with (
+        FakeAgent() as agent,
+        running_dashboard(agent.endpoint) as (base1, app1),
+        running_dashboard(agent.endpoint) as (base2, app2),
+    ):
         with httpx.Client(base_url=base1, timeout=10) as d1, httpx.Client(base_url=base2, timeout=10) as d2:
             H = take(d1)
             assert d1.post("/api/teleop", json={"seq": 1, "speed": 0.3, "steering": 0.0}, headers=H).status_code == 200
@@ -220,8 +255,8 @@ def test_one_controller_per_agent_even_with_two_dashboards():
 
 
 def test_websocket_clients_are_capped():
-    from websockets.sync.client import connect
     from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
 
     with FakeAgent() as agent, running_dashboard(agent.endpoint, max_ws_clients=3, max_ws_per_address=2) as (base, app):
         url = base.replace("http", "ws") + "/ws?client=capclient{}"
@@ -270,15 +305,19 @@ def test_request_bodies_over_the_limit_are_refused_before_parsing(xenv):
 
 def test_control_requests_get_503_without_an_agent():
     with running_dashboard(free_endpoint(), wait_camera=False, request_timeout=0.3) as (base, _):
-        for path, body in [("/api/teleop", {"seq": 1, "speed": 1.0, "steering": 0.0}), ("/api/control/take", {}), ("/api/estop", {})]:
+        for path, body in [
+            ("/api/teleop", {"seq": 1, "speed": 1.0, "steering": 0.0}),
+            ("/api/control/take", {}),
+            ("/api/estop", {}),
+        ]:
             r = httpx.post(base + path, json=body, headers=A, timeout=5)
             assert r.status_code == 503, (path, r.text)
             assert "agent" in r.json()["detail"]
 
 
 def test_the_cli_token_and_tls_arguments(tmp_path):
-    from dashboard.http_guard import entrance_from_args
-    from dashboard.server import build_parser
+    from cropnav.dashboard.http_guard import entrance_from_args
+    from cropnav.dashboard.server import build_parser
 
     args = build_parser().parse_args(["--host", "0.0.0.0"])
     token, tls = entrance_from_args(args, "cropnav dashboard")
@@ -291,7 +330,7 @@ def test_the_cli_token_and_tls_arguments(tmp_path):
         entrance_from_args(build_parser().parse_args(["--token", "short"]), "cropnav dashboard")
     with pytest.raises(SystemExit):
         entrance_from_args(build_parser().parse_args(["--tls-cert", str(tmp_path / "c.pem")]), "cropnav dashboard")
-    from dashboard.server import create_app
+    from cropnav.dashboard.server import create_app
 
     with pytest.raises(ValueError, match="token"):
         create_app(connect=free_endpoint(), allowed_hosts=["*"])
@@ -302,7 +341,7 @@ def test_the_cli_token_and_tls_arguments(tmp_path):
 
 @pytest.fixture(scope="module")
 def replay_folder(tmp_path_factory):
-    from dashboard.bench_replay import make_log
+    from cropnav.dashboard.bench_replay import make_log
 
     root = tmp_path_factory.mktemp("logs")
     make_log(root / "ep.mcap", seconds=3.0, t0=1000.0)
@@ -325,7 +364,7 @@ def test_replay_beyond_loopback_needs_the_token(replay_folder):
 def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkeypatch):
     from fastapi.testclient import TestClient
 
-    import dashboard.replay as replay
+    import cropnav.dashboard.replay as replay
 
     gate = threading.Event()
     running = []
@@ -349,7 +388,9 @@ def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkey
         results = []
 
         def export():
-            results.append(c.get("/api/replay/clip", params={"start": 1000.0, "end": 1001.0, "client": "browserA1"}).status_code)
+            results.append(
+                c.get("/api/replay/clip", params={"start": 1000.0, "end": 1001.0, "client": "browserA1"}).status_code
+            )
 
         threads = [threading.Thread(target=export) for _ in range(replay.CLIP_QUEUE + 1)]
         for t in threads:
@@ -367,7 +408,7 @@ def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkey
 def test_a_clip_over_the_memory_ceiling_is_refused(replay_folder, monkeypatch):
     from fastapi.testclient import TestClient
 
-    import dashboard.replay as replay
+    import cropnav.dashboard.replay as replay
 
     monkeypatch.setattr(replay, "CLIP_MEMORY", 1 << 20)
     with TestClient(replay.create_replay_app(replay_folder), base_url="http://127.0.0.1") as c:
@@ -380,9 +421,13 @@ def test_a_clip_over_the_memory_ceiling_is_refused(replay_folder, monkeypatch):
 def test_predict_with_malformed_commands_is_422(replay_folder, commands, tmp_path_factory):
     from fastapi.testclient import TestClient
 
-    from dashboard.replay import _typed_sequences, create_replay_app
+    from cropnav.dashboard.replay import _typed_sequences, create_replay_app
 
-    if commands and all(isinstance(c, list) for c in commands) and not any(isinstance(x, str) for c in commands for x in c):
+    if (
+        commands
+        and all(isinstance(c, list) for c in commands)
+        and not any(isinstance(x, str) for c in commands for x in c)
+    ):
         with pytest.raises(ValueError):
             _typed_sequences(commands, 10)
     with TestClient(create_replay_app(replay_folder), base_url="http://127.0.0.1") as c:
@@ -405,13 +450,18 @@ def _fuzz(base: str, headers: dict, *, skip: tuple[str, ...] = (), examples: int
         if op.path in skip:
             continue
 
-        @settings(max_examples=examples, deadline=None, database=None, derandomize=True,
-                  suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=examples,
+            deadline=None,
+            database=None,
+            derandomize=True,
+            suppress_health_check=list(HealthCheck),
+        )
         @given(case=op.as_strategy())
-        def run(case):
+        def run(case):  # called below, in this iteration: op is this iteration's
             r = case.call(base_url=base, headers=headers, timeout=10)
             if r.status_code >= 500 and r.status_code not in (503, 504):
-                failures.append(f"{op.method.upper()} {op.path}: {r.status_code} {r.text[:200]}")
+                failures.append(f"{op.method.upper()} {op.path}: {r.status_code} {r.text[:200]}")  # noqa: B023
 
         run()
     return failures
@@ -444,7 +494,9 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-FUZZ = settings(max_examples=60, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
+FUZZ = settings(
+    max_examples=60, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck)
+)
 
 
 class _Sample:
@@ -460,7 +512,7 @@ class _Sample:
 def _valid_payloads() -> dict[str, bytes]:
     from wire_helpers import camera, frame, imu, vio
 
-    from robot_agent.wire import TOPICS, reading_messages, serialize
+    from cropnav.robot_agent.wire import reading_messages, serialize
 
     out = {}
     for topic, msg in reading_messages([frame(), imu(), vio()], camera()):
@@ -471,13 +523,21 @@ def _valid_payloads() -> dict[str, bytes]:
 @FUZZ
 @given(data=st.data())
 def test_a_subscription_counts_any_payload_as_good_or_malformed(data):
-    from robot_agent.wire import TOPICS, Subscription
+    from cropnav.robot_agent.wire import TOPICS, Subscription
 
     topic = data.draw(st.sampled_from([t for t in vars(TOPICS).values() if hasattr(t, "typename")]))
     valid = _valid_payloads().get(topic.typename, b"")
-    payload = data.draw(st.one_of(st.binary(max_size=512), st.just(valid[:len(valid) // 2]),
-                                  st.builds(lambda i, b: valid[:i] + b + valid[i + len(b):], st.integers(0, max(len(valid), 1)),
-                                            st.binary(min_size=1, max_size=8))))
+    payload = data.draw(
+        st.one_of(
+            st.binary(max_size=512),
+            st.just(valid[: len(valid) // 2]),
+            st.builds(
+                lambda i, b: valid[:i] + b + valid[i + len(b) :],
+                st.integers(0, max(len(valid), 1)),
+                st.binary(min_size=1, max_size=8),
+            ),
+        )
+    )
     got = []
     sub = Subscription(topic, lambda m: got.append(m) or (_ for _ in ()).throw(RuntimeError("callback failed")))
     sub._on_sample(_Sample(payload))  # never raises
@@ -486,23 +546,36 @@ def test_a_subscription_counts_any_payload_as_good_or_malformed(data):
 
 
 def _image(height, width, step, encoding, bigendian, data):
-    from robot_agent.wire import msg_type
+    from cropnav.robot_agent.wire import msg_type
 
-    return msg_type("sensor_msgs/msg/Image")(header=_header(), height=height, width=width, encoding=encoding, is_bigendian=bigendian,
-                                            step=step, data=np.frombuffer(data, dtype=np.uint8))
+    return msg_type("sensor_msgs/msg/Image")(
+        header=_header(),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=bigendian,
+        step=step,
+        data=np.frombuffer(data, dtype=np.uint8),
+    )
 
 
 def _header():
-    from robot_agent.wire import header
+    from cropnav.robot_agent.wire import header
 
     return header(1.0, "camera")
 
 
 @FUZZ
-@given(h=st.integers(0, 40), w=st.integers(0, 40), step=st.integers(0, 200), enc=st.sampled_from(["16UC1", "mono16", "32FC1", "rgb8", ""]),
-       big=st.integers(0, 1), data=st.binary(max_size=4000))
+@given(
+    h=st.integers(0, 40),
+    w=st.integers(0, 40),
+    step=st.integers(0, 200),
+    enc=st.sampled_from(["16UC1", "mono16", "32FC1", "rgb8", ""]),
+    big=st.integers(0, 1),
+    data=st.binary(max_size=4000),
+)
 def test_decode_depth_gives_an_image_or_a_value_error(h, w, step, enc, big, data):
-    from robot_agent.wire import decode_depth
+    from cropnav.robot_agent.wire import decode_depth
 
     try:
         depth = decode_depth(_image(h, w, step, enc, big, data))
@@ -514,9 +587,11 @@ def test_decode_depth_gives_an_image_or_a_value_error(h, w, step, enc, big, data
 @FUZZ
 @given(data=st.binary(max_size=2000), fmt=st.sampled_from(["jpeg", "png", "", "rgb8; jpeg compressed bgr8"]))
 def test_decode_color_gives_an_image_or_a_value_error(data, fmt):
-    from robot_agent.wire import decode_color, msg_type
+    from cropnav.robot_agent.wire import decode_color, msg_type
 
-    message = msg_type("sensor_msgs/msg/CompressedImage")(header=_header(), format=fmt, data=np.frombuffer(data, dtype=np.uint8))
+    message = msg_type("sensor_msgs/msg/CompressedImage")(
+        header=_header(), format=fmt, data=np.frombuffer(data, dtype=np.uint8)
+    )
     try:
         rgb = decode_color(message)
     except ValueError:
@@ -527,11 +602,26 @@ def test_decode_color_gives_an_image_or_a_value_error(data, fmt):
 @FUZZ
 @given(k=st.integers(-2, 6), h=st.integers(-2, 6), c=st.integers(0, 3), n=st.integers(0, 80), chosen=st.integers(-3, 8))
 def test_plan_view_gives_a_view_or_a_value_error(k, h, c, n, chosen):
-    from robot_agent.wire import plan_message, plan_view
+    from cropnav.robot_agent.wire import plan_message, plan_view
 
-    good = plan_message(positions=np.zeros((2, 3, 3)), orientations=np.zeros((2, 3, 3)), bumpiness=np.zeros((2, 3)),
-                        commands=np.zeros((2, 3, 2)), costs=np.zeros((2, 1)), cost_names=["a"], chosen=0,
-                        goal=np.zeros(3), t=1.0, dt=0.3, model="m", latency=0.1) if _plan_builder_takes_these() else None
+    good = (
+        plan_message(
+            positions=np.zeros((2, 3, 3)),
+            orientations=np.zeros((2, 3, 3)),
+            bumpiness=np.zeros((2, 3)),
+            commands=np.zeros((2, 3, 2)),
+            costs=np.zeros((2, 1)),
+            cost_names=["a"],
+            chosen=0,
+            goal=np.zeros(3),
+            t=1.0,
+            dt=0.3,
+            model="m",
+            latency=0.1,
+        )
+        if _plan_builder_takes_these()
+        else None
+    )
     if good is None:
         pytest.skip("plan_message's signature changed")
     good.num_samples, good.horizon, good.chosen = k, h, chosen
@@ -547,20 +637,38 @@ def test_plan_view_gives_a_view_or_a_value_error(k, h, c, n, chosen):
 def _plan_builder_takes_these() -> bool:
     import inspect
 
-    from robot_agent.wire import plan_message
+    from cropnav.robot_agent.wire import plan_message
 
     names = set(inspect.signature(plan_message).parameters)
-    return {"positions", "orientations", "bumpiness", "commands", "costs", "cost_names", "chosen", "goal", "t", "dt",
-            "model", "latency"} <= names
+    return {
+        "positions",
+        "orientations",
+        "bumpiness",
+        "commands",
+        "costs",
+        "cost_names",
+        "chosen",
+        "goal",
+        "t",
+        "dt",
+        "model",
+        "latency",
+    } <= names
 
 
 @FUZZ
-@given(ntf=st.integers(0, 2), nk=st.integers(0, 12), width=st.integers(0, 2000), height=st.integers(0, 2000),
-       fx=st.floats(allow_nan=True, allow_infinity=True), q=st.lists(st.floats(-2, 2), min_size=4, max_size=4))
+@given(
+    ntf=st.integers(0, 2),
+    nk=st.integers(0, 12),
+    width=st.integers(0, 2000),
+    height=st.integers(0, 2000),
+    fx=st.floats(allow_nan=True, allow_infinity=True),
+    q=st.lists(st.floats(-2, 2), min_size=4, max_size=4),
+)
 def test_camera_model_from_info_gives_a_model_or_a_value_error(ntf, nk, width, height, fx, q):
     from wire_helpers import camera
 
-    from robot_agent.wire import camera_info_message, camera_model_from_info, tf_static_message
+    from cropnav.robot_agent.wire import camera_info_message, camera_model_from_info, tf_static_message
 
     info = camera_info_message(camera(), 1.0)
     tf = tf_static_message(camera(), 1.0)

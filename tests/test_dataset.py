@@ -13,9 +13,14 @@ from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
+from planner_synthetic import poses_streams, simulate_episode
 
-from planner.data import ShardDataset, split_indices
-from robot_agent.dataset import (
+from cropnav.planner.data import ShardDataset, split_indices
+from cropnav.planner.labels import LabelConfig, make_samples
+from cropnav.planner.models.common import (
+    ModelConfig,  # before the simulator renders: torchvision's import crashes after EGL is up
+)
+from cropnav.robot_agent.dataset import (
     DEFAULT_HEIGHT,
     DEFAULT_WIDTH,
     BuildConfig,
@@ -23,11 +28,8 @@ from robot_agent.dataset import (
     filter_samples,
     main,
 )
-from planner.labels import LabelConfig, make_samples
-from planner.models.common import ModelConfig  # before the simulator renders: torchvision's import crashes after EGL is up
-from planner_synthetic import poses_streams, simulate_episode
-from robot_agent.driver import Command
-from robot_agent.wire import TOPICS, EpisodeMetadata, Recorder, drive_message, reading_messages
+from cropnav.robot_agent.driver import Command
+from cropnav.robot_agent.wire import TOPICS, EpisodeMetadata, Recorder, drive_message, reading_messages
 
 SPEED = 1.0  # m/s, constant straight drive on the straw path
 SECONDS = 8.0
@@ -44,7 +46,7 @@ LABELS = ("state", "actions", "dp", "dr", "bump", "positions")
 @pytest.fixture(scope="module")
 def sim_episode(tmp_path_factory):
     """8 s of the simulator driving straight at 1 m/s from the start of world 0, recorded."""
-    from robot_agent.sim import SimDriver
+    from cropnav.robot_agent.sim import SimDriver
 
     root = tmp_path_factory.mktemp("sim")
     path = root / "straight.mcap"
@@ -96,12 +98,15 @@ def copy_log(src: Path, dst: Path, *, keep=lambda topic, t: True) -> Path:
         for m in reader.iter_metadata():
             w.add_metadata(m.name, dict(m.metadata))
         schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], c.metadata)
-                       for cid, c in summary.channels.items()}
+        channel_ids = {
+            cid: w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], c.metadata)
+            for cid, c in summary.channels.items()
+        }
         for _, channel, message in reader.iter_messages(log_time_order=True):
             if keep(channel.topic, message.log_time * 1e-9):
-                w.add_message(channel_ids[channel.id], message.log_time, message.data, message.publish_time,
-                              message.sequence)
+                w.add_message(
+                    channel_ids[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+                )
         w.finish()
     return dst
 
@@ -135,7 +140,9 @@ def assert_same_samples(part: dict, full_data: dict, *, images: bool = True) -> 
         for f in LABELS:
             np.testing.assert_allclose(part[f][i], full_data[f][j], rtol=1e-5, atol=1e-6, err_msg=f"{f} at t={t:.3f}")
         if images:
-            assert np.array_equal(part["rgb"][i], full_data["rgb"][j]) and np.array_equal(part["depth_mm"][i], full_data["depth_mm"][j])
+            assert np.array_equal(part["rgb"][i], full_data["rgb"][j]) and np.array_equal(
+                part["depth_mm"][i], full_data["depth_mm"][j]
+            )
 
 
 def _gt_pose(gt, t):
@@ -259,8 +266,9 @@ def test_garbage_files_are_skipped_with_their_names(sim_episode, full, tmp_path,
 
 def test_odometry_gap_yields_no_sample_spanning_it(sim_episode, full, tmp_path):
     odom = "/raicart/" + TOPICS.ODOM.name
-    gap_log = copy_log(sim_episode.path, tmp_path / "gap.mcap",
-                       keep=lambda topic, t: not (topic == odom and 3.0 <= t < 4.0))
+    gap_log = copy_log(
+        sim_episode.path, tmp_path / "gap.mcap", keep=lambda topic, t: not (topic == odom and 3.0 <= t < 4.0)
+    )
     out = tmp_path / "data"
     index = build([gap_log], out, progress=False, echo=lambda *_: None)
     part = load(out)
@@ -275,7 +283,9 @@ def test_odometry_gap_yields_no_sample_spanning_it(sim_episode, full, tmp_path):
 
 def test_missing_commands_yield_no_sample_spanning_them(sim_episode, full, tmp_path):
     cmd = "/raicart/" + TOPICS.CMD_APPLIED.name
-    log = copy_log(sim_episode.path, tmp_path / "nocmd.mcap", keep=lambda topic, t: not (topic == cmd and 3.0 <= t < 4.0))
+    log = copy_log(
+        sim_episode.path, tmp_path / "nocmd.mcap", keep=lambda topic, t: not (topic == cmd and 3.0 <= t < 4.0)
+    )
     out = tmp_path / "data"
     build([log], out, progress=False, echo=lambda *_: None)
     part = load(out)
@@ -289,8 +299,9 @@ def test_missing_commands_yield_no_sample_spanning_them(sim_episode, full, tmp_p
 
 def test_imu_gap_is_filtered_even_where_make_samples_accepts_it():
     # An IMU dropout of 0.5 s leaves enough samples in each 1 s window for make_samples.
-    streams = poses_streams(duration=10.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1),
-                            yaw_fn=lambda t: 0 * t)
+    streams = poses_streams(
+        duration=10.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t
+    )
     keep = ~((streams.imu_stamps >= 5.0) & (streams.imu_stamps < 5.5))
 
     gappy = dataclasses.replace(streams, imu_stamps=streams.imu_stamps[keep], imu_accel_z=streams.imu_accel_z[keep])
@@ -314,8 +325,12 @@ def test_damaged_end_does_not_hold_the_last_command():
     label = LabelConfig()
     full = make_samples(streams, config=label)
     keep = streams.cmd_stamps <= 8.0 + 1e-9
-    cut = dataclasses.replace(streams, cmd_stamps=streams.cmd_stamps[keep], cmd_speed=streams.cmd_speed[keep],
-                              cmd_steering=streams.cmd_steering[keep])
+    cut = dataclasses.replace(
+        streams,
+        cmd_stamps=streams.cmd_stamps[keep],
+        cmd_speed=streams.cmd_speed[keep],
+        cmd_steering=streams.cmd_steering[keep],
+    )
     raw = make_samples(cut, config=label)
     at = {round(t * 1000): i for i, t in enumerate(full.stamp)}
 
@@ -386,7 +401,18 @@ def test_two_episodes_split_and_info(sim_episode, full, tmp_path, capsys):
     second = tmp_path / "second.mcap"
     second.write_bytes(sim_episode.path.read_bytes())
     out = tmp_path / "data"
-    args = ["build", str(sim_episode.path), str(second), "-o", str(out), "--no-progress", "--width", "56", "--height", "32"]
+    args = [
+        "build",
+        str(sim_episode.path),
+        str(second),
+        "-o",
+        str(out),
+        "--no-progress",
+        "--width",
+        "56",
+        "--height",
+        "32",
+    ]
     assert main(args) == 0
     assert main(args) == 2  # exists
     assert "--overwrite" in capsys.readouterr().err
@@ -407,8 +433,22 @@ def test_two_episodes_split_and_info(sim_episode, full, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert f"{2 * n} samples" in printed and "56x32" in printed and "second.mcap" in printed
     assert "test episode(s) [1]" in printed
-    assert main(["build", str(sim_episode.path), str(second), "-o", str(out), "--overwrite", "--no-progress",
-                 "--test-episode", "0"]) == 0
+    assert (
+        main(
+            [
+                "build",
+                str(sim_episode.path),
+                str(second),
+                "-o",
+                str(out),
+                "--overwrite",
+                "--no-progress",
+                "--test-episode",
+                "0",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "index.json").read_text())["metadata"]["split"]["test_episodes"] == [0]
     assert main(["info", str(tmp_path / "nothing")]) == 2
 
@@ -426,19 +466,30 @@ def test_the_builder_reads_logs_through_the_one_reader():
     names = set()
     for node in ast.walk(ast.parse(src.read_text())):
         if isinstance(node, (ast.Import, ast.ImportFrom)):
-            names |= {a.name for a in node.names} if isinstance(node, ast.Import) else {node.module or ""}
-    assert "robot_agent.wire" in names
+            names |= {a.name for a in node.names} if isinstance(node, ast.Import) else {"." * node.level + (node.module or "")}
+    assert ".wire" in names  # robot_agent/wire, from robot_agent/dataset.py
     assert not any(n.split(".")[0] in ("mcap", "mcap_ros2", "dashboard") for n in names), names
 
 
 def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
-    from planner.data import ShardWriter
     from planner_synthetic import make_camera
 
+    from cropnav.planner.data import ShardWriter
+
     w = ShardWriter(tmp_path / "ds", image_width=8, image_height=4, camera=make_camera(), shard_size=2, horizon=2)
-    for i in range(2):  # exactly one full shard: the buffer is empty at close
-        w.add({"rgb": np.zeros((4, 8, 3), np.uint8), "depth_mm": np.zeros((4, 8), np.uint16), "state": np.zeros(8),
-               "actions": np.zeros((2, 2)), "dp": np.zeros((2, 3)), "dr": np.zeros((2, 3)), "bump": np.zeros(2), "episode": 0})
+    for _ in range(2):  # exactly one full shard: the buffer is empty at close
+        w.add(
+            {
+                "rgb": np.zeros((4, 8, 3), np.uint8),
+                "depth_mm": np.zeros((4, 8), np.uint16),
+                "state": np.zeros(8),
+                "actions": np.zeros((2, 2)),
+                "dp": np.zeros((2, 3)),
+                "dr": np.zeros((2, 3)),
+                "bump": np.zeros(2),
+                "episode": 0,
+            }
+        )
     w.index["metadata"] = {"sources": {"0": "the last episode's report"}}
     w.close()
     info = json.loads((tmp_path / "ds" / "index.json").read_text())
@@ -446,13 +497,17 @@ def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
     assert len(ShardDataset(tmp_path / "ds")) == 2
 
 
-@pytest.mark.parametrize("ended_by, damaged, extra", [("stuck", "", True), ("collision", "", True),
-                                                      ("time_limit", "", False), ("stuck", "cut at byte 9", False)])
+@pytest.mark.parametrize(
+    "ended_by, damaged, extra",
+    [("stuck", "", True), ("collision", "", True), ("time_limit", "", False), ("stuck", "cut at byte 9", False)],
+)
 def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended_by, damaged, extra):
-    from robot_agent.dataset import BuildConfig, Streams, episode_samples
+    from cropnav.robot_agent.dataset import BuildConfig, Streams, episode_samples
 
     es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
-    st = Streams(origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged=damaged)
+    st = Streams(
+        origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged=damaged
+    )
     label = LabelConfig()
     base, _ = episode_samples(st, label, BuildConfig(hold_after_termination=0.0), ended_by=ended_by)
     assert BuildConfig().hold_after_termination == 3.0  # on by default: the shipped weights' data

@@ -13,7 +13,6 @@ import sys
 import httpx
 import numpy as np
 import pytest
-
 from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import free_port
 from wire_helpers import free_endpoint, wait_for
@@ -28,12 +27,27 @@ def test_demo_navigates_with_crop_lstm_and_the_page_draws_its_plans(tmp_path):
     endpoint, port = free_endpoint(), free_port()
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dashboard.demo", "--endpoint", endpoint, "--port", str(port), "--no-scene",
-         "--agent-args", f"--samples 64 --threads 1 --record-dir {tmp_path}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True, env=env,
+        [
+            sys.executable,
+            "-m",
+            "cropnav.dashboard.demo",
+            "--endpoint",
+            endpoint,
+            "--port",
+            str(port),
+            "--no-scene",
+            "--agent-args",
+            f"--samples 64 --threads 1 --record-dir {tmp_path}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        env=env,
     )
     base = f"http://127.0.0.1:{port}"
     try:
+
         def ready() -> bool:
             try:
                 st = httpx.get(base + "/api/state", timeout=1).json()
@@ -52,7 +66,9 @@ def test_demo_navigates_with_crop_lstm_and_the_page_draws_its_plans(tmp_path):
             page.locator("#notices li.ok").first.wait_for(timeout=15000)
             page.click("button[data-mode=navigate]")
             # the plans on the page are the agent's Crop-LSTM plans, all K of them
-            page.wait_for_function("__dash.plan && __dash.plan.model === 'crop_lstm' && __dash.plan.K === 64", timeout=30000)
+            page.wait_for_function(
+                "__dash.plan && __dash.plan.model === 'crop_lstm' && __dash.plan.K === 64", timeout=30000
+            )
             page.wait_for_function("document.getElementById('hud-mode').textContent === 'navigate'", timeout=15000)
             plan = page.evaluate("__dash.plan")
             assert np.all(np.isfinite(plan["total"])) and plan["total"][plan["chosen"]] == min(plan["total"])

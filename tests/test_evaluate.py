@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from planner.data import ShardDataset, split_indices
-from planner.evaluate import aggregate, main, markdown_table1, predict, run_split, split_metrics
-from planner.models import build_model, save_model
-from planner.train import main as train_main
-from planner.train import subsample
 from planner_synthetic import write_synthetic_dataset
+
+from cropnav.planner.data import ShardDataset, split_indices
+from cropnav.planner.evaluate import aggregate, main, markdown_table1, predict, run_split, split_metrics
+from cropnav.planner.models import build_model
+from cropnav.planner.train import main as train_main
+from cropnav.planner.train import subsample
 
 TINY = ["hidden=16", "image_embed=16", "state_embed=8", "action_embed=8", "head_hidden=16"]
 
@@ -28,12 +28,38 @@ def runs(dataset_dir, tmp_path_factory):
     """Two seeds of badgr_original and one crop_lstm, one short epoch each, through `cropnav train`."""
     root = tmp_path_factory.mktemp("runs")
     out = {}
-    for name, seed, extra in (("badgr_original", 0, []), ("badgr_original", 1, []),
-                              ("crop_lstm", 0, ["crop_channels=4", "crop_embed=8"])):
+    for name, seed, extra in (
+        ("badgr_original", 0, []),
+        ("badgr_original", 1, []),
+        ("crop_lstm", 0, ["crop_channels=4", "crop_embed=8"]),
+    ):
         run = root / f"{name}_{seed}"
-        args = ["--model", name, "--data", str(dataset_dir), "--out", str(run), "--epochs", "1", "--batch-size", "8",
-                "--max-steps", "2", "--seed", str(seed), "--no-progress", "--device", "cpu", "--max-val-samples", "8",
-                "--eval-max-samples", "4", "--set", *TINY, *extra]
+        args = [
+            "--model",
+            name,
+            "--data",
+            str(dataset_dir),
+            "--out",
+            str(run),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "8",
+            "--max-steps",
+            "2",
+            "--seed",
+            str(seed),
+            "--no-progress",
+            "--device",
+            "cpu",
+            "--max-val-samples",
+            "8",
+            "--eval-max-samples",
+            "4",
+            "--set",
+            *TINY,
+            *extra,
+        ]
         assert train_main(args) == 0
         out[(name, seed)] = run / "model.pt"
     return out
@@ -41,7 +67,7 @@ def runs(dataset_dir, tmp_path_factory):
 
 def test_run_split_is_the_one_train_used(dataset_dir, runs):
     data = ShardDataset(dataset_dir)
-    for (name, seed), path in runs.items():
+    for (_, seed), path in runs.items():
         split, info = run_split(data, path.parent)
         ref = split_indices(data.episodes(), test_episodes=[1], seed=seed)
         assert info == {"test_episodes": [1], "seed": seed, "val_fraction": 0.2}
@@ -57,13 +83,22 @@ def test_run_split_is_the_one_train_used(dataset_dir, runs):
 def test_metrics_are_the_si_mses_of_the_loss(dataset_dir):
     data = ShardDataset(dataset_dir)
     torch.manual_seed(0)
-    model = build_model("badgr_modified", camera=data.camera, normalization=data.normalization,
-                        image_width=64, image_height=36, hidden=16, image_embed=16)
+    model = build_model(
+        "badgr_modified",
+        camera=data.camera,
+        normalization=data.normalization,
+        image_width=64,
+        image_height=36,
+        hidden=16,
+        image_embed=16,
+    )
     sub = data.subset(range(10))
     pr = predict(model, sub, batch_size=4)
-    assert pr["dp"].shape == (10, 10, 3) and pr["true_bump"].shape == (10, 10) and pr["index"].tolist() == list(range(10))
+    assert (
+        pr["dp"].shape == (10, 10, 3) and pr["true_bump"].shape == (10, 10) and pr["index"].tolist() == list(range(10))
+    )
     m = split_metrics(pr)
-    from planner.train import evaluate
+    from cropnav.planner.train import evaluate
 
     ref = evaluate(model, sub, batch_size=10)
     for k in ("pos", "ori", "bump", "traj"):
@@ -75,9 +110,23 @@ def test_metrics_are_the_si_mses_of_the_loss(dataset_dir):
 
 
 def test_aggregate_and_markdown(runs):
-    recs = [{"model": "crop_lstm", "file": "a", "metrics": {"val": {"pos": 1.0, "ori": 2.0, "bump": 3.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}}},
-            {"model": "badgr_original", "file": "b", "metrics": {"val": {"pos": 2.0, "ori": 1.0, "bump": 3.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}}},
-            {"model": "badgr_original", "file": "c", "metrics": {"val": {"pos": 4.0, "ori": 1.0, "bump": 5.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}}}]
+    recs = [
+        {
+            "model": "crop_lstm",
+            "file": "a",
+            "metrics": {"val": {"pos": 1.0, "ori": 2.0, "bump": 3.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}},
+        },
+        {
+            "model": "badgr_original",
+            "file": "b",
+            "metrics": {"val": {"pos": 2.0, "ori": 1.0, "bump": 3.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}},
+        },
+        {
+            "model": "badgr_original",
+            "file": "c",
+            "metrics": {"val": {"pos": 4.0, "ori": 1.0, "bump": 5.0, "traj": 4.0, "fde": 0.5, "n": 5, "of": 5}},
+        },
+    ]
     agg = aggregate(recs)
     assert agg["badgr_original"]["runs"] == 2
     assert agg["badgr_original"]["splits"]["val"]["pos"] == {"mean": 3.0, "std": pytest.approx(np.sqrt(2))}
@@ -90,8 +139,27 @@ def test_aggregate_and_markdown(runs):
 def test_cli_offline_writes_table_and_plan_times(dataset_dir, runs, tmp_path, capsys):
     out = tmp_path / "t1.md"
     models = [str(p) for p in runs.values()]
-    assert main(["--data", str(dataset_dir), "--models", *models, "--out", str(out),
-                 "--max-samples", "train=12", "--ks", "8", "--repeats", "1", "--threads", "1"]) == 0
+    assert (
+        main(
+            [
+                "--data",
+                str(dataset_dir),
+                "--models",
+                *models,
+                "--out",
+                str(out),
+                "--max-samples",
+                "train=12",
+                "--ks",
+                "8",
+                "--repeats",
+                "1",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     text = out.read_text()
     assert "| BADGR-Original | 2 |" in text and "| Crop-LSTM | 1 |" in text and "K = 8" in text
     assert "train 12 of" in text
@@ -110,9 +178,27 @@ def test_cli_offline_writes_table_and_plan_times(dataset_dir, runs, tmp_path, ca
 
 def test_train_time_budget_and_sample_caps(dataset_dir, tmp_path):
     run = tmp_path / "budget"
-    args = ["--model", "badgr_original", "--data", str(dataset_dir), "--out", str(run), "--epochs", "50",
-            "--batch-size", "4", "--no-progress", "--device", "cpu", "--max-train-samples", "16",
-            "--time-budget", "0.001", "--set", *TINY]  # 0.06 s: stops within the first epoch
+    args = [
+        "--model",
+        "badgr_original",
+        "--data",
+        str(dataset_dir),
+        "--out",
+        str(run),
+        "--epochs",
+        "50",
+        "--batch-size",
+        "4",
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--max-train-samples",
+        "16",
+        "--time-budget",
+        "0.001",
+        "--set",
+        *TINY,
+    ]  # 0.06 s: stops within the first epoch
     assert train_main(args) == 0
     import csv
 

@@ -13,21 +13,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from planner_synthetic import make_camera
 from torchvision.ops import roi_align
 
-import planner.geometry
-from planner.data import rgbd_to_tensor
-from planner.models import build_model, fast, load_model
-from planner.planning import plan_step, torch_threads
-from planner.sampler import MPPI, SamplerConfig
-from planner_synthetic import make_camera
+from cropnav.planner import geometry
+from cropnav.planner.data import rgbd_to_tensor
+from cropnav.planner.models import build_model, fast, load_model
+from cropnav.planner.planning import plan_step, torch_threads
+from cropnav.planner.sampler import MPPI, SamplerConfig
 
 WEIGHTS = Path(__file__).resolve().parent.parent / "planner" / "weights"
 FIELDS = ("dp", "dr", "bump", "positions", "rotations")
 
 torch.set_num_threads(1)  # as the other model tests (split_rollout's test asks for its threads)
-TINY = {"image_width": 64, "image_height": 36, "hidden": 32, "image_embed": 32, "state_embed": 16,
-        "action_embed": 8, "head_hidden": 16}
+TINY = {
+    "image_width": 64,
+    "image_height": 36,
+    "hidden": 32,
+    "image_embed": 32,
+    "state_embed": 16,
+    "action_embed": 8,
+    "head_hidden": 16,
+}
 
 
 def _randomise(model, seed=0):
@@ -72,19 +79,23 @@ def _compare(model, *, k=97, h=10, seed=0, image_scale=1.0):
     return ref, new
 
 
-@pytest.mark.parametrize("config", [
-    {},
-    {"crop_inside": False},
-    {"crop_offset": (0.3, -0.1, -0.2)},
-    {"crop_samples": 1, "crop_cells": 1.0, "sampling_ratio": 1},
-    {"crop_samples": 3, "crop_cells": 3.0, "sampling_ratio": 0},
-    {"crop_samples": 2, "crop_cells": 1.5, "sampling_ratio": 3, "crop_inside": False},
-    {"z_min": 0.5, "crop_channels": 5, "crop_embed": 12},
-])
+@pytest.mark.parametrize(
+    "config",
+    [
+        {},
+        {"crop_inside": False},
+        {"crop_offset": (0.3, -0.1, -0.2)},
+        {"crop_samples": 1, "crop_cells": 1.0, "sampling_ratio": 1},
+        {"crop_samples": 3, "crop_cells": 3.0, "sampling_ratio": 0},
+        {"crop_samples": 2, "crop_cells": 1.5, "sampling_ratio": 3, "crop_inside": False},
+        {"z_min": 0.5, "crop_channels": 5, "crop_embed": 12},
+    ],
+)
 def test_crop_lstm_fast_rollout_equals_the_reference_on_random_models(config):
     torch.manual_seed(0)
-    m = _randomise(build_model("crop_lstm", camera=make_camera(), **{**TINY, "crop_channels": 8,
-                                                                    "crop_embed": 16, **config}))
+    m = _randomise(
+        build_model("crop_lstm", camera=make_camera(), **{**TINY, "crop_channels": 8, "crop_embed": 16, **config})
+    )
     ref, new = _compare(m)
     assert not torch.allclose(ref.positions[0], ref.positions[1])  # the samples really differ
     assert ref.crop_uv[:, 1:].std() > 0.5  # and so do their crops
@@ -95,7 +106,7 @@ def test_crop_lstm_fast_rollout_equals_the_reference_on_random_models(config):
         enc["fmap"] = enc["fmap"] + torch.rand(enc["fmap"].shape, generator=g)  # every cell differs
         n = 400
         P = torch.rand(n, 3, generator=g) * torch.tensor([12.0, 12.0, 1.0]) - torch.tensor([1.0, 6.0, 0.5])
-        R = planner.geometry.so3_exp_torch(torch.randn(n, 3, generator=g) * 0.3)
+        R = geometry.so3_exp_torch(torch.randn(n, 3, generator=g) * 0.3)
         want, want_uv = m.crop(enc, P, R)
         crop = fast.FeatureCrop(m, enc["fmap"][0])
         got = torch.empty(want.shape[1], n)
@@ -129,13 +140,21 @@ def test_fast_rollout_equals_the_reference_on_the_shipped_weights(name):
     for i in range(images.shape[0]):  # four recorded frames with their states, K random sequences each
         actions = torch.cat([torch.from_numpy(frames["actions"]), _actions(124, 10, seed=5 + i)])
         with torch.inference_mode():
-            enc = m.encode(images[i:i + 1], torch.from_numpy(frames["state"][i:i + 1]))
+            enc = m.encode(images[i : i + 1], torch.from_numpy(frames["state"][i : i + 1]))
             ref = m.rollout(enc, actions)
             new = m.plan_rollout(enc, actions)
         _assert_same(ref, new)
     # and through the planner: the same costs and the same choice
-    outs = [plan_step(_Using(m, roll), image=images[2:3], state=frames["state"][2], goal=[12.0, 1.5, 0.0],
-                      sampler=MPPI(SamplerConfig(num_samples=256), seed=0)) for roll in (m.rollout, m.plan_rollout)]
+    outs = [
+        plan_step(
+            _Using(m, roll),
+            image=images[2:3],
+            state=frames["state"][2],
+            goal=[12.0, 1.5, 0.0],
+            sampler=MPPI(SamplerConfig(num_samples=256), seed=0),
+        )
+        for roll in (m.rollout, m.plan_rollout)
+    ]
     torch.testing.assert_close(outs[1].total, outs[0].total, atol=1e-3, rtol=1e-5)
     assert outs[1].chosen == outs[0].chosen
 
@@ -157,8 +176,9 @@ def test_the_planner_uses_the_fast_path_and_other_cases_fall_back(monkeypatch):
     real = fast.crop_lstm_rollout
     monkeypatch.setattr(fast, "crop_lstm_rollout", lambda *a: calls.append(1) or real(*a))
     image = torch.randn(1, 4, 36, 64)
-    out = plan_step(m, image=image, state=np.zeros(8), goal=[5.0, 0.0, 0.0],
-                    sampler=MPPI(SamplerConfig(num_samples=16), seed=0))
+    out = plan_step(
+        m, image=image, state=np.zeros(8), goal=[5.0, 0.0, 0.0], sampler=MPPI(SamplerConfig(num_samples=16), seed=0)
+    )
     assert calls == [1] and out.positions.shape == (16, 10, 3)
     # one encoding per sequence (training's batch), or gradients: the reference rollout
     enc = m.encode(image.expand(3, -1, -1, -1), torch.zeros(3, 8))
@@ -179,8 +199,16 @@ def test_the_crop_weights_are_roi_align():
         w = w / offsets.shape[1]  # (S, wf, N): the bins' means
         fmap = torch.eye(wf)[None, :, None, :].expand(1, wf, 3, wf).contiguous()  # channel j = 1 at column j
         half = cells / 2
-        boxes = torch.stack([torch.zeros_like(centres), centres + 0.5 - half, torch.full_like(centres, 1.0 - half),
-                             centres + 0.5 + half, torch.full_like(centres, 1.0 + half)], dim=1)
+        boxes = torch.stack(
+            [
+                torch.zeros_like(centres),
+                centres + 0.5 - half,
+                torch.full_like(centres, 1.0 - half),
+                centres + 0.5 + half,
+                torch.full_like(centres, 1.0 + half),
+            ],
+            dim=1,
+        )
         ref = roi_align(fmap, boxes, output_size=samples, spatial_scale=1.0, sampling_ratio=ratio, aligned=True)
         # ref (N, wf, S, S): weight of column j in bin x, any bin row (the map is constant along y inside)
         torch.testing.assert_close(w.permute(2, 1, 0), ref[:, :, samples // 2, :], atol=1e-6, rtol=0)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from planner_synthetic import make_camera
 
-from planner.geometry import (
+from cropnav.planner.geometry import (
     camera_from_dict,
     camera_to_dict,
     integrate_deltas,
@@ -25,7 +26,6 @@ from planner.geometry import (
     scale_camera,
     so3_exp_torch,
 )
-from planner_synthetic import make_camera
 
 RNG = np.random.default_rng(0)
 
@@ -51,7 +51,9 @@ def test_batched_quaternions_match_the_single_ones_and_round_trip():
 def test_rotvec_round_trip_including_tiny_and_near_pi():
     axes = RNG.normal(size=(40, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = np.concatenate([RNG.uniform(0, np.pi - 1e-3, 30), [0.0, 1e-9, 1e-5, np.pi - 1e-6, 2e-7, 0.3, 1, 2, 3, 3.1]])
+    angles = np.concatenate(
+        [RNG.uniform(0, np.pi - 1e-3, 30), [0.0, 1e-9, 1e-5, np.pi - 1e-6, 2e-7, 0.3, 1, 2, 3, 3.1]]
+    )
     rv = axes * angles[:, None]
     R = rotvec_to_matrix(rv)
     np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
@@ -104,8 +106,12 @@ def test_torch_integration_matches_numpy_batched():
     np.testing.assert_allclose(Rt.numpy(), R, atol=1e-12)
     # One step from a rotated pose moves along that pose's x axis (R @ dP, not R^T @ dP).
     R0 = torch.tensor(rotvec_to_matrix(np.array([0, 0, np.pi / 2])))[None]
-    P1, _ = integrate_step_torch(torch.zeros(1, 3, dtype=torch.float64), R0, torch.tensor([[1.0, 0, 0]], dtype=torch.float64),
-                                 torch.zeros(1, 3, dtype=torch.float64))
+    P1, _ = integrate_step_torch(
+        torch.zeros(1, 3, dtype=torch.float64),
+        R0,
+        torch.tensor([[1.0, 0, 0]], dtype=torch.float64),
+        torch.zeros(1, 3, dtype=torch.float64),
+    )
     np.testing.assert_allclose(P1.numpy(), [[0, 1, 0]], atol=1e-12)
 
 
@@ -120,8 +126,9 @@ def test_torch_projection_matches_camera_model():
 
 def test_robot_origin_projects_below_the_image_centre_line():
     cam = make_camera()
-    uv, front = project_base_torch(torch.zeros(1, 3, dtype=torch.float64), torch.tensor(cam.K),
-                                   torch.tensor(cam.T_camera_base), z_min=0.1)
+    uv, front = project_base_torch(
+        torch.zeros(1, 3, dtype=torch.float64), torch.tensor(cam.K), torch.tensor(cam.T_camera_base), z_min=0.1
+    )
     assert not front[0]
     assert uv[0, 1] > cam.height  # far below the bottom edge: clamping puts it at the bottom centre
     assert abs(uv[0, 0] - cam.cx) < 1e-6

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from planner.geometry import integrate_deltas, matrices_to_quats, rpy_to_matrix
-from planner.labels import STATE_NAMES, EpisodeStreams, LabelConfig, make_samples, make_state
 from planner_synthetic import G, poses_streams
+
+from cropnav.planner.geometry import integrate_deltas, matrices_to_quats, rpy_to_matrix
+from cropnav.planner.labels import STATE_NAMES, EpisodeStreams, LabelConfig, make_samples, make_state
 
 DT = 0.3
 H = 10
@@ -36,7 +36,9 @@ def test_straight_line_labels():
     assert len(s) > 0
     np.testing.assert_allclose(s.dp, np.broadcast_to([v * DT, 0, 0], s.dp.shape), atol=1e-5)
     np.testing.assert_allclose(s.dr, 0.0, atol=1e-6)
-    np.testing.assert_allclose(s.positions[:, :, 0], np.broadcast_to(v * DT * np.arange(1, H + 1), (len(s), H)), atol=1e-4)
+    np.testing.assert_allclose(
+        s.positions[:, :, 0], np.broadcast_to(v * DT * np.arange(1, H + 1), (len(s), H)), atol=1e-4
+    )
     # State: body-frame forward velocity, no rotation, flat.
     np.testing.assert_allclose(s.state[:, STATE_NAMES.index("vx")], v, atol=1e-4)
     np.testing.assert_allclose(s.state[:, [1, 2, 3, 4, 5, 6, 7]], 0.0, atol=1e-4)
@@ -79,8 +81,12 @@ def test_vibration_variance_is_half_amplitude_squared():
 def test_bumpiness_window_is_the_second_before_each_step():
     # A knock in one IMU sample (t = 5.005 s) shows up only in the steps whose 1 s window holds it.
     tk = 5.005
-    st = poses_streams(duration=10.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], 1), yaw_fn=np.zeros_like,
-                       accel_z_fn=lambda t: G + 5.0 * (np.abs(t - tk) < 0.004))
+    st = poses_streams(
+        duration=10.0,
+        position_fn=lambda t: np.stack([t, 0 * t, 0 * t], 1),
+        yaw_fn=np.zeros_like,
+        accel_z_fn=lambda t: G + 5.0 * (np.abs(t - tk) < 0.004),
+    )
     s = make_samples(st)
     ends = s.stamp[:, None] + DT * np.arange(1, H + 1)
     hit = (ends >= tk) & (ends - 1.0 < tk)
@@ -90,8 +96,12 @@ def test_bumpiness_window_is_the_second_before_each_step():
 
 def test_actions_are_step_commands_mean_or_start():
     # Speed = 0.1 * tick index at 10 Hz: a 0.3 s step averages three ticks.
-    st = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], 1), yaw_fn=np.zeros_like,
-                       cmd_fn=lambda t: (np.round(t * 10) * 0.1, np.full_like(t, -0.2)))
+    st = poses_streams(
+        duration=8.0,
+        position_fn=lambda t: np.stack([t, 0 * t, 0 * t], 1),
+        yaw_fn=np.zeros_like,
+        cmd_fn=lambda t: (np.round(t * 10) * 0.1, np.full_like(t, -0.2)),
+    )
     k0 = np.round(make_samples(st).stamp * 10)[:, None] + 3 * np.arange(H)[None]
     mean = make_samples(st, config=LabelConfig(action_mode="mean"))
     start = make_samples(st, config=LabelConfig(action_mode="start"))
@@ -111,8 +121,14 @@ def test_only_frames_with_history_and_future_become_samples():
     np.testing.assert_allclose(s.stamp, s.frame_index / 10.0)
     assert make_samples(straight(duration=2.0)).frame_index.size == 0
     st = straight()
-    short = EpisodeStreams(**{**st.__dict__, "odom_stamps": st.odom_stamps[:1], "odom_positions": st.odom_positions[:1],
-                              "odom_quats": st.odom_quats[:1]})
+    short = EpisodeStreams(
+        **{
+            **st.__dict__,
+            "odom_stamps": st.odom_stamps[:1],
+            "odom_positions": st.odom_positions[:1],
+            "odom_quats": st.odom_quats[:1],
+        }
+    )
     empty = make_samples(short)
     assert len(empty) == 0 and empty.dp.shape == (0, H, 3)
 
@@ -120,8 +136,14 @@ def test_only_frames_with_history_and_future_become_samples():
 def test_odometry_gap_invalidates_samples_across_it():
     st = straight()
     keep = (st.odom_stamps < 4.0) | (st.odom_stamps > 4.6)
-    gapped = EpisodeStreams(**{**st.__dict__, "odom_stamps": st.odom_stamps[keep],
-                               "odom_positions": st.odom_positions[keep], "odom_quats": st.odom_quats[keep]})
+    gapped = EpisodeStreams(
+        **{
+            **st.__dict__,
+            "odom_stamps": st.odom_stamps[keep],
+            "odom_positions": st.odom_positions[keep],
+            "odom_quats": st.odom_quats[keep],
+        }
+    )
     s = make_samples(gapped)
     spans = (s.stamp[:, None] <= 4.6) & (s.stamp[:, None] + H * DT >= 4.0)
     assert not spans.any()
@@ -147,8 +169,11 @@ def test_make_state_roll_pitch():
 def test_tilted_pose_labels_are_body_frame():
     # Driving straight up a 10 degree slope: dP is still pure body-x, the state shows the pitch.
     pitch = np.radians(10)
-    st = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t * np.cos(pitch), 0 * t, t * np.sin(pitch)], 1),
-                       yaw_fn=np.zeros_like)
+    st = poses_streams(
+        duration=8.0,
+        position_fn=lambda t: np.stack([t * np.cos(pitch), 0 * t, t * np.sin(pitch)], 1),
+        yaw_fn=np.zeros_like,
+    )
     q = matrices_to_quats(rpy_to_matrix(np.array([0.0, -pitch, 0.0])))  # nose up = negative pitch (REP 103)
     st = EpisodeStreams(**{**st.__dict__, "odom_quats": np.tile(q, (len(st.odom_stamps), 1))})
     s = make_samples(st)
@@ -157,11 +182,15 @@ def test_tilted_pose_labels_are_body_frame():
 
 
 def test_an_episode_held_after_its_termination_yields_windows_that_run_into_it():
-    from planner.labels import hold_after_termination
+    from cropnav.planner.labels import hold_after_termination
 
     # 1 m/s straight on for 8 s, then the episode ends (stuck against something, say)
-    s = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t,
-                      accel_z_fn=lambda t: G + 0.3 * np.sin(40 * t))
+    s = poses_streams(
+        duration=8.0,
+        position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1),
+        yaw_fn=lambda t: 0 * t,
+        accel_z_fn=lambda t: G + 0.3 * np.sin(40 * t),
+    )
     cfg = LabelConfig()
     plain = make_samples(s, config=cfg)
     assert plain.stamp.max() <= 8.0 - cfg.horizon * cfg.dt + 1e-6  # no window reaches the end
@@ -184,7 +213,7 @@ def test_an_episode_held_after_its_termination_yields_windows_that_run_into_it()
 
 
 def test_bumpiness_windows_are_half_open_even_with_float_noise_on_the_edges():
-    from planner.labels import window_variance
+    from cropnav.planner.labels import window_variance
 
     stamps = np.arange(0, 301) / 100.0  # 100 Hz, 0..3 s
     z = np.where(np.arange(301) % 2 == 0, 1.0, -1.0)
@@ -196,7 +225,7 @@ def test_bumpiness_windows_are_half_open_even_with_float_noise_on_the_edges():
 
 
 def test_bumpiness_skips_nan_and_is_zero_below_two_samples():
-    from planner.labels import window_variance
+    from cropnav.planner.labels import window_variance
 
     stamps = np.arange(10) * 0.1
     z = np.array([0.0, 2.0, np.nan, 0.0, 2.0, np.nan, np.nan, np.nan, np.nan, 5.0])

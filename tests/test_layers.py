@@ -13,16 +13,35 @@ FORBIDDEN = {"planner": ("robot_agent", "dashboard"), "robot_agent": ("dashboard
 # the dashboard reaches the robot only through the wire interface (and the
 # reading dataclasses the wire builders take); it never drives an Agent itself
 DASHBOARD_ALLOWED = ("robot_agent.wire", "robot_agent.driver")
+NAMESPACE = "cropnav."  # installed, the folders are cropnav.planner, cropnav.robot_agent, ...
+
+
+def _package(path: Path) -> list[str]:
+    # the package a relative import starts from: a module's own package; for __init__.py, itself
+    return list(path.relative_to(ROOT).parts[:-1])
+
+
+def absolute(path: Path, node: ast.ImportFrom) -> str:
+    """The module a `from ... import` names, relative levels resolved, without the cropnav namespace."""
+    if node.level:
+        base = _package(path)
+        # levels above the top folder climb into the cropnav namespace: `from ..planner import x`
+        base = base[: max(len(base) - (node.level - 1), 0)]
+        mod = ".".join(base + ([node.module] if node.module else []))
+    else:
+        mod = node.module or ""
+    return mod.removeprefix(NAMESPACE)
 
 
 def imports(path: Path):
+    """(line, module) of every import in the file, absolute and without the namespace."""
     tree = ast.parse(path.read_text(), filename=str(path))
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
-                yield node.lineno, alias.name
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            yield node.lineno, node.module
+                yield node.lineno, alias.name.removeprefix(NAMESPACE)
+        elif isinstance(node, ast.ImportFrom):
+            yield node.lineno, absolute(path, node)
 
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
@@ -78,7 +97,6 @@ def module_imports(path: Path, modules: set[str]) -> set[str]:
     imports too: they run whenever the function does, and a cycle through one is
     still a cycle in the design), relative imports resolved."""
     name = module_name(path)
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     tree = ast.parse(path.read_text(), filename=str(path))
     skip = _type_checking_only(tree)
     out = set()
@@ -86,14 +104,9 @@ def module_imports(path: Path, modules: set[str]) -> set[str]:
         if id(node) in skip:
             continue
         if isinstance(node, ast.Import):
-            targets = [a.name for a in node.names]
+            targets = [a.name.removeprefix(NAMESPACE) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package.split(".")
-                base = base[: len(base) - (node.level - 1)]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
+            mod = absolute(path, node)
             # `from pkg import sub` imports the submodule pkg.sub
             targets = [f"{mod}.{a.name}" if f"{mod}.{a.name}" in modules else mod for a in node.names]
         else:
@@ -156,7 +169,9 @@ def test_the_cycle_finder_finds_cycles_and_resolves_relative_imports(tmp_path, m
     (pkg / "a.py").write_text("from .sub import b\n")
     (pkg / "sub" / "__init__.py").write_text("")
     (pkg / "sub" / "b.py").write_text("def f():\n    from ..c import x\n")
-    (pkg / "c.py").write_text("import pkgx.a\nfrom typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import d\n")
+    (pkg / "c.py").write_text(
+        "import pkgx.a\nfrom typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import d\n"
+    )
     (pkg / "d.py").write_text("from pkgx import c\n")
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     monkeypatch.setattr(sys.modules[__name__], "PACKAGES", ("pkgx",))

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from wire_helpers import camera, frame, free_endpoint, imu, vio, wait_for
 
-from robot_agent.driver import Command
-from robot_agent.wire import (
+from cropnav.robot_agent.driver import Command
+from cropnav.robot_agent.wire import (
     TOPICS,
     Bus,
     BusRecorder,
@@ -27,8 +28,6 @@ from robot_agent.wire import (
     plan_message,
     reading_messages,
 )
-
-from wire_helpers import camera, frame, free_endpoint, imu, vio, wait_for
 
 
 def _episode(path: Path, seconds: float = 3.0) -> Path:

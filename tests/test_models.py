@@ -6,10 +6,10 @@ import dataclasses
 
 import pytest
 import torch
-
-from planner.data import Normalization
-from planner.models import MODELS, CropLSTMConfig, build_model, load_model, save_model
 from planner_synthetic import make_camera
+
+from cropnav.planner.data import Normalization
+from cropnav.planner.models import MODELS, CropLSTMConfig, build_model, load_model, save_model
 
 TINY = {"image_width": 64, "image_height": 36, "hidden": 32, "image_embed": 32, "state_embed": 16, "action_embed": 8}
 TINY_EXTRA = {"crop_image": {"patch_size": 16, "crop_embed": 16}, "crop_lstm": {"crop_channels": 8, "crop_embed": 16}}
@@ -22,8 +22,11 @@ def tiny(name, **kw):
 
 def inputs(b=3, k=None, h=10, w=64, hh=36):
     g = torch.Generator().manual_seed(1)
-    return (torch.randn(b, 4, hh, w, generator=g), torch.randn(b, 8, generator=g) * 0.3,
-            torch.randn(k or b, h, 2, generator=g) * 0.5 + torch.tensor([1.0, 0.0]))
+    return (
+        torch.randn(b, 4, hh, w, generator=g),
+        torch.randn(b, 8, generator=g) * 0.3,
+        torch.randn(k or b, h, 2, generator=g) * 0.5 + torch.tensor([1.0, 0.0]),
+    )
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))

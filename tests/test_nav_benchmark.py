@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from robot_agent.driver import Command, Termination
-from robot_agent.sim import CourseParams, SimDriver, TerminationParams
-from robot_agent.sim.course import FAMILIES, _generate, generate_course
-from robot_agent.sim.scenarios import follow_command, place_on_course
+from cropnav.robot_agent.driver import Command, Termination
+from cropnav.robot_agent.sim import CourseParams, SimDriver, TerminationParams
+from cropnav.robot_agent.sim.course import FAMILIES, _generate, generate_course
+from cropnav.robot_agent.sim.scenarios import follow_command, place_on_course
 
 SHORT = CourseParams(length=20.0, trees=False)
 
@@ -80,6 +80,7 @@ def test_the_test_family_is_deterministic_per_seed_and_leaves_the_training_world
     # and the training family is what it was (no obstacles; same wiggle range)
     train = generate_course(4003, FAMILIES["train"])
     assert train.obstacles == () and FAMILIES["train"] == CourseParams()
+
     # sharper bends: the straight line to the 25 m goal strays farther from the centreline
     def chord_dev(c, d=25.0):
         g = c.point_along(d)
@@ -88,18 +89,23 @@ def test_the_test_family_is_deterministic_per_seed_and_leaves_the_training_world
         return float(np.abs(c.centerline[k, 0] * u[1] - c.centerline[k, 1] * u[0]).max())
 
     seeds = range(4000, 4008)
-    assert np.median([chord_dev(generate_course(s, test)) for s in seeds]) > \
-        1.5 * np.median([chord_dev(generate_course(s, CourseParams())) for s in seeds])
+    assert np.median([chord_dev(generate_course(s, test)) for s in seeds]) > 1.5 * np.median(
+        [chord_dev(generate_course(s, CourseParams())) for s in seeds]
+    )
     # every obstacle touches the straw band or lies within 0.3 m of it
     for o in a.obstacles:
         assert float(np.min(a.beyond_straw(*o.footprint().T))) < 0.35
 
 
 def test_obstacles_collide_in_the_physics_and_in_the_batched_check():
-    from robot_agent.sim.batch import TERMINATION_CODES, BatchRollout, shape_commands
+    from cropnav.robot_agent.sim.batch import TERMINATION_CODES, BatchRollout, shape_commands
 
-    drv = SimDriver(world_seed=4000, render=False, course_params=FAMILIES["test"],
-                    termination_params=TerminationParams.paper(off_path_grace=10.0))
+    drv = SimDriver(
+        world_seed=4000,
+        render=False,
+        course_params=FAMILIES["test"],
+        termination_params=TerminationParams.paper(off_path_grace=10.0),
+    )
     try:
         for o in drv.course.obstacles[:3]:  # drive straight at each obstacle from 3 m before it
             s, d = drv.course.frenet(o.x, o.y)
@@ -120,11 +126,12 @@ def test_obstacles_collide_in_the_physics_and_in_the_batched_check():
 
 
 def test_batch_rollout_matches_the_driver_step_for_step():
-    from robot_agent.control import CommandShaper
-    from robot_agent.sim.batch import TERMINATION_CODES, BatchRollout, shape_commands
+    from cropnav.robot_agent.control import CommandShaper
+    from cropnav.robot_agent.sim.batch import TERMINATION_CODES, BatchRollout, shape_commands
 
-    drv = SimDriver(world_seed=4001, render=False, course_params=FAMILIES["test"],
-                    termination_params=TerminationParams.paper())
+    drv = SimDriver(
+        world_seed=4001, render=False, course_params=FAMILIES["test"], termination_params=TerminationParams.paper()
+    )
     try:
         drv.send(Command(speed=1.2, steering=0.0))
         drv.advance(2.0, camera=False)
@@ -159,13 +166,13 @@ def test_batch_rollout_matches_the_driver_step_for_step():
 def test_the_oracle_with_more_samples_finds_cheaper_plans():
     """The upper bound must get better with K: on a bend with a box on the straw,
     the best of 256 samples costs less than the best of 32 (three draws each)."""
-    from planner.sampler import SamplerConfig
+    from cropnav.planner.sampler import SamplerConfig
+    from cropnav.robot_agent.navigation import NavigationConfig
+    from cropnav.robot_agent.oracle import OraclePlanner, rolling_start
 
-    from robot_agent.navigation import NavigationConfig
-    from robot_agent.oracle import OraclePlanner, rolling_start
-
-    drv = SimDriver(world_seed=4002, render=False, course_params=FAMILIES["test"],
-                    termination_params=TerminationParams.paper())
+    drv = SimDriver(
+        world_seed=4002, render=False, course_params=FAMILIES["test"], termination_params=TerminationParams.paper()
+    )
     try:
         observe = rolling_start(drv, goal_along=12.0)
         best = {}
@@ -184,7 +191,7 @@ def test_the_oracle_with_more_samples_finds_cheaper_plans():
 
 
 def test_wilson_intervals_and_the_sign_test_against_known_values():
-    from robot_agent.eval_nav import paired_outcomes, sign_test_p, wilson_interval
+    from cropnav.robot_agent.eval_nav import paired_outcomes, sign_test_p, wilson_interval
 
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
@@ -193,18 +200,38 @@ def test_wilson_intervals_and_the_sign_test_against_known_values():
     assert all(math.isnan(v) for v in wilson_interval(0, 0))
     assert sign_test_p(0, 0) == 1.0 and sign_test_p(5, 5) == 1.0
     assert sign_test_p(8, 0) == pytest.approx(2 / 256) and sign_test_p(1, 6) == pytest.approx(16 / 128)
-    rows = [dict(planner=p, distance=25.0, world_seed=w, success=s)
-            for p, w, s in [("a", 1, True), ("b", 1, False), ("a", 2, False), ("b", 2, True), ("a", 3, True),
-                            ("b", 3, False), ("a", 4, True)]]
+    rows = [
+        dict(planner=p, distance=25.0, world_seed=w, success=s)
+        for p, w, s in [
+            ("a", 1, True),
+            ("b", 1, False),
+            ("a", 2, False),
+            ("b", 2, True),
+            ("a", 3, True),
+            ("b", 3, False),
+            ("a", 4, True),
+        ]
+    ]
     assert paired_outcomes(rows, "a", "b") == (3, 2, 1)
 
 
 def test_eval_nav_writes_to_a_fresh_run_folder_and_resumes(tmp_path, monkeypatch, capsys):
-    from robot_agent.eval_nav import main
+    from cropnav.robot_agent.eval_nav import main
 
     monkeypatch.chdir(tmp_path)
-    args = ["--planner", "bicycle", "--distance", "3", "--trials", "2", "--world-seed", "3",
-            "--timeout-margin", "4", "--no-progress"]
+    args = [
+        "--planner",
+        "bicycle",
+        "--distance",
+        "3",
+        "--trials",
+        "2",
+        "--world-seed",
+        "3",
+        "--timeout-margin",
+        "4",
+        "--no-progress",
+    ]
     assert main(args) == 0
     (report,) = (tmp_path / "runs" / "eval_nav").glob("*/nav.md")
     assert f"wrote {report.relative_to(tmp_path)}" in capsys.readouterr().err

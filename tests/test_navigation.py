@@ -1,25 +1,24 @@
 """Navigate mode: goal handling, the navigation planner in the agent, the oracle, the closed-loop evaluation."""
 
-import planner.models  # noqa: F401  isort: skip  (torchvision before any MuJoCo renderer)
+import cropnav.planner.models  # noqa: F401  isort: skip  (torchvision before any MuJoCo renderer)
 
 import math
 
 import numpy as np
 import pytest
 import torch
-
-from planner.bicycle import KinematicBicycle
-from planner.sampler import SamplerConfig
-from robot_agent.agent import Agent, AgentConfig, status_message
-from robot_agent.agent_main import build_planner
-from robot_agent.driver import Command, VioPose
-from robot_agent.eval_nav import DelayedDriver
-from robot_agent.modes import Mode, Observation, PlanResult
-from robot_agent.navigation import NavigationConfig, NavigationPlanner, goal_in_base, weights_path
-from robot_agent.wire import TOPICS, Bus, LogReader, plan_view
-
 from fake_driver import LIMITS, FakeDriver, small_camera
 from wire_helpers import free_endpoint, wait_for
+
+from cropnav.planner.bicycle import KinematicBicycle
+from cropnav.planner.sampler import SamplerConfig
+from cropnav.robot_agent.agent import Agent, AgentConfig, status_message
+from cropnav.robot_agent.agent_main import build_planner
+from cropnav.robot_agent.driver import Command, VioPose
+from cropnav.robot_agent.eval_nav import DelayedDriver
+from cropnav.robot_agent.modes import Mode, Observation, PlanResult
+from cropnav.robot_agent.navigation import NavigationConfig, NavigationPlanner, goal_in_base, weights_path
+from cropnav.robot_agent.wire import TOPICS, Bus, LogReader, plan_view
 
 torch.set_num_threads(1)
 
@@ -38,16 +37,29 @@ def _nav_agent(tmp_path=None, *, k: int = 128, bus=None, **cfg):
 
 
 def _pose(x, y, yaw, z=0.0, roll=0.0):
-    from planner.geometry import matrix_to_quat, rpy_to_matrix
+    from cropnav.planner.geometry import matrix_to_quat, rpy_to_matrix
 
     q = matrix_to_quat(rpy_to_matrix(np.array([roll, 0.0, yaw])))
-    return VioPose(stamp=0.0, position=np.array([x, y, z]), orientation=q,
-                   linear_velocity=np.array([1.0, 0.0, 0.0]), angular_velocity=np.zeros(3))
+    return VioPose(
+        stamp=0.0,
+        position=np.array([x, y, z]),
+        orientation=q,
+        linear_velocity=np.array([1.0, 0.0, 0.0]),
+        angular_velocity=np.zeros(3),
+    )
 
 
 def _obs(pose, goal, stamp=0.0):
-    return Observation(stamp=stamp, frame=None, pose=pose, imu=(), goal=np.asarray(goal, float),
-                       last_command=Command(speed=0.0, steering=0.0), limits=LIMITS, camera=small_camera())
+    return Observation(
+        stamp=stamp,
+        frame=None,
+        pose=pose,
+        imu=(),
+        goal=np.asarray(goal, float),
+        last_command=Command(speed=0.0, steering=0.0),
+        limits=LIMITS,
+        camera=small_camera(),
+    )
 
 
 def test_goal_in_base_rotates_and_translates():
@@ -72,7 +84,9 @@ def test_the_planner_re_expresses_the_odom_goal_every_cycle():
     planner.plan(_obs(_pose(2.0, 3.0, 0.0), goal, stamp=0.5))
     assert planner.last.goal.numpy() == pytest.approx([0.0, 2.0, 0.0], abs=1e-5)
     m = plan_view(r.message)
-    assert m.positions.shape == (64, 10, 3) and m.costs.shape == (64, 4) and m.cost_names == ("goal", "bumpy", "ori", "z")
+    assert (
+        m.positions.shape == (64, 10, 3) and m.costs.shape == (64, 4) and m.cost_names == ("goal", "bumpy", "ori", "z")
+    )
     assert m.total_cost[m.chosen] == pytest.approx(m.total_cost.min())
     assert m.goal == pytest.approx([4.0, 0.0, 0.0], abs=1e-5)  # the first plan's goal, in its base_link
     # without a pose there is nothing to plan from: no commands (the agent stops)
@@ -198,8 +212,8 @@ def test_weights_paths_and_builder():
 
 
 def test_oracle_rolls_samples_through_the_sim_and_restores_it():
-    from robot_agent.oracle import OraclePlanner
-    from robot_agent.sim import SimDriver
+    from cropnav.robot_agent.oracle import OraclePlanner
+    from cropnav.robot_agent.sim import SimDriver
 
     sim = SimDriver(world_seed=0, render=False)
     try:
@@ -211,8 +225,16 @@ def test_oracle_rolls_samples_through_the_sim_and_restores_it():
         t, gt = sim.time, sim.ground_truth()
         cfg = NavigationConfig(samples=SamplerConfig(num_samples=4, constant_fraction=1.0), sampler="random")
         oracle = OraclePlanner(sim, config=cfg)
-        obs = Observation(stamp=t, frame=None, pose=pose, imu=imu, goal=np.array([8.0, 0.0, 0.0]),
-                          last_command=Command(speed=1.0, steering=0.0), limits=sim.limits, camera=sim.camera)
+        obs = Observation(
+            stamp=t,
+            frame=None,
+            pose=pose,
+            imu=imu,
+            goal=np.array([8.0, 0.0, 0.0]),
+            last_command=Command(speed=1.0, steering=0.0),
+            limits=sim.limits,
+            camera=sim.camera,
+        )
         r = oracle.plan(obs)
         assert sim.time == t and np.allclose(sim.ground_truth().position, gt.position)  # restored
         out = oracle.last
@@ -234,19 +256,42 @@ def test_oracle_rolls_samples_through_the_sim_and_restores_it():
 def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
     import json
 
-    from robot_agent.eval_nav import main
-
-    from planner.models import build_model, save_model
-    from robot_agent.sim.car import CarParams, camera_model
+    from cropnav.planner.models import build_model, save_model
+    from cropnav.robot_agent.eval_nav import main
+    from cropnav.robot_agent.sim.car import CarParams, camera_model
 
     # an untrained Crop-LSTM: the plumbing (sim frames -> model input -> plan -> commands) must not need weights
     torch.manual_seed(0)
     untrained = tmp_path / "random_crop_lstm.pt"
     save_model(untrained, build_model("crop_lstm", camera=camera_model(CarParams())))
     out = tmp_path / "nav.md"
-    assert main(["--planner", "bicycle", f"crop_lstm={untrained}", "--distance", "3", "--trials", "1",
-                 "--samples", "64", "--threads", "1", "--world-seed", "3", "--timeout-margin", "4",
-                 "--record-dir", str(tmp_path / "rec"), "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--planner",
+                "bicycle",
+                f"crop_lstm={untrained}",
+                "--distance",
+                "3",
+                "--trials",
+                "1",
+                "--samples",
+                "64",
+                "--threads",
+                "1",
+                "--world-seed",
+                "3",
+                "--timeout-margin",
+                "4",
+                "--record-dir",
+                str(tmp_path / "rec"),
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     text = out.read_text()
     assert "Success rate (Table 2 analogue)" in text and "Table 3 analogue" in text and "| bicycle |" in text
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]
@@ -257,7 +302,7 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
         assert r["bumpiness"] >= 0
     assert rows[0]["outcome"] == "arrived" and rows[0]["distance_driven"] > 1.5  # the bicycle manages 3 m straight
     # each trial is one navigate log, its outcome in the end metadata, its plans inside
-    from robot_agent.wire import LogReader
+    from cropnav.robot_agent.wire import LogReader
 
     for r in rows:
         (path,) = (tmp_path / "rec" / f"{r['planner']}_3m_seed3").glob("*.mcap")
@@ -267,15 +312,29 @@ def test_eval_nav_runs_a_short_trial_and_writes_the_tables(tmp_path, capsys):
         assert plans >= r["plans"] - 1
     merged = tmp_path / "merged.md"
     assert main(["--merge", str(out.with_suffix(".json")), "--out", str(merged)]) == 0
-    assert "| crop_lstm | 1/1 (100 %, 21-100) |" in merged.read_text() or "| crop_lstm | 0/1 (0 %, 0-79) |" in merged.read_text()
+    assert (
+        "| crop_lstm | 1/1 (100 %, 21-100) |" in merged.read_text()
+        or "| crop_lstm | 0/1 (0 %, 0-79) |" in merged.read_text()
+    )
     assert main(["--planner", "crop_lstm=/nonexistent.pt", "--out", ""]) == 2  # a missing model file is an error
 
 
 def test_cropnav_agent_attaches_the_planner_named_by_model(tmp_path, capsys):
-    from robot_agent.agent_main import main
+    from cropnav.robot_agent.agent_main import main
 
-    base = ["--driver", "fake_driver:FakeDriver", "--lockstep", "--seconds", "0.3", "--listen", free_endpoint(),
-            "--record-dir", str(tmp_path), "--log-level", "WARNING"]
+    base = [
+        "--driver",
+        "fake_driver:FakeDriver",
+        "--lockstep",
+        "--seconds",
+        "0.3",
+        "--listen",
+        free_endpoint(),
+        "--record-dir",
+        str(tmp_path),
+        "--log-level",
+        "WARNING",
+    ]
     assert main(base + ["--model", "bicycle", "--samples", "64"]) == 0
     assert "planner bicycle" in capsys.readouterr().out
     assert main(base + ["--model", str(tmp_path / "missing.pt")]) == 1

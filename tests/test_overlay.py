@@ -10,12 +10,13 @@ import json
 
 import numpy as np
 import pytest
+from wire_helpers import free_endpoint
 
-from dashboard import overlay as overlay_mod
-from dashboard.bench_replay import SPEED, log_camera, make_log
-from dashboard.frames import decode_frame_header, encode_frame, frame_header
-from dashboard.logs import LogSession
-from dashboard.overlay import (
+from cropnav.dashboard import overlay as overlay_mod
+from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
+from cropnav.dashboard.frames import decode_frame_header, encode_frame, frame_header
+from cropnav.dashboard.logs import LogSession
+from cropnav.dashboard.overlay import (
     CHOSEN_RGB,
     PIXEL_LIMIT,
     Pixels,
@@ -25,10 +26,10 @@ from dashboard.overlay import (
     project_polyline,
     project_trajectories,
 )
-from dashboard.replay import Replay
-from robot_agent.driver import CameraFrame, VioPose
-from robot_agent.sim.car import CarParams, camera_model
-from robot_agent.wire import (
+from cropnav.dashboard.replay import Replay
+from cropnav.robot_agent.driver import CameraFrame, VioPose
+from cropnav.robot_agent.sim.car import CarParams, camera_model
+from cropnav.robot_agent.wire import (
     camera_info_message,
     color_message,
     depth_message,
@@ -37,8 +38,6 @@ from robot_agent.wire import (
     plan_view,
     tf_static_message,
 )
-
-from wire_helpers import free_endpoint
 
 T0 = 1000.0
 
@@ -60,8 +59,20 @@ def _arcs(K: int, H: int = 10, *, seed: int = 0, spread: float = 0.5) -> np.ndar
 def _plan_msg(t: float, positions: np.ndarray, *, chosen: int = 0):
     K, H = positions.shape[:2]
     costs = np.stack([np.linspace(0, 3, K), np.linspace(1, 0, K)], axis=1)
-    return plan_message(t=t, model="test", dt=0.3, positions=positions, orientations=np.zeros((K, H, 3)), bumpiness=np.full((K, H), 0.2),
-                        commands=np.ones((K, H, 2)), cost_names=["a", "b"], costs=costs, chosen=chosen, goal=(8.0, 1.0, 0.0), latency=0.05)
+    return plan_message(
+        t=t,
+        model="test",
+        dt=0.3,
+        positions=positions,
+        orientations=np.zeros((K, H, 3)),
+        bumpiness=np.full((K, H), 0.2),
+        commands=np.ones((K, H, 2)),
+        cost_names=["a", "b"],
+        costs=costs,
+        chosen=chosen,
+        goal=(8.0, 1.0, 0.0),
+        latency=0.05,
+    )
 
 
 # --- the projection ----------------------------------------------------------------------
@@ -124,7 +135,9 @@ def test_motion_reprojects_from_the_later_pose():
     moved = project_trajectories(cam, pos, motion=M)
     later = (pos - [0.8, 0.0, 0.0]) @ R_f  # each point in the later base_link: R_f^T (p - t)
     np.testing.assert_array_equal(moved.counts, project_trajectories(cam, later).counts)
-    assert motion_between((np.eye(3), np.zeros(3)), (np.eye(3), np.array([1e-4, 0, 0]))) is None  # not moved: nothing to do
+    assert (
+        motion_between((np.eye(3), np.zeros(3)), (np.eye(3), np.array([1e-4, 0, 0]))) is None
+    )  # not moved: nothing to do
 
 
 # --- the frame header ----------------------------------------------------------------------
@@ -133,14 +146,34 @@ def test_motion_reprojects_from_the_later_pose():
 def test_one_builder_makes_every_frame_header():
     M = np.eye(4)
     M[0, 3] = -0.5
-    h = frame_header(kind="color", seq=7, stamp=12.5, image_format="jpeg", speed=1.23456, goal_px=[1.0, 2.0], motion=M,
-                     overlay={"plan": 12.0, "k": 0, "n": 0, "px": ""})
-    assert h["type"] == "frame" and h["kind"] == "color" and h["seq"] == 7 and h["stamp"] == 12.5 and h["format"] == "jpeg"
+    h = frame_header(
+        kind="color",
+        seq=7,
+        stamp=12.5,
+        image_format="jpeg",
+        speed=1.23456,
+        goal_px=[1.0, 2.0],
+        motion=M,
+        overlay={"plan": 12.0, "k": 0, "n": 0, "px": ""},
+    )
+    assert (
+        h["type"] == "frame" and h["kind"] == "color" and h["seq"] == 7 and h["stamp"] == 12.5 and h["format"] == "jpeg"
+    )
     assert h["speed"] == 1.235 and h["goal_px"] == [1.0, 2.0] and h["overlay"]["plan"] == 12.0
     assert h["motion"] == [1.0, 0.0, 0.0, -0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]
     assert "depth_max" not in h and "replay" not in h
-    d = frame_header(kind="depth", seq=8, stamp=float("nan"), image_format="jpeg", speed=0.0, goal_px=None, motion=None,
-                     overlay=None, depth_max=12.0, replay={"t": float("inf"), "plan": {"total": [1.0, float("nan")]}})
+    d = frame_header(
+        kind="depth",
+        seq=8,
+        stamp=float("nan"),
+        image_format="jpeg",
+        speed=0.0,
+        goal_px=None,
+        motion=None,
+        overlay=None,
+        depth_max=12.0,
+        replay={"t": float("inf"), "plan": {"total": [1.0, float("nan")]}},
+    )
     assert d["stamp"] is None and d["motion"] is None and d["depth_max"] == 12.0
     assert d["replay"] == {"t": None, "plan": {"total": [1.0, None]}}  # JSON has no NaN: null
     header, jpeg = decode_frame_header(encode_frame(d, b"\xff\xd8jpeg"))
@@ -148,7 +181,7 @@ def test_one_builder_makes_every_frame_header():
 
 
 def test_live_frames_carry_the_plan_reprojected_from_the_cars_pose():
-    from dashboard.live import LiveState
+    from cropnav.dashboard.live import LiveState
 
     cam = log_camera()
     live = LiveState(connect=free_endpoint())
@@ -158,11 +191,24 @@ def test_live_frames_carry_the_plan_reprojected_from_the_cars_pose():
         pos = _arcs(8, spread=0.2)
 
         def odom(t: float, x: float):
-            live._on_odom(odom_message(VioPose(stamp=t, position=np.array([x, 0.0, 0.0]), orientation=np.array([0.0, 0.0, 0.0, 1.0]),
-                                               linear_velocity=np.array([1.0, 0.0, 0.0]), angular_velocity=np.zeros(3))))
+            live._on_odom(
+                odom_message(
+                    VioPose(
+                        stamp=t,
+                        position=np.array([x, 0.0, 0.0]),
+                        orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+                        linear_velocity=np.array([1.0, 0.0, 0.0]),
+                        angular_velocity=np.zeros(3),
+                    )
+                )
+            )
 
         def reading(t: float) -> CameraFrame:
-            return CameraFrame(stamp=t, rgb=np.zeros((cam.height, cam.width, 3), np.uint8), depth=np.full((cam.height, cam.width), 3.0, np.float32))
+            return CameraFrame(
+                stamp=t,
+                rgb=np.zeros((cam.height, cam.width, 3), np.uint8),
+                depth=np.full((cam.height, cam.width), 3.0, np.float32),
+            )
 
         def frame(t: float) -> dict:
             live._on_color(color_message(reading(t), frame_id=cam.frame_id))
@@ -177,7 +223,9 @@ def test_live_frames_carry_the_plan_reprojected_from_the_cars_pose():
         view = live.plan
         expected = project_trajectories(cam, view.positions - [0.6, 0.0, 0.0])
         np.testing.assert_array_equal(Pixels.from_packed(h["overlay"]).counts, expected.counts)
-        np.testing.assert_array_equal(Pixels.from_packed(live.plan_json["pixels"]).counts, project_trajectories(cam, view.positions).counts)
+        np.testing.assert_array_equal(
+            Pixels.from_packed(live.plan_json["pixels"]).counts, project_trajectories(cam, view.positions).counts
+        )
         assert set(h) == {"type", "kind", "seq", "stamp", "recv", "format", "speed", "goal_px", "motion", "overlay"}
         # the depth view's header comes from the same builder, with the same overlay
         live._on_depth(depth_message(reading(10.3), frame_id=cam.frame_id))
@@ -217,7 +265,13 @@ def test_a_replayed_frame_carries_the_plan_reprojected_and_the_clip_draws_those_
 
     drawn = []
     real = overlay_mod.draw_plan
-    monkeypatch.setattr("dashboard.replay.draw_plan", lambda img, px, colors, chosen, *, scale: (drawn.append((px, chosen)), real(img, px, colors, chosen, scale=scale)))
+    monkeypatch.setattr(
+        "cropnav.dashboard.replay.draw_plan",
+        lambda img, px, colors, chosen, *, scale: (
+            drawn.append((px, chosen)),
+            real(img, px, colors, chosen, scale=scale),
+        ),
+    )
     img = replay.render(t, scale=2, future=False)
     ((px, chosen),) = drawn
     assert px.runs() == sent.runs() and chosen == plan["chosen"]
@@ -236,8 +290,16 @@ def test_a_k1024_frame_header_stays_bounded():
     view = plan_view(_plan_msg(12.0, _arcs(1024, spread=0.5)))
     M = np.eye(4)
     M[0, 3] = -0.3
-    h = frame_header(kind="color", seq=12345, stamp=1712345678.123456, image_format="rgb8; jpeg compressed bgr8", speed=1.234,
-                     goal_px=[123.4, 56.7], motion=M, overlay=frame_overlay(view, cam, M))
+    h = frame_header(
+        kind="color",
+        seq=12345,
+        stamp=1712345678.123456,
+        image_format="rgb8; jpeg compressed bgr8",
+        speed=1.234,
+        goal_px=[123.4, 56.7],
+        motion=M,
+        overlay=frame_overlay(view, cam, M),
+    )
     size = len(json.dumps(h, separators=(",", ":")))
     assert 1024 * 10 * 4 * 4 / 3 < size < 56_000, size  # int16 u, v in base64, and little else
     plan = len(json.dumps(plan_payload(view, cam), separators=(",", ":")))
@@ -252,17 +314,18 @@ def test_the_replay_page_draws_exactly_the_points_the_frame_header_carries(tmp_p
     import threading
 
     import uvicorn
-
-    from dashboard.replay import create_replay_app
-
     from browser import chromium, offline_page, require_chromium
     from fake_agent import free_port
     from wire_helpers import wait_for
 
+    from cropnav.dashboard.replay import create_replay_app
+
     require_chromium()
     make_log(tmp_path / "ep.mcap", seconds=3.0, t0=T0)
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(create_replay_app(tmp_path), host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(create_replay_app(tmp_path), host="127.0.0.1", port=port, log_level="warning")
+    )
     thread = threading.Thread(target=server.run, name="replay-under-test", daemon=True)
     thread.start()
     try:
@@ -270,7 +333,9 @@ def test_the_replay_page_draws_exactly_the_points_the_frame_header_carries(tmp_p
         with chromium() as browser:
             page = offline_page(browser)
             page.goto(f"http://127.0.0.1:{port}/?log=ep.mcap")
-            page.wait_for_function("window.__replay && window.__replay.ready && window.__replay.frames >= 1", timeout=15000)
+            page.wait_for_function(
+                "window.__replay && window.__replay.ready && window.__replay.frames >= 1", timeout=15000
+            )
             replay = Replay(LogSession(tmp_path / "ep.mcap", background=False), "ep.mcap")
             for t in (T0 + 1.1, T0 + 2.4):  # between plans, the car driving on
                 assert page.evaluate("t => window.__replay.seek(t)", t)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from planner.bicycle import KinematicBicycle
-from planner.cost import COST_NAMES, CostWeights, trajectory_costs
-from planner.models.common import Prediction
-from planner.planning import choose, plan_step
-from planner.sampler import MPPI, RandomShooting, SamplerConfig, hold_pattern, make_sampler, time_shift
+from cropnav.planner.bicycle import KinematicBicycle
+from cropnav.planner.cost import COST_NAMES, CostWeights, trajectory_costs
+from cropnav.planner.models.common import Prediction
+from cropnav.planner.planning import choose, plan_step
+from cropnav.planner.sampler import MPPI, RandomShooting, SamplerConfig, hold_pattern, make_sampler, time_shift
 
 torch.set_num_threads(1)
 
@@ -28,8 +28,16 @@ def _segments(seq: torch.Tensor) -> list[int]:
 
 
 def test_random_shooting_shapes_bounds_and_holds():
-    cfg = SamplerConfig(num_samples=400, horizon=10, min_speed=0.5, max_speed=2.0, max_steering=0.4,
-                        min_hold_steps=1, max_hold_steps=4, constant_fraction=0.25)
+    cfg = SamplerConfig(
+        num_samples=400,
+        horizon=10,
+        min_speed=0.5,
+        max_speed=2.0,
+        max_steering=0.4,
+        min_hold_steps=1,
+        max_hold_steps=4,
+        constant_fraction=0.25,
+    )
     s = RandomShooting(cfg, seed=1).sample()
     assert s.shape == (400, 10, 2) and s.dtype == torch.float32
     assert s[..., 0].min() >= 0.5 and s[..., 0].max() <= 2.0
@@ -106,24 +114,30 @@ def test_sampler_config_narrows_to_limits():
 
 def test_cost_terms_equal_eq4_on_hand_made_trajectories():
     goal = torch.tensor([4.0, 3.0, 0.0])  # ||P_goal|| = 5
-    positions = torch.tensor([
-        [[1.0, 0.0, 0.0], [4.0, 3.0, 0.2]],   # reaches the goal, but 0.2 m up
-        [[0.0, 0.0, -0.1], [0.0, 0.0, 0.0]],  # stays
-    ])
-    rpy = torch.tensor([
-        [[0.1, -0.2, 0.3], [0.0, 0.0, -0.5]],
-        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
-    ])
+    positions = torch.tensor(
+        [
+            [[1.0, 0.0, 0.0], [4.0, 3.0, 0.2]],  # reaches the goal, but 0.2 m up
+            [[0.0, 0.0, -0.1], [0.0, 0.0, 0.0]],  # stays
+        ]
+    )
+    rpy = torch.tensor(
+        [
+            [[0.1, -0.2, 0.3], [0.0, 0.0, -0.5]],
+            [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+        ]
+    )
     bump = torch.tensor([[0.5, 1.5], [-0.3, 0.1]])  # a negative prediction counts as 0
     w = CostWeights(goal=2.0, bumpy=3.0, ori=0.5, z=10.0)
     c = trajectory_costs(positions=positions, orientations=rpy, bumpiness=bump, goal=goal, weights=w)
     assert c.shape == (2, 4) and COST_NAMES == ("goal", "bumpy", "ori", "z")
-    g0 = (math.hypot(3.0, 3.0) / 5 + math.sqrt(0.04) / 5)
-    g1 = (math.sqrt(16 + 9 + 0.01) / 5 + 1.0)
-    expected = torch.tensor([
-        [2.0 * g0, 3.0 * 2.0, 0.5 * (0.6 + 0.5), 10.0 * 0.2],
-        [2.0 * g1, 3.0 * 0.1, 0.0, 10.0 * 0.1],
-    ])
+    g0 = math.hypot(3.0, 3.0) / 5 + math.sqrt(0.04) / 5
+    g1 = math.sqrt(16 + 9 + 0.01) / 5 + 1.0
+    expected = torch.tensor(
+        [
+            [2.0 * g0, 3.0 * 2.0, 0.5 * (0.6 + 0.5), 10.0 * 0.2],
+            [2.0 * g1, 3.0 * 0.1, 0.0, 10.0 * 0.1],
+        ]
+    )
     assert torch.allclose(c, expected, atol=1e-5)
     assert choose(c.sum(1)) == int(c.sum(1).argmin())
     assert choose(torch.tensor([float("nan"), 2.0, 1.0])) == 2
@@ -180,7 +194,7 @@ def test_bicycle_matches_a_circle_and_ignores_terrain():
     assert p.rpy()[0, -1, 2].item() == pytest.approx(yaw, abs=1e-5)
     assert torch.all(p.bump == 0) and torch.all(p.positions[..., 2] == 0)
     # the one-step changes integrate back to the poses
-    from planner.geometry import integrate_deltas_torch
+    from cropnav.planner.geometry import integrate_deltas_torch
 
     P, _ = integrate_deltas_torch(p.dp, p.dr)
     assert torch.allclose(P, p.positions, atol=1e-5)
@@ -194,28 +208,45 @@ def test_a_bicycle_planner_turns_towards_a_goal_on_the_left():
     model = KinematicBicycle(wheelbase=0.5)
     for kind in ("random", "mppi"):
         sampler = make_sampler(kind, SamplerConfig(num_samples=512, horizon=10), seed=0)
-        out = plan_step(model, image=None, state=np.array([1.0] + [0.0] * 7), goal=[2.0, 4.0, 0.0],
-                        sampler=sampler, weights=CostWeights(ori=0.0))
+        out = plan_step(
+            model,
+            image=None,
+            state=np.array([1.0] + [0.0] * 7),
+            goal=[2.0, 4.0, 0.0],
+            sampler=sampler,
+            weights=CostWeights(ori=0.0),
+        )
         best = out.chosen_commands
         assert best[:3, 1].mean() > 0.15  # steering left first
         end = out.positions[out.chosen, -1]
         assert end[1] > 1.5 and torch.linalg.norm(end - torch.tensor([2.0, 4.0, 0.0])) < 2.0
         # and to the right for a goal on the right
-        out = plan_step(model, image=None, state=np.array([1.0] + [0.0] * 7), goal=[2.0, -4.0, 0.0],
-                        sampler=make_sampler(kind, SamplerConfig(num_samples=512), seed=0),
-                        weights=CostWeights(ori=0.0))
+        out = plan_step(
+            model,
+            image=None,
+            state=np.array([1.0] + [0.0] * 7),
+            goal=[2.0, -4.0, 0.0],
+            sampler=make_sampler(kind, SamplerConfig(num_samples=512), seed=0),
+            weights=CostWeights(ori=0.0),
+        )
         assert out.chosen_commands[:3, 1].mean() < -0.15 and out.positions[out.chosen, -1, 1] < -1.5
 
 
 def test_plan_step_with_an_untrained_crop_lstm():
-    from planner.models import build_model
     from wire_helpers import camera, frame
+
+    from cropnav.planner.models import build_model
 
     torch.manual_seed(0)
     model = build_model("crop_lstm", camera=camera()).eval()
     f = frame()
     image = model.prepare_image(f.rgb, f.depth)
-    out = plan_step(model, image=image, state=np.zeros(8, np.float32), goal=[10.0, 1.0, 0.0],
-                    sampler=MPPI(SamplerConfig(num_samples=64), seed=0))
+    out = plan_step(
+        model,
+        image=image,
+        state=np.zeros(8, np.float32),
+        goal=[10.0, 1.0, 0.0],
+        sampler=MPPI(SamplerConfig(num_samples=64), seed=0),
+    )
     assert out.positions.shape == (64, 10, 3) and torch.isfinite(out.total).all()
     assert 0 <= out.chosen < 64

@@ -9,15 +9,14 @@ import threading
 
 import numpy as np
 import pytest
-
-from dashboard.bench_replay import SPEED, log_camera, make_log
-from dashboard.logs import LogSession
-from dashboard.replay import create_replay_app
-from robot_agent.wire import plan_view
-
 from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import free_port
 from wire_helpers import wait_for
+
+from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
+from cropnav.dashboard.logs import LogSession
+from cropnav.dashboard.replay import create_replay_app
+from cropnav.robot_agent.wire import plan_view
 
 pytestmark = pytest.mark.browser
 
@@ -48,16 +47,27 @@ def stack(tmp_path_factory):
     require_chromium()
     import torch
 
-    from planner.data import Normalization
-    from planner.models import build_model, save_model
+    from cropnav.planner.data import Normalization
+    from cropnav.planner.models import build_model, save_model
 
     folder = tmp_path_factory.mktemp("replay")
     make_log(folder / "ep.mcap", seconds=6.0, t0=T0)
     # an untrained model predicts the label mean: 0.3 m forward and 0.04 m left per step
     torch.manual_seed(0)
     norm = Normalization(dp_mean=[0.3, 0.04, 0.0])
-    model = build_model("crop_lstm", camera=log_camera(), normalization=norm, image_width=64, image_height=36, hidden=32,
-                        image_embed=32, state_embed=16, action_embed=8, crop_channels=8, crop_embed=16)
+    model = build_model(
+        "crop_lstm",
+        camera=log_camera(),
+        normalization=norm,
+        image_width=64,
+        image_height=36,
+        hidden=32,
+        image_embed=32,
+        state_embed=16,
+        action_embed=8,
+        crop_channels=8,
+        crop_embed=16,
+    )
     model_path = tmp_path_factory.mktemp("models") / "tiny.pt"
     save_model(model_path, model)
     weights = tmp_path_factory.mktemp("weights")
@@ -119,7 +129,11 @@ def test_seek_shows_the_frame_the_log_holds_at_that_time(page, stack, t, index):
     at_t = (view.positions[view.chosen] @ R_p.T + p_p - p_t) @ R_t
     assert np.linalg.norm(p_t - p_p) > 0.01 or t - view.stamp < 0.05  # the car moved since the plan
     uv, ok = log_camera().project_base(at_t)
-    off_path = [i for i in range(len(uv)) if ok[i] and abs(view.positions[view.chosen][i, 1]) > 0.12 and 5 < uv[i, 0] < 330 and 100 < uv[i, 1] < 182]
+    off_path = [
+        i
+        for i in range(len(uv))
+        if ok[i] and abs(view.positions[view.chosen][i, 1]) > 0.12 and 5 < uv[i, 0] < 330 and 100 < uv[i, 1] < 182
+    ]
     assert off_path, "the chosen arc should leave the straight driven path"
 
     def chosen_is_magenta():

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from dashboard.bench_replay import SPEED, make_log, log_camera
-from dashboard.live import decode_frame_header
-from dashboard.logs import LogError, LogLibrary, LogSession
-from dashboard.replay import create_replay_app
-from robot_agent.wire import LogReader, msgdef
+from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
+from cropnav.dashboard.live import decode_frame_header
+from cropnav.dashboard.logs import LogError, LogLibrary, LogSession
+from cropnav.dashboard.replay import create_replay_app
+from cropnav.robot_agent.wire import LogReader, msgdef
 
 T0 = 1000.0
 
@@ -26,7 +26,9 @@ def folder(tmp_path_factory):
     # a `cropnav collect` folder: episodes/ + index.json
     (root / "col" / "episodes").mkdir(parents=True)
     make_log(root / "col" / "episodes" / "ep_00000.mcap", seconds=2.0, t0=T0, plans=False)
-    (root / "col" / "index.json").write_text(json.dumps({"format": "cropnav-episodes", "episodes": [{"file": "episodes/ep_00000.mcap", "index": 0}]}))
+    (root / "col" / "index.json").write_text(
+        json.dumps({"format": "cropnav-episodes", "episodes": [{"file": "episodes/ep_00000.mcap", "index": 0}]})
+    )
     # a truncated log: the recorder never closed (chunks flushed every second)
     rec = make_log(root / "truncated.mcap", seconds=4.0, t0=T0, close=False)
     rec._file.flush()
@@ -50,7 +52,13 @@ def brute_latest(path, t):
 def test_library_lists_every_log_with_its_metadata(folder):
     lib = LogLibrary(folder)
     logs = {i.name: i for i in lib.list()}
-    assert set(logs) == {"agent_ep.mcap", "col/episodes/ep_00000.mcap", "truncated.mcap", "corrupt.mcap", "notmcap.mcap"}
+    assert set(logs) == {
+        "agent_ep.mcap",
+        "col/episodes/ep_00000.mcap",
+        "truncated.mcap",
+        "corrupt.mcap",
+        "notmcap.mcap",
+    }
     a = logs["agent_ep.mcap"]
     assert a.world_seed == 7 and a.mode == "navigate" and a.ended_by == "arrived" and a.indexed
     assert abs(a.duration - 5.99) < 0.02 and a.size == (folder / "agent_ep.mcap").stat().st_size and a.date
@@ -136,10 +144,10 @@ def test_a_corrupt_log_gives_a_clear_error(folder, name):
 
 def test_a_log_written_by_another_tool_opens(tmp_path):
     """mcap_ros2's own writer, another robot name, only some topics."""
+    import cv2
     from mcap_ros2.writer import Writer
 
-    from dashboard.bench_replay import frame_rgb
-    import cv2
+    from cropnav.dashboard.bench_replay import frame_rgb
 
     path = tmp_path / "foreign.mcap"
     with open(path, "wb") as f:
@@ -150,15 +158,34 @@ def test_a_log_written_by_another_tool_opens(tmp_path):
             t = 50.0 + i * 0.1
             hdr = {"stamp": {"sec": int(t), "nanosec": int(round((t % 1) * 1e9))}, "frame_id": "cam"}
             ok, jpeg = cv2.imencode(".jpg", frame_rgb(i)[:, :, ::-1])
-            w.write_message("/rover/camera/color/compressed", s_img, {"header": hdr, "format": "jpeg", "data": jpeg.tobytes()},
-                            log_time=int(t * 1e9), publish_time=int(t * 1e9))
-            odom = {"header": {**hdr, "frame_id": "odom"}, "child_frame_id": "base_link",
-                    "pose": {"pose": {"position": {"x": t - 50.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}, "covariance": [0.0] * 36},
-                    "twist": {"twist": {"linear": {"x": 1.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}}, "covariance": [0.0] * 36}}
+            w.write_message(
+                "/rover/camera/color/compressed",
+                s_img,
+                {"header": hdr, "format": "jpeg", "data": jpeg.tobytes()},
+                log_time=int(t * 1e9),
+                publish_time=int(t * 1e9),
+            )
+            odom = {
+                "header": {**hdr, "frame_id": "odom"},
+                "child_frame_id": "base_link",
+                "pose": {
+                    "pose": {
+                        "position": {"x": t - 50.0, "y": 0.0, "z": 0.0},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                    },
+                    "covariance": [0.0] * 36,
+                },
+                "twist": {
+                    "twist": {"linear": {"x": 1.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                    "covariance": [0.0] * 36,
+                },
+            }
             w.write_message("/rover/odom", s_odom, odom, log_time=int(t * 1e9) + 1000, publish_time=int(t * 1e9))
         w.finish()
     s = LogSession(path, background=False)
-    assert s.roles["color"].topic == "/rover/camera/color/compressed" and s.count("color") == 30 and s.count("odom") == 30
+    assert (
+        s.roles["color"].topic == "/rover/camera/color/compressed" and s.count("color") == 30 and s.count("odom") == 30
+    )
     st = s.state_at(51.05)
     assert st["color"][0] == 10 and abs(st["odom"][2].pose.pose.position.x - 1.0) < 1e-9
     fut = s.future_path(51.0)
@@ -182,11 +209,21 @@ def test_a_log_written_by_another_tool_opens(tmp_path):
 def model_file(tmp_path_factory):
     import torch
 
-    from planner.models import build_model, save_model
+    from cropnav.planner.models import build_model, save_model
 
     torch.manual_seed(0)
-    m = build_model("crop_lstm", camera=log_camera(), image_width=64, image_height=36, hidden=32, image_embed=32, state_embed=16,
-                    action_embed=8, crop_channels=8, crop_embed=16)
+    m = build_model(
+        "crop_lstm",
+        camera=log_camera(),
+        image_width=64,
+        image_height=36,
+        hidden=32,
+        image_embed=32,
+        state_embed=16,
+        action_embed=8,
+        crop_channels=8,
+        crop_embed=16,
+    )
     path = tmp_path_factory.mktemp("models") / "tiny_crop.pt"
     save_model(path, m)
     return path
@@ -274,7 +311,11 @@ def test_api_predict_here_runs_a_model_and_scores_it(client, model_file):
 def test_api_exports_series_and_clips(client):
     client.post("/api/replay/open", json={"name": "agent_ep.mcap"})
     r = client.get("/api/replay/series", params={"format": "csv"})
-    assert r.status_code == 200 and r.text.startswith("series,t,value") and "attachment" in r.headers["content-disposition"]
+    assert (
+        r.status_code == 200
+        and r.text.startswith("series,t,value")
+        and "attachment" in r.headers["content-disposition"]
+    )
     j = client.get("/api/replay/series", params={"wait": 10}).json()
     assert j["ready"] and len(j["data"]["speed"]) == 180
     gif = client.get("/api/replay/clip", params={"start": T0 + 1, "end": T0 + 1.5, "format": "gif"})
@@ -338,7 +379,7 @@ def test_a_damaged_chunk_gives_a_clear_error_and_the_rest_still_reads(folder, tm
 
 
 def test_the_command_line_defaults_to_loopback_and_refuses_a_missing_log(tmp_path, capsys):
-    from dashboard.replay import build_parser, main
+    from cropnav.dashboard.replay import build_parser, main
 
     args = build_parser().parse_args(["x.mcap"])
     assert args.host == "127.0.0.1" and args.port == 8080 and args.viser_port == 8081

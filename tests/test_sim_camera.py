@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from planner.geometry import quat_to_matrix
-from robot_agent.driver import CameraFrame, Command, ImuSample
-from robot_agent.sim import Appearance, CourseParams, SimDriver
+from cropnav.planner.geometry import quat_to_matrix
+from cropnav.robot_agent.driver import CameraFrame, Command, ImuSample
+from cropnav.robot_agent.sim import Appearance, CourseParams, SimDriver
 
 RED, BLUE, GREEN = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)
 # markers in the course (= odom) frame, in view of the start pose

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from robot_agent.sim.course import (
-    DITCH,
+from cropnav.robot_agent.sim.course import (
     DIRT,
+    DITCH,
     STRAW,
     TERRAIN_TYPES,
     Appearance,

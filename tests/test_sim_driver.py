@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from planner.geometry import quat_to_matrix, yaw_of_quat
-from robot_agent.driver import CameraFrame, Command, Driver, ImuSample, Termination, VioPose
-from robot_agent.sim import LIMITS, CourseParams, SimDriver
-from robot_agent.sim.scenarios import place_on_course
+from cropnav.planner.geometry import quat_to_matrix, yaw_of_quat
+from cropnav.robot_agent.driver import CameraFrame, Command, Driver, ImuSample, Termination, VioPose
+from cropnav.robot_agent.sim import LIMITS, CourseParams, SimDriver
+from cropnav.robot_agent.sim.scenarios import place_on_course
 
 SMALL = CourseParams(length=25.0)
 
@@ -190,8 +190,10 @@ def test_straw_path_does_not_get_stuck(drv):
 def test_collision_with_a_tree(drv):
     drv.reset()
     c = drv.course
-    tree = min((t for t in c.trees if 5.0 < float(c.frenet(t.x, t.y)[0]) < 22.0),
-               key=lambda t: abs(float(c.frenet(t.x, t.y)[1])))
+    tree = min(
+        (t for t in c.trees if 5.0 < float(c.frenet(t.x, t.y)[0]) < 22.0),
+        key=lambda t: abs(float(c.frenet(t.x, t.y)[1])),
+    )
     s, _ = c.frenet(tree.x, tree.y)
     p0 = c.point_along(float(s) - 3.0)
     yaw = math.atan2(tree.y - p0[1], tree.x - p0[0])

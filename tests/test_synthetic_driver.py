@@ -9,16 +9,18 @@ import time
 
 import numpy as np
 import pytest
-
-from robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
-from robot_agent.synthetic_driver import SyntheticDriver, ground_depth
-
 from wire_helpers import free_endpoint
+
+from cropnav.robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
+from cropnav.robot_agent.synthetic_driver import SyntheticDriver, ground_depth
 
 
 def split(readings):
-    return ([r for r in readings if isinstance(r, CameraFrame)], [r for r in readings if isinstance(r, ImuSample)],
-            [r for r in readings if isinstance(r, VioPose)])
+    return (
+        [r for r in readings if isinstance(r, CameraFrame)],
+        [r for r in readings if isinstance(r, ImuSample)],
+        [r for r in readings if isinstance(r, VioPose)],
+    )
 
 
 def test_rates_order_and_the_depth_of_the_ground():
@@ -74,9 +76,25 @@ def test_realtime_returns_readings_only_once_their_time_has_passed():
 
 def test_cropnav_agent_runs_on_the_synthetic_driver(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "robot_agent.agent_main", "--driver", "synthetic", "--lockstep", "--seconds", "0.5",
-         "--listen", free_endpoint(), "--record-dir", str(tmp_path), "--mode", "collect"],
-        capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "cropnav.robot_agent.agent_main",
+            "--driver",
+            "synthetic",
+            "--lockstep",
+            "--seconds",
+            "0.5",
+            "--listen",
+            free_endpoint(),
+            "--record-dir",
+            str(tmp_path),
+            "--mode",
+            "collect",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "cropnav agent: synthetic world 0" in r.stdout and "stopped after 5 ticks; 1 episode(s)" in r.stdout

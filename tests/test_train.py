@@ -8,11 +8,19 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from planner.data import Normalization, ShardDataset, ShardWriter, estimate_normalization, resize_rgbd, rgbd_to_tensor, split_indices
-from planner.models import MODELS, build_model, load_model
-from planner.train import TrainConfig, eq1_loss, evaluate, load_checkpoint, main, train
 from planner_synthetic import make_camera, write_synthetic_dataset
+
+from cropnav.planner.data import (
+    Normalization,
+    ShardDataset,
+    ShardWriter,
+    estimate_normalization,
+    resize_rgbd,
+    rgbd_to_tensor,
+    split_indices,
+)
+from cropnav.planner.models import MODELS, build_model, load_model
+from cropnav.planner.train import TrainConfig, eq1_loss, evaluate, load_checkpoint, main, train
 
 TINY = {"image_width": 64, "image_height": 36, "hidden": 32, "image_embed": 32, "state_embed": 16, "action_embed": 8}
 EXTRA = {"crop_image": {"patch_size": 16, "crop_embed": 16}, "crop_lstm": {"crop_channels": 8, "crop_embed": 16}}
@@ -38,9 +46,17 @@ def test_writer_and_dataset_round_trip(tmp_path):
     recs = []
     with ShardWriter(tmp_path / "d", image_width=8, image_height=6, camera=cam, shard_size=3) as w:
         for i in range(7):
-            r = {"rgb": rng.integers(0, 255, (6, 8, 3), dtype=np.uint8), "depth_mm": rng.integers(1, 9000, (6, 8)).astype(np.uint16),
-                 "state": rng.normal(size=8), "actions": rng.normal(size=(10, 2)), "dp": rng.normal(size=(10, 3)),
-                 "dr": rng.normal(size=(10, 3)), "bump": rng.random(10), "episode": i // 4, "stamp": 0.1 * i}
+            r = {
+                "rgb": rng.integers(0, 255, (6, 8, 3), dtype=np.uint8),
+                "depth_mm": rng.integers(1, 9000, (6, 8)).astype(np.uint16),
+                "state": rng.normal(size=8),
+                "actions": rng.normal(size=(10, 2)),
+                "dp": rng.normal(size=(10, 3)),
+                "dr": rng.normal(size=(10, 3)),
+                "bump": rng.random(10),
+                "episode": i // 4,
+                "stamp": 0.1 * i,
+            }
             w.add(r)
             recs.append(r)
         assert w.count == 7
@@ -53,7 +69,9 @@ def test_writer_and_dataset_round_trip(tmp_path):
     s = ds[4]
     for k in ("state", "actions", "dp", "dr", "bump"):
         np.testing.assert_allclose(s[k].numpy(), recs[4][k], atol=1e-6)
-    np.testing.assert_allclose(s["image"].numpy(), rgbd_to_tensor(recs[4]["rgb"], recs[4]["depth_mm"], norm=ds.normalization).numpy())
+    np.testing.assert_allclose(
+        s["image"].numpy(), rgbd_to_tensor(recs[4]["rgb"], recs[4]["depth_mm"], norm=ds.normalization).numpy()
+    )
     assert int(s["episode"]) == 1 and int(s["index"]) == 4
     assert isinstance(ds._shard(1)["rgb"], np.memmap)  # streamed, not loaded
     import pickle
@@ -65,7 +83,9 @@ def test_writer_and_dataset_round_trip(tmp_path):
     with pytest.raises(FileExistsError):
         ShardWriter(tmp_path / "d", image_width=8, image_height=6, camera=cam)
     with pytest.raises(ValueError, match="resize"):
-        ShardWriter(tmp_path / "e", image_width=8, image_height=6, camera=cam).add({**recs[0], "rgb": np.zeros((5, 8, 3), np.uint8)})
+        ShardWriter(tmp_path / "e", image_width=8, image_height=6, camera=cam).add(
+            {**recs[0], "rgb": np.zeros((5, 8, 3), np.uint8)}
+        )
 
 
 def test_resize_and_normalise_rgbd():
@@ -153,8 +173,14 @@ def test_train_writes_run_folder_and_resume_continues_identically(dataset_dir, t
     for k, v in first.state_dict().items():
         torch.testing.assert_close(ck["model"]["state_dict"][k], v, rtol=0, atol=0)
     resumed = tiny_model("crop_lstm", data, seed=123)  # different init: everything must come from the file
-    hist_b = train(model=resumed, train_set=tr, val_set=va, out_dir=tmp_path / "b", config=quiet(epochs=2, **cfg),
-                   resume=tmp_path / "b" / "last.pt")
+    hist_b = train(
+        model=resumed,
+        train_set=tr,
+        val_set=va,
+        out_dir=tmp_path / "b",
+        config=quiet(epochs=2, **cfg),
+        resume=tmp_path / "b" / "last.pt",
+    )
     assert [h["epoch"] for h in hist_b] == [1, 2]
     for (k, v), (_, w) in zip(straight.state_dict().items(), resumed.state_dict().items()):
         torch.testing.assert_close(v, w, rtol=0, atol=0, msg=k)
@@ -170,8 +196,26 @@ def test_evaluate_reports_table1_row(dataset_dir):
 
 
 def test_cli_trains_evaluates_and_resumes(dataset_dir, tmp_path):
-    args = ["--model", "badgr_original", "--data", str(dataset_dir), "--out", str(tmp_path / "run"), "--epochs", "1",
-            "--batch-size", "8", "--max-steps", "2", "--no-progress", "--device", "cpu", "--set", "hidden=16", "image_embed=16"]
+    args = [
+        "--model",
+        "badgr_original",
+        "--data",
+        str(dataset_dir),
+        "--out",
+        str(tmp_path / "run"),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "8",
+        "--max-steps",
+        "2",
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--set",
+        "hidden=16",
+        "image_embed=16",
+    ]
     assert main(args) == 0
     table = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert {"train", "val", "test"} <= set(table) and table["model"] == "badgr_original"
@@ -180,7 +224,10 @@ def test_cli_trains_evaluates_and_resumes(dataset_dir, tmp_path):
     assert main(args + ["--resume"]) == 0
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [r["epoch"] for r in rows] == ["1", "2"]
-    assert main(["--data", str(dataset_dir), "--out", str(tmp_path / "x"), "--set", "image_width=99", "--no-progress"]) == 2
+    assert (
+        main(["--data", str(dataset_dir), "--out", str(tmp_path / "x"), "--set", "image_width=99", "--no-progress"])
+        == 2
+    )
 
 
 def test_cli_uses_the_data_sets_declared_test_split(dataset_dir, tmp_path):
@@ -191,7 +238,24 @@ def test_cli_uses_the_data_sets_declared_test_split(dataset_dir, tmp_path):
     info = json.loads((ds / "index.json").read_text())
     info["metadata"]["split"] = {"test_episodes": [0]}
     (ds / "index.json").write_text(json.dumps(info))
-    assert main(["--model", "badgr_original", "--data", str(ds), "--out", str(tmp_path / "r"), "--epochs", "0",
-                 "--no-progress", "--set", "hidden=16", "image_embed=16"]) == 0
+    assert (
+        main(
+            [
+                "--model",
+                "badgr_original",
+                "--data",
+                str(ds),
+                "--out",
+                str(tmp_path / "r"),
+                "--epochs",
+                "0",
+                "--no-progress",
+                "--set",
+                "hidden=16",
+                "image_embed=16",
+            ]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "r" / "split.json").read_text())["test_episodes"] == [0]
     assert (tmp_path / "r" / "model.pt").exists()

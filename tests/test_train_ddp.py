@@ -12,21 +12,32 @@ import sys
 
 import pytest
 import torch
-
 from fake_agent import free_port
-from planner.distributed import Rank, ShardedBatches
-from planner.models import load_model
 from planner_synthetic import write_synthetic_dataset
 
-TINY = ["image_width=64", "image_height=36", "hidden=32", "image_embed=32", "state_embed=16", "action_embed=8",
-        "crop_channels=8", "crop_embed=16"]
+from cropnav.planner.distributed import Rank, ShardedBatches
+from cropnav.planner.models import load_model
+
+TINY = [
+    "image_width=64",
+    "image_height=36",
+    "hidden=32",
+    "image_embed=32",
+    "state_embed=16",
+    "action_embed=8",
+    "crop_channels=8",
+    "crop_embed=16",
+]
 
 
 @pytest.mark.parametrize("n, batch, drop_last", [(37, 8, True), (37, 8, False), (16, 4, True)])
 def test_one_process_draws_every_sample_once_per_epoch_by_seed(n, batch, drop_last):
     def draw(seed):
-        return list(ShardedBatches(n, batch_size=batch, generator=torch.Generator().manual_seed(seed),
-                                   drop_last=drop_last, rank=Rank()))
+        return list(
+            ShardedBatches(
+                n, batch_size=batch, generator=torch.Generator().manual_seed(seed), drop_last=drop_last, rank=Rank()
+            )
+        )
 
     mine = draw(5)
     assert mine == draw(5) and mine != draw(6)
@@ -37,10 +48,21 @@ def test_one_process_draws_every_sample_once_per_epoch_by_seed(n, batch, drop_la
 
 
 def test_two_processes_split_every_global_batch_in_equal_shares():
-    whole = list(ShardedBatches(38, batch_size=8, generator=torch.Generator().manual_seed(1), drop_last=False,
-                                rank=Rank()))
-    shares = [list(ShardedBatches(38, batch_size=8, generator=torch.Generator().manual_seed(1), drop_last=False,
-                                  rank=Rank(rank=r, world=2))) for r in range(2)]
+    whole = list(
+        ShardedBatches(38, batch_size=8, generator=torch.Generator().manual_seed(1), drop_last=False, rank=Rank())
+    )
+    shares = [
+        list(
+            ShardedBatches(
+                38,
+                batch_size=8,
+                generator=torch.Generator().manual_seed(1),
+                drop_last=False,
+                rank=Rank(rank=r, world=2),
+            )
+        )
+        for r in range(2)
+    ]
     assert len(shares[0]) == len(shares[1]) == len(whole)  # the same number of steps, or DDP would hang
     for step, batch in enumerate(whole):
         a, b = shares[0][step], shares[1][step]
@@ -52,14 +74,47 @@ def test_two_processes_split_every_global_batch_in_equal_shares():
 
 def _train(tmp_path, data, name, processes: int, epochs: int = 1) -> dict:
     out = tmp_path / name
-    args = ["--model", "crop_lstm", "--data", str(data), "--out", str(out), "--epochs", str(epochs), "--max-steps", "3",
-            "--batch-size", "8", "--threads", "1", "--no-progress", "--eval-max-samples", "8", "--set", *TINY]
+    args = [
+        "--model",
+        "crop_lstm",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--epochs",
+        str(epochs),
+        "--max-steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--eval-max-samples",
+        "8",
+        "--set",
+        *TINY,
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     if processes == 1:
-        cmd = [sys.executable, "-m", "planner.train", *args]
+        cmd = [sys.executable, "-m", "cropnav.planner.train", *args]
     else:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", str(processes),
-               "--master-addr", "127.0.0.1", "--master-port", str(free_port()), "-m", "planner.train", *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nnodes",
+            "1",
+            "--nproc-per-node",
+            str(processes),
+            "--master-addr",
+            "127.0.0.1",
+            "--master-port",
+            str(free_port()),
+            "-m",
+            "cropnav.planner.train",
+            *args,
+        ]
         env["GLOO_SOCKET_IFNAME"] = "lo"
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from planner.data import rgbd_to_tensor
-from planner.models import load_model
+from cropnav.planner.data import rgbd_to_tensor
+from cropnav.planner.models import load_model
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "planner" / "weights"
 SHIPPED = {"crop_lstm": WEIGHTS / "crop_lstm.pt", "badgr_modified": WEIGHTS / "badgr_modified.pt"}
@@ -41,7 +41,7 @@ def test_card_and_camera(model):
     card = (WEIGHTS / f"{model.name}.md").read_text()
     assert "cropnav train" in card and "cropnav dataset build" in card
     assert (model.config.image_width, model.config.image_height) == (112, 64)
-    from robot_agent.sim.car import CarParams, camera_model
+    from cropnav.robot_agent.sim.car import CarParams, camera_model
 
     sim = camera_model(CarParams())  # trained on the simulator's camera
     assert (model.camera.width, model.camera.height) == (sim.width, sim.height)
@@ -66,7 +66,7 @@ def test_predicts_finite_outputs_of_the_right_shapes(model, frames):
     # Better than knowing nothing: the trajectory error on these samples beats "the mean step, straight ahead".
     err = ((p.positions - torch.from_numpy(frames["positions"])) ** 2).mean()
     mean_dp = model.dp_mean.expand(n, H, 3)
-    from planner.geometry import integrate_deltas_torch
+    from cropnav.planner.geometry import integrate_deltas_torch
 
     naive, _ = integrate_deltas_torch(mean_dp, torch.zeros(n, H, 3))
     assert err < ((naive - torch.from_numpy(frames["positions"])) ** 2).mean()

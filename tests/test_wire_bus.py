@@ -7,8 +7,9 @@ import time
 
 import numpy as np
 import pytest
+from wire_helpers import camera, frame, free_endpoint, imu, wait_for
 
-from robot_agent.wire import (
+from cropnav.robot_agent.wire import (
     SERVICES,
     TOPICS,
     Bus,
@@ -19,8 +20,6 @@ from robot_agent.wire import (
     reading_messages,
     set_mode_request,
 )
-
-from wire_helpers import camera, frame, free_endpoint, imu, wait_for
 
 
 @pytest.fixture
@@ -102,7 +101,9 @@ def test_request_reply_ok_error_and_malformed(pair):
 
 def test_request_without_server_times_out_with_a_clear_error(pair):
     _, client = pair
-    r = client.request(SERVICES.ESTOP, __import__("robot_agent.wire", fromlist=["x"]).empty_request(), timeout=0.3)
+    r = client.request(
+        SERVICES.ESTOP, __import__("cropnav.robot_agent.wire", fromlist=["x"]).empty_request(), timeout=0.3
+    )
     assert not r.ok and "no reply" in r.message
 
 
@@ -119,7 +120,7 @@ def test_across_two_processes():
     child = textwrap.dedent(
         f"""
         import sys, time
-        sys.path.insert(0, {str(__import__('pathlib').Path(__file__).parent)!r})
+        sys.path.insert(0, {str(__import__("pathlib").Path(__file__).parent)!r})
         from robot_agent.wire import Bus, TOPICS, SERVICES, Reply, imu_message
         from wire_helpers import imu
         with Bus(listen=[{endpoint!r}]) as bus:

@@ -6,10 +6,9 @@ import subprocess
 import time
 
 import pytest
-
-from robot_agent.wire import DEFAULT_ENDPOINT, Bus, config_dict, zenoh_config
-
 from wire_helpers import free_endpoint
+
+from cropnav.robot_agent.wire import DEFAULT_ENDPOINT, Bus, config_dict, zenoh_config
 
 
 def test_default_endpoint_is_loopback():
@@ -18,7 +17,12 @@ def test_default_endpoint_is_loopback():
 
 @pytest.mark.parametrize(
     "kw",
-    [{}, {"listen": [DEFAULT_ENDPOINT]}, {"connect": [DEFAULT_ENDPOINT]}, {"listen": ["tcp/127.0.0.1:0"], "connect": [DEFAULT_ENDPOINT]}],
+    [
+        {},
+        {"listen": [DEFAULT_ENDPOINT]},
+        {"connect": [DEFAULT_ENDPOINT]},
+        {"listen": ["tcp/127.0.0.1:0"], "connect": [DEFAULT_ENDPOINT]},
+    ],
 )
 def test_config_disables_scouting_and_names_only_given_endpoints(kw):
     d = config_dict(**kw)

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from planner.geometry import CameraModel
-from robot_agent.driver import CameraFrame, ImuSample, VioPose
+from cropnav.planner.geometry import CameraModel
+from cropnav.robot_agent.driver import CameraFrame, ImuSample, VioPose
 
 
 def free_endpoint() -> str:
@@ -46,7 +46,9 @@ def frame(t: float = 1.5, seed: int = 0) -> CameraFrame:
 
 
 def imu(t: float = 1.51) -> ImuSample:
-    return ImuSample(stamp=t, linear_acceleration=np.array([0.1, -0.2, 9.81]), angular_velocity=np.array([0.01, 0.02, -0.3]))
+    return ImuSample(
+        stamp=t, linear_acceleration=np.array([0.1, -0.2, 9.81]), angular_velocity=np.array([0.01, 0.02, -0.3])
+    )
 
 
 def vio(t: float = 1.52) -> VioPose:

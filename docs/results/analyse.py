@@ -30,12 +30,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from planner.data import ShardDataset  # noqa: E402
-from planner.evaluate import DISPLAY, predict, run_split, split_metrics  # noqa: E402
-from planner.geometry import scale_camera  # noqa: E402
-from planner.models import load_model  # noqa: E402
+from cropnav.planner.data import ShardDataset  # noqa: E402
+from cropnav.planner.evaluate import DISPLAY, predict, run_split, split_metrics  # noqa: E402
+from cropnav.planner.geometry import scale_camera  # noqa: E402
+from cropnav.planner.models import load_model  # noqa: E402
 
-COLORS = {"crop_lstm": "tab:red", "badgr_modified": "tab:blue", "badgr_original": "tab:cyan", "crop_image": "tab:orange"}
+COLORS = {
+    "crop_lstm": "tab:red",
+    "badgr_modified": "tab:blue",
+    "badgr_original": "tab:cyan",
+    "crop_image": "tab:orange",
+}
 BANDS = [(0.0, 0.5, "calm < 0.5"), (0.5, 3.0, "0.5-3"), (3.0, np.inf, "bumpy > 3")]
 
 
@@ -62,8 +67,13 @@ def where_in_image(cam, P: np.ndarray) -> dict[str, np.ndarray]:
     u, v = uv[..., 0], uv[..., 1]
     inside = front & (u >= -0.5) & (u <= cam.width - 0.5) & (v >= -0.5) & (v <= cam.height - 0.5)
     below = front & ~inside & (v > cam.height - 0.5)
-    return {"inside": inside.mean(0), "below": below.mean(0), "other": 1 - inside.mean(0) - below.mean(0),
-            "uv": uv, "front": front}
+    return {
+        "inside": inside.mean(0),
+        "below": below.mean(0),
+        "other": 1 - inside.mean(0) - below.mean(0),
+        "uv": uv,
+        "front": front,
+    }
 
 
 def main(argv=None) -> int:
@@ -106,12 +116,19 @@ def main(argv=None) -> int:
                 "blank_image_metrics": blank,
                 "bump_mse_by_step": np.mean((pr["bump"] - pr["true_bump"]) ** 2, axis=0).tolist(),
                 "bump_mse_by_band": {
-                    lab: float(np.mean(((pr["bump"] - pr["true_bump"]) ** 2)[(pr["true_bump"] >= lo) & (pr["true_bump"] < hi)]))
-                    for lo, hi, lab in BANDS if ((pr["true_bump"] >= lo) & (pr["true_bump"] < hi)).any()
+                    lab: float(
+                        np.mean(((pr["bump"] - pr["true_bump"]) ** 2)[(pr["true_bump"] >= lo) & (pr["true_bump"] < hi)])
+                    )
+                    for lo, hi, lab in BANDS
+                    if ((pr["true_bump"] >= lo) & (pr["true_bump"] < hi)).any()
                 },
                 "pos_mse_by_step": np.mean((pr["dp"] - pr["true_dp"]) ** 2, axis=(0, 2)).tolist(),
             }
-            print(f"{name} {s}: {met} | blank image: bump {blank['bump']:.3g} pos {blank['pos']:.3g}", file=sys.stderr, flush=True)
+            print(
+                f"{name} {s}: {met} | blank image: bump {blank['bump']:.3g} pos {blank['pos']:.3g}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     any_pr = next(iter(preds.values()))
     bump_mean = float(data.normalization.bump_mean)
@@ -122,7 +139,9 @@ def main(argv=None) -> int:
             "constant_predictor_bump_mse": float(np.mean((tb - bump_mean) ** 2)),
             "constant_predictor_bump_mse_by_step": np.mean((tb - bump_mean) ** 2, axis=0).tolist(),
             "bump_fraction_by_band": {lab: float(((tb >= lo) & (tb < hi)).mean()) for lo, hi, lab in BANDS},
-            "dp_mse_of_mean_predictor": float(np.mean((any_pr[s]["true_dp"] - np.asarray(data.normalization.dp_mean)) ** 2)),
+            "dp_mse_of_mean_predictor": float(
+                np.mean((any_pr[s]["true_dp"] - np.asarray(data.normalization.dp_mean)) ** 2)
+            ),
         }
         w = where_in_image(cam, any_pr[s]["true_positions"])
         res[f"{s}_label"]["true_position_in_image_by_step"] = {k: w[k].tolist() for k in ("inside", "below", "other")}
@@ -132,10 +151,13 @@ def main(argv=None) -> int:
         m = models["crop_lstm"][0]
         for s in sets:
             pr = preds["crop_lstm"][s]
-            true_prev = np.concatenate([np.zeros_like(pr["true_positions"][:, :1]), pr["true_positions"][:, :-1]], axis=1)
+            true_prev = np.concatenate(
+                [np.zeros_like(pr["true_positions"][:, :1]), pr["true_positions"][:, :-1]], axis=1
+            )
             with torch.no_grad():
-                fmap = m.encode(torch.zeros(1, 4, m.config.image_height, m.config.image_width),
-                                torch.zeros(1, m.config.state_dim))["fmap"]
+                fmap = m.encode(
+                    torch.zeros(1, 4, m.config.image_height, m.config.image_width), torch.zeros(1, m.config.state_dim)
+                )["fmap"]
                 n, H = true_prev.shape[:2]
                 eye = torch.eye(3).expand(n * H, 3, 3)
                 _, uv_t = m.crop({"fmap": fmap}, torch.from_numpy(true_prev.reshape(-1, 3)).float(), eye)
@@ -149,12 +171,16 @@ def main(argv=None) -> int:
             res["models"]["crop_lstm"][s]["crop_uv_std_by_step"] = pr["crop_uv"].std(0).tolist()
             base = pr["crop_uv"][:, :1]  # the first crop: bottom centre, the robot's own origin
             res["models"]["crop_lstm"][s]["crop_moved_half_cell_fraction_by_step"] = (
-                np.linalg.norm(pr["crop_uv"] - base, axis=-1) / px_per_cell >= 0.5).mean(0).tolist()
+                (np.linalg.norm(pr["crop_uv"] - base, axis=-1) / px_per_cell >= 0.5).mean(0).tolist()
+            )
             res["models"]["crop_lstm"][s]["feature_map_cells"] = [int(fm_w), int(fm_h)]
             res["models"]["crop_lstm"][s]["true_crop_uv_mean_by_step"] = uv_t.mean(0).tolist()
         # How many distinct crop positions the feature map allows at all
-        res["crop_positions_possible"] = "feature map %dx%d cells, window %.0f cells: centres on a %dx%d grid of cell positions" % (
-            fm_w, fm_h, m.config.crop_cells, fm_w - int(m.config.crop_cells) + 1, fm_h - int(m.config.crop_cells) + 1)
+        side = int(m.config.crop_cells)
+        res["crop_positions_possible"] = (
+            f"feature map {fm_w:d}x{fm_h:d} cells, window {m.config.crop_cells:.0f} cells: "
+            f"centres on a {fm_w - side + 1:d}x{fm_h - side + 1:d} grid of cell positions"
+        )
 
     # Paired block bootstrap over validation blocks (30 consecutive samples, as the split draws them):
     # Crop-LSTM minus each other model, per metric. Sampling noise only; seed-to-seed noise is not in it.
@@ -191,8 +217,12 @@ def main(argv=None) -> int:
                     boots = np.array([(w * d).sum() / w.sum() for w in draws])
                     lo, hi = np.percentile(boots, [2.5, 97.5])
                     res["bootstrap"].setdefault(s, {}).setdefault(other, {})[k] = {
-                        "diff": float(d.mean()), "rel": float(d.mean() / ref), "ci95": [float(lo), float(hi)],
-                        "rel_ci95": [float(lo / ref), float(hi / ref)], "blocks": int(nb)}
+                        "diff": float(d.mean()),
+                        "rel": float(d.mean() / ref),
+                        "ci95": [float(lo), float(hi)],
+                        "rel_ci95": [float(lo / ref), float(hi / ref)],
+                        "blocks": int(nb),
+                    }
     (out / "analysis.json").write_text(json.dumps(res, indent=1))
     fig_preds = {k: v for k, v in preds.items() if k in args.fig_models} or preds
     plot_fig7(data, sets, fig_preds, cam, out / "fig7_trajectories.png")
@@ -232,7 +262,7 @@ def plot_fig7(data, sets, preds, cam, path):
         ax.set_ylim(cam.height + 25, -0.5)  # room below the image: points under its bottom edge
         ax.axhline(cam.height - 0.5, color="k", lw=0.8)
 
-        def draw(P, color, label, marker="o", ls="-"):
+        def draw(P, color, label, marker="o", ls="-", ax=ax):
             uv, front = cam.project_base(P)
             uv = uv[front]
             ax.plot(uv[:, 0], uv[:, 1], ls, color=color, marker=marker, ms=3, lw=1.6, label=label)
@@ -252,8 +282,11 @@ def plot_fig7(data, sets, preds, cam, path):
         ax.set_xticks([])
         ax.set_yticks([])
     axes.flat[0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("3 s trajectories (base_link, 0.3 s steps) projected into the 112x64 model input; "
-                 "the strip under the black line is outside the image", fontsize=10)
+    fig.suptitle(
+        "3 s trajectories (base_link, 0.3 s steps) projected into the 112x64 model input; "
+        "the strip under the black line is outside the image",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -6,6 +6,7 @@ The image-domain model runs one MobileNetV3 on the whole 112x64 image (global en
 32x32 crop; in training mode BatchNorm normalises each call with its own batch statistics, in eval mode
 with one running average over both kinds of input. Evaluates a validation subset both ways.
 """
+
 import argparse
 import json
 import sys
@@ -15,10 +16,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from planner.data import ShardDataset  # noqa: E402
-from planner.evaluate import run_split  # noqa: E402
-from planner.models import load_model  # noqa: E402
-from planner.train import evaluate  # noqa: E402
+from cropnav.planner.data import ShardDataset  # noqa: E402
+from cropnav.planner.evaluate import run_split  # noqa: E402
+from cropnav.planner.models import load_model  # noqa: E402
+from cropnav.planner.train import evaluate  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--data", required=True)
@@ -39,7 +40,8 @@ for mod in m.modules():
         mod.momentum = 0.0
 with torch.no_grad():
     sums, n = {k: 0.0 for k in ("loss", "pos", "ori", "bump")}, 0
-    from planner.train import eq1_loss
+    from cropnav.planner.train import eq1_loss
+
     for b in torch.utils.data.DataLoader(ds, batch_size=64):
         pr = m(b["image"], b["state"], b["actions"])
         loss, mse = eq1_loss(pr, b, model=m, alpha=(1, 1, 1))

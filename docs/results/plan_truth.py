@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.geometry import quat_to_matrix
-from planner.labels import window_variance
-from robot_agent.wire import TOPICS, LogReader, plan_view, stamp_seconds
+from cropnav.planner.geometry import quat_to_matrix
+from cropnav.planner.labels import window_variance
+from cropnav.robot_agent.wire import TOPICS, LogReader, plan_view, stamp_seconds
 
 BUMP_WINDOW = 1.0  # s of IMU per bumpiness value (planner.labels')
 
@@ -32,8 +32,12 @@ BUMP_WINDOW = 1.0  # s of IMU per bumpiness value (planner.labels')
 def _streams(reader: LogReader):
     """Odometry (log time, header stamp, position, quaternion), IMU (stamp, z) and the plans, in one pass."""
     topics = reader.topics
-    want = {name: next((t for t, typ in topics.items() if t.strip("/").endswith(topic.name) and typ == topic.typename), None)
-            for name, topic in (("odom", TOPICS.ODOM), ("imu", TOPICS.IMU), ("plan", TOPICS.PLAN))}
+    want = {
+        name: next(
+            (t for t, typ in topics.items() if t.strip("/").endswith(topic.name) and typ == topic.typename), None
+        )
+        for name, topic in (("odom", TOPICS.ODOM), ("imu", TOPICS.IMU), ("plan", TOPICS.PLAN))
+    }
     odom, imu, plans = [], [], []
     for m in reader.messages(topics=[t for t in want.values() if t]):
         msg = m.decode()

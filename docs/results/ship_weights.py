@@ -16,11 +16,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from planner.evaluate import DISPLAY, METRIC_TITLES  # noqa: E402
-from planner.models import load_model  # noqa: E402
+from cropnav.planner.evaluate import DISPLAY, METRIC_TITLES  # noqa: E402
+from cropnav.planner.models import load_model  # noqa: E402
 
-COLLECT = ("cropnav collect --episodes 240 --seconds 60 --episodes-per-world 4 --world-seed 0 --jobs 2 "
-           "--out data/train")
+COLLECT = "cropnav collect --episodes 240 --seconds 60 --episodes-per-world 4 --world-seed 0 --jobs 2 --out data/train"
 BUILD = "cropnav dataset build data/train -o data/ds112"
 
 
@@ -49,34 +48,41 @@ def main(argv=None) -> int:
     rec = next(r for r in table["records"] if Path(r["file"]).resolve() == (run / "model.pt").resolve())
     meta = __import__("torch").load(pt, weights_only=True)["metadata"]
     n_params = sum(x.numel() for x in model.parameters())
-    rows = ["| split | samples | " + " | ".join(METRIC_TITLES[k] for k in ("pos", "ori", "bump", "traj", "fde")) + " |",
-            "|---|---:|" + "---:|" * 5]
+    rows = [
+        "| split | samples | " + " | ".join(METRIC_TITLES[k] for k in ("pos", "ori", "bump", "traj", "fde")) + " |",
+        "|---|---:|" + "---:|" * 5,
+    ]
     for s in ("train", "val", "test"):
         m = rec["metrics"][s]
         n = f"{m['n']}" + (f" of {m['of']}" if m["n"] != m["of"] else "")
         rows.append(f"| {s} | {n} | " + " | ".join(f"{m[k]:.4g}" for k in ("pos", "ori", "bump", "traj", "fde")) + " |")
-    curve = ["| epoch | samples | train loss | val loss | val pos | val ori | val bump | seconds |", "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    curve = [
+        "| epoch | samples | train loss | val loss | val pos | val ori | val bump | seconds |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for h in hist:
-        curve.append(f"| {h['epoch']} | {h.get('samples', '')} | {float(h['train_loss']):.4f} | {float(h['val_loss']):.4f} | "
-                     f"{float(h['val_pos']):.3e} | {float(h['val_ori']):.3e} | {float(h['val_bump']):.3f} | "
-                     f"{float(h['epoch_seconds']):.0f} |")
+        curve.append(
+            f"| {h['epoch']} | {h.get('samples', '')} | {float(h['train_loss']):.4f} | {float(h['val_loss']):.4f} | "
+            f"{float(h['val_pos']):.3e} | {float(h['val_ori']):.3e} | {float(h['val_bump']):.3f} | "
+            f"{float(h['epoch_seconds']):.0f} |"
+        )
     c = model.config.to_dict()
     text = f"""# {DISPLAY[args.name]} (`{pt.name}`)
 
 A {DISPLAY[args.name]} dynamics model (paper Table 1) trained on the simulated course, for
 `planner.models.load_model("{pt}")`. {n_params / 1e6:.2f} M parameters, float32,
-{pt.stat().st_size / 1e6:.1f} MB. Input: RGB-D at {c['image_width']}x{c['image_height']} (the 336x188 camera /3),
-state s_t (base_link twist, roll, pitch), H = {c['horizon']} steps of {c['dt']} s of (speed, steering). Output:
+{pt.stat().st_size / 1e6:.1f} MB. Input: RGB-D at {c["image_width"]}x{c["image_height"]} (the 336x188 camera /3),
+state s_t (base_link twist, roll, pitch), H = {c["horizon"]} steps of {c["dt"]} s of (speed, steering). Output:
 per-step dP, dR, bumpiness and the integrated poses (SI). Written {datetime.date.today().isoformat()}.
 
 ## Data
 
 - Episodes: `{COLLECT}` (simulator, random commands; 240 episodes, 4687 s; 60 worlds, 4 episodes each).
-- Data set: `{args.build}` (112x64, H = 10, dt = 0.3 s; {split['train'] + split['val'] + split['test']} samples).
-- Split (`planner.data.split_indices`, seed {split.get('seed', 0)}): test = episode(s) {split['test_episodes']}
-  ({split['test']} samples; world 59, which episodes 236-238 of the training data also drive), the rest in blocks
-  of 30 samples 8:2 train/val: {split['train']} train, {split['val']} val. Trained on
-  {split.get('used_train', split['train'])} train samples, validated each epoch on {split.get('used_val', split['val'])}.
+- Data set: `{args.build}` (112x64, H = 10, dt = 0.3 s; {split["train"] + split["val"] + split["test"]} samples).
+- Split (`planner.data.split_indices`, seed {split.get("seed", 0)}): test = episode(s) {split["test_episodes"]}
+  ({split["test"]} samples; world 59, which episodes 236-238 of the training data also drive), the rest in blocks
+  of 30 samples 8:2 train/val: {split["train"]} train, {split["val"]} val. Trained on
+  {split.get("used_train", split["train"])} train samples, validated each epoch on {split.get("used_val", split["val"])}.
 
 ## Training
 
@@ -84,10 +90,10 @@ per-step dP, dR, bumpiness and the integrated poses (SI). Written {datetime.date
 {args.train_cmd}
 ```
 
-Wall time {args.wall} (CPU; {cfg.get('batch_size')} samples per step, AdamW lr {cfg.get('lr')}, weight decay
-{cfg.get('weight_decay')}, Eq. 1 with alpha = {cfg.get('alpha')} on variance-normalised errors, grad clip
-{cfg.get('grad_clip')}). These weights are the best epoch on validation: epoch {meta.get('epoch')}
-(val loss {float(meta.get('val_loss', float('nan'))):.4f}).
+Wall time {args.wall} (CPU; {cfg.get("batch_size")} samples per step, AdamW lr {cfg.get("lr")}, weight decay
+{cfg.get("weight_decay")}, Eq. 1 with alpha = {cfg.get("alpha")} on variance-normalised errors, grad clip
+{cfg.get("grad_clip")}). These weights are the best epoch on validation: epoch {meta.get("epoch")}
+(val loss {float(meta.get("val_loss", float("nan"))):.4f}).
 
 {chr(10).join(curve)}
 

@@ -19,11 +19,11 @@ from collections.abc import Mapping
 
 import torch
 
-from planner.data import Normalization
-from planner.geometry import CameraModel, camera_from_dict, camera_to_dict
-from planner.models.badgr import BadgrModified, BadgrModifiedConfig, BadgrOriginal, BadgrOriginalConfig
-from planner.models.common import DynamicsModel, ModelConfig, Prediction
-from planner.models.crop import CropImage, CropImageConfig, CropLSTM, CropLSTMConfig
+from ..data import Normalization
+from ..geometry import CameraModel, camera_from_dict, camera_to_dict
+from .badgr import BadgrModified, BadgrModifiedConfig, BadgrOriginal, BadgrOriginalConfig
+from .common import DynamicsModel, ModelConfig, Prediction
+from .crop import CropImage, CropImageConfig, CropLSTM, CropLSTMConfig
 
 __all__ = [
     "MODELS",

@@ -15,9 +15,9 @@ import dataclasses
 import torch
 from torch import nn
 
-from planner.geometry import integrate_deltas_torch
-from planner.models import fast
-from planner.models.common import DynamicsModel, GlobalEncoder, InitialState, ModelConfig, Prediction, mlp
+from ..geometry import integrate_deltas_torch
+from . import fast
+from .common import DynamicsModel, GlobalEncoder, InitialState, ModelConfig, Prediction, mlp
 
 __all__ = ["BadgrOriginalConfig", "BadgrModifiedConfig", "BadgrOriginal", "BadgrModified"]
 

@@ -21,8 +21,8 @@ import torch
 from torch import nn
 from torchvision.models import mobilenet_v3_small
 
-from planner.data import Normalization, resize_rgbd, rgbd_to_tensor
-from planner.geometry import CameraModel, clamp_pixels_torch, matrix_to_rpy_torch, project_base_torch, scale_camera
+from ..data import Normalization, resize_rgbd, rgbd_to_tensor
+from ..geometry import CameraModel, clamp_pixels_torch, matrix_to_rpy_torch, project_base_torch, scale_camera
 
 __all__ = ["ModelConfig", "Prediction", "DynamicsModel", "make_backbone", "BACKBONE_CHANNELS"]
 
@@ -146,15 +146,22 @@ class DynamicsModel(nn.Module):
         self.register_buffer("T_camera_base", torch.tensor(cam.T_camera_base, dtype=torch.float32))
         n = self.normalization
         for key, val in (
-            ("state_mean", n.state_mean), ("state_std", n.state_std),
-            ("action_mean", n.action_mean), ("action_std", n.action_std),
-            ("dp_mean", n.dp_mean), ("dp_std", n.dp_std),
-            ("dr_mean", n.dr_mean), ("dr_std", n.dr_std),
-            ("bump_mean", [n.bump_mean]), ("bump_std", [n.bump_std]),
+            ("state_mean", n.state_mean),
+            ("state_std", n.state_std),
+            ("action_mean", n.action_mean),
+            ("action_std", n.action_std),
+            ("dp_mean", n.dp_mean),
+            ("dp_std", n.dp_std),
+            ("dr_mean", n.dr_mean),
+            ("dr_std", n.dr_std),
+            ("bump_mean", [n.bump_mean]),
+            ("bump_std", [n.bump_std]),
         ):
             self.register_buffer(key, torch.tensor(val, dtype=torch.float32))
         if len(n.state_mean) != config.state_dim:
-            raise ValueError(f"normalisation has {len(n.state_mean)} state entries, config.state_dim={config.state_dim}")
+            raise ValueError(
+                f"normalisation has {len(n.state_mean)} state entries, config.state_dim={config.state_dim}"
+            )
 
     # --- normalisation ---------------------------------------------------
     def norm_state(self, state: torch.Tensor) -> torch.Tensor:

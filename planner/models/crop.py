@@ -26,9 +26,9 @@ import torch
 from torch import nn
 from torchvision.ops import roi_align
 
-from planner.geometry import integrate_step_torch, pixels_to_feature_cells
-from planner.models import fast
-from planner.models.common import (
+from ..geometry import integrate_step_torch, pixels_to_feature_cells
+from . import fast
+from .common import (
     BACKBONE_CHANNELS,
     DynamicsModel,
     GlobalEncoder,
@@ -137,7 +137,9 @@ class _CropModel(DynamicsModel):
             for k, v in zip(out, (dP, dR, B, P, R, uv)):
                 out[k].append(v)
         st = {k: torch.stack(v, dim=1) for k, v in out.items()}
-        return Prediction(dp=st["dp"], dr=st["dr"], bump=st["bump"], positions=st["P"], rotations=st["R"], crop_uv=st["uv"])
+        return Prediction(
+            dp=st["dp"], dr=st["dr"], bump=st["bump"], positions=st["P"], rotations=st["R"], crop_uv=st["uv"]
+        )
 
 
 class CropLSTM(_CropModel):
@@ -176,9 +178,9 @@ class CropLSTM(_CropModel):
             uv = torch.stack([(cu + 0.5) * w / wf - 0.5, (cv + 0.5) * h / hf - 0.5], dim=-1)
         # roi_align(aligned=True) uses corner coordinates: cell i spans [i, i + 1).
         ctr = cell + 0.5
-        boxes = torch.cat(
-            [self.batch_index(b, P.shape[0], P.device)[:, None], ctr - half, ctr + half], dim=-1
-        ).to(fmap.dtype)
+        boxes = torch.cat([self.batch_index(b, P.shape[0], P.device)[:, None], ctr - half, ctr + half], dim=-1).to(
+            fmap.dtype
+        )
         feats = roi_align(
             fmap, boxes, output_size=c.crop_samples, spatial_scale=1.0, sampling_ratio=c.sampling_ratio, aligned=True
         )  # line 4: select the features c

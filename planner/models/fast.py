@@ -47,18 +47,28 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-from typing import Any, cast
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any, cast
 
 import torch
 from torch import nn
 
-from planner.geometry import integrate_deltas_torch, integrate_step_torch, pixels_to_feature_cells
-from planner.models.common import Prediction
-from planner.planning import torch_threads
+from ..geometry import integrate_deltas_torch, integrate_step_torch
+from ..planning import torch_threads
+from .common import Prediction
 
-__all__ = ["LSTMCells", "FeatureCrop", "lstm_weights", "crop_table", "crop_axis_offsets", "crop_axis_weights",
-           "crop_lstm_rollout", "badgr_rollout", "fast_rollout_supported", "split_rollout"]
+__all__ = [
+    "LSTMCells",
+    "FeatureCrop",
+    "lstm_weights",
+    "crop_table",
+    "crop_axis_offsets",
+    "crop_axis_weights",
+    "crop_lstm_rollout",
+    "badgr_rollout",
+    "fast_rollout_supported",
+    "split_rollout",
+]
 
 
 # --- LSTM cells -----------------------------------------------------------------
@@ -67,7 +77,7 @@ __all__ = ["LSTMCells", "FeatureCrop", "lstm_weights", "crop_table", "crop_axis_
 def _gate_scale(hidden: int, like: torch.Tensor) -> torch.Tensor:
     """(4 hidden, 1) row scale: 1 for the sigmoid gates i, f, o; -2 for g (tanh(x) = 1 - 2 sigmoid(-2x))."""
     s = like.new_ones(4 * hidden, 1)
-    s[2 * hidden:3 * hidden] = -2.0
+    s[2 * hidden : 3 * hidden] = -2.0
     return s
 
 
@@ -77,8 +87,9 @@ def lstm_weights(cell: nn.LSTMCell | nn.LSTM) -> tuple[torch.Tensor, torch.Tenso
         if cell.num_layers != 1 or cell.bidirectional or cell.proj_size or not cell.bias:
             raise ValueError("fast rollout expects a one-layer, one-way LSTM with biases")
         # nn.LSTM's per-layer parameters are looked up by name: typed Tensor | Module
-        w_ih, w_hh, b_ih, b_hh = (cast(torch.Tensor, getattr(cell, f"{k}_l0"))
-                                  for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+        w_ih, w_hh, b_ih, b_hh = (
+            cast(torch.Tensor, getattr(cell, f"{k}_l0")) for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+        )
         return w_ih, w_hh, b_ih + b_hh
     if not cell.bias:
         raise ValueError("fast rollout expects LSTM cells with biases")
@@ -120,16 +131,16 @@ class LSTMCells:
 
     def inputs(self, step: int) -> torch.Tensor:
         """(n_in, K): step ``step``'s input rows."""
-        return self.x[step, self.hidden:self.hidden + self.n_in]
+        return self.x[step, self.hidden : self.hidden + self.n_in]
 
     def outputs(self, cell: int) -> torch.Tensor:
         """(H, hidden, K): the cell's output after each step."""
         lo = 0 if cell == 0 else self.hidden + self.n_in + 1
-        return self.x[1:, lo:lo + self.hidden]
+        return self.x[1:, lo : lo + self.hidden]
 
     def _blocks(self, step: int) -> list[torch.Tensor]:
         x, h, k = self.x[step], self.hidden, self.n_in
-        return [x[0:h + k + 1]] + ([x[h:]] if self.m == 2 else [])
+        return [x[0 : h + k + 1]] + ([x[h:]] if self.m == 2 else [])
 
     def _h_out(self, step: int) -> torch.Tensor:
         x, h, k = self.x[step + 1], self.hidden, self.n_in
@@ -138,7 +149,7 @@ class LSTMCells:
     def _update(self, step: int, c: torch.Tensor) -> torch.Tensor:
         """Sigmoid'ed gates and c (m, h, n or 1) -> new c; the new h is written into ``x[step + 1]``."""
         s, n = self.gates, self.hidden
-        i, f, g, o = s[:, :n], s[:, n:2 * n], s[:, 2 * n:3 * n], s[:, 3 * n:]
+        i, f, g, o = s[:, :n], s[:, n : 2 * n], s[:, 2 * n : 3 * n], s[:, 3 * n :]
         c_new = torch.addcmul(torch.addcmul(i, i, g, value=-2.0), f, c)  # f c + i tanh(g)
         t = torch.mul(c_new, -2.0).sigmoid_()
         torch.addcmul(o, o, t, value=-2.0, out=self._h_out(step))  # o tanh(c)
@@ -160,7 +171,7 @@ class LSTMCells:
         for idx, (w, g) in enumerate(zip(self.weights, self.gates)):
             own = slice(h, h + n_own) if idx == 0 else slice(0, n_own)
             rest = [h0[idx], shared, one] if idx == 0 else [shared, one, h0[idx]]
-            w_rest = torch.cat([w[:, :h], w[:, h + n_own:]], dim=1) if idx == 0 else w[:, n_own:]
+            w_rest = torch.cat([w[:, :h], w[:, h + n_own :]], dim=1) if idx == 0 else w[:, n_own:]
             row = w_rest @ torch.cat(rest)
             torch.addmm(row[:, None], w[:, own], own_rows, out=g)
         self.gates.sigmoid_()
@@ -215,8 +226,9 @@ def crop_axis_offsets(config) -> torch.Tensor:
     return -config.crop_cells / 2 + pb * b + (i + 0.5) * (b / sr)
 
 
-def crop_axis_weights(centres: torch.Tensor, offsets: torch.Tensor, index: torch.Tensor, sizes: torch.Tensor, *,
-                      check: bool = True) -> torch.Tensor:
+def crop_axis_weights(
+    centres: torch.Tensor, offsets: torch.Tensor, index: torch.Tensor, sizes: torch.Tensor, *, check: bool = True
+) -> torch.Tensor:
     """roi_align's bilinear weights along an axis, summed per bin: (R, N) centres -> (S, R, N).
 
     Row r of ``centres`` is the crop centre (in cells, centres at integers)
@@ -283,9 +295,10 @@ class FeatureCrop:
             cell = torch.clamp(cell, min=self.lo, max=self.hi)
             uv = (cell + 0.5) / self.scale - 0.5
         n = P.shape[0]
-        w = crop_axis_weights(cell.t().index_select(0, self.rows), self.offsets, self.index, self.sizes,
-                              check=self.check)
-        wy, wx = w[:, :self.hf], w[:, self.hf:]  # (S, hf, N), (S, wf, N)
+        w = crop_axis_weights(
+            cell.t().index_select(0, self.rows), self.offsets, self.index, self.sizes, check=self.check
+        )
+        wy, wx = w[:, : self.hf], w[:, self.hf :]  # (S, hf, N), (S, wf, N)
         mix = (wy[:, None, :, None, :] * wx[None, :, None, :, :]).reshape(-1, n)  # (S S hf wf, N)
         torch.addmm(self.bias, self.table, mix, out=out).clamp_min_(0.0)
         return uv
@@ -297,8 +310,13 @@ class FeatureCrop:
 def fast_rollout_supported(encoding: dict, actions: torch.Tensor) -> bool:
     """The fast path covers one encoded image broadcast to every sequence, without gradients."""
     grad = torch.is_grad_enabled() and (actions.requires_grad or any(v.requires_grad for v in encoding.values()))
-    return (not grad and all(v.shape[0] == 1 for v in encoding.values())
-            and actions.dim() == 3 and actions.shape[0] >= 1 and actions.shape[1] >= 1)
+    return (
+        not grad
+        and all(v.shape[0] == 1 for v in encoding.values())
+        and actions.dim() == 3
+        and actions.shape[0] >= 1
+        and actions.shape[1] >= 1
+    )
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}  # by worker count, made on first use, kept
@@ -336,9 +354,10 @@ def split_rollout(fn, model, encoding: dict, actions: torch.Tensor, threads: int
         futures = [pool.submit(_in_one_thread, fn, model, encoding, a) for a in chunks[1:]]
         first = fn(model, encoding, chunks[0])
         preds = [first] + [f.result() for f in futures]
-    joined: dict[str, Any] = {f.name: (None if getattr(first, f.name) is None
-                                       else torch.cat([getattr(p, f.name) for p in preds]))
-                              for f in dataclasses.fields(Prediction)}
+    joined: dict[str, Any] = {
+        f.name: (None if getattr(first, f.name) is None else torch.cat([getattr(p, f.name) for p in preds]))
+        for f in dataclasses.fields(Prediction)
+    }
     return Prediction(**joined)
 
 
@@ -360,9 +379,9 @@ def crop_lstm_rollout(model, encoding: dict, actions: torch.Tensor) -> Predictio
     parts = []
     for cell in (model.cell_pos, model.cell_bump):
         w_ih, w_hh, b = lstm_weights(cell)
-        parts.append((w_ih[:, :ea + ec], w_hh, b + w_ih[:, ea + ec:] @ s))
+        parts.append((w_ih[:, : ea + ec], w_hh, b + w_ih[:, ea + ec :] @ s))
     cells = LSTMCells(parts, n, H)
-    cells.x[:H, c.hidden:c.hidden + ea] = _action_embedding(model, actions)  # a_{t+h}, all steps
+    cells.x[:H, c.hidden : c.hidden + ea] = _action_embedding(model, actions)  # a_{t+h}, all steps
     w1, b1, w2, b2 = _pose_heads(model)
     h0 = torch.stack([encoding["h_pos"][0], encoding["h_bump"][0]])
     c0 = torch.stack([encoding["c_pos"][0], encoding["c_bump"][0]])
@@ -390,8 +409,14 @@ def crop_lstm_rollout(model, encoding: dict, actions: torch.Tensor) -> Predictio
         for lst, v in zip((dps, drs, Ps, Rs, uvs), (dP, dR, P, R, uv)):
             lst.append(v)
     dp, dr, positions, rotations = _stack_poses(dps, drs, Ps, Rs)
-    return Prediction(dp=dp, dr=dr, bump=_bump_head(model, cells.outputs(1)), positions=positions,
-                      rotations=rotations, crop_uv=torch.stack(uvs, dim=1))
+    return Prediction(
+        dp=dp,
+        dr=dr,
+        bump=_bump_head(model, cells.outputs(1)),
+        positions=positions,
+        rotations=rotations,
+        crop_uv=torch.stack(uvs, dim=1),
+    )
 
 
 @torch.no_grad()
@@ -402,17 +427,18 @@ def badgr_rollout(model, encoding: dict, actions: torch.Tensor) -> Prediction:
     hid, ea = c.hidden, c.action_embed
     names = ("pos", "bump") if model.two_lstms else ("pos",)
     cells = LSTMCells([lstm_weights(getattr(model, f"lstm_{k}")) for k in names], n, H)
-    cells.x[:H, hid:hid + ea] = _action_embedding(model, actions)
+    cells.x[:H, hid : hid + ea] = _action_embedding(model, actions)
     h0 = torch.stack([encoding[f"h_{k}"][0] for k in names])
     c0 = torch.stack([encoding[f"c_{k}"][0] for k in names])
-    c_state: torch.Tensor
-    for h in range(H):
-        c_state = cells.first_step(ea, h0.new_empty(0), h0, c0) if h == 0 else cells.step(h, c_state)
+    c_state = cells.first_step(ea, h0.new_empty(0), h0, c0)
+    for h in range(1, H):
+        c_state = cells.step(h, c_state)
     w1, b1, w2, b2 = _pose_heads(model)
     hp = cells.outputs(0)  # (H, hid, n)
     z = torch.baddbmm(b1, w1.expand(H, -1, -1), hp).clamp_min_(0.0)
     out = torch.baddbmm(b2, w2.expand(H, -1, -1), z).permute(2, 0, 1)  # (n, H, 6)
     dp, dr = out[..., :3], out[..., 3:]
     positions, rotations = integrate_deltas_torch(dp, dr)
-    return Prediction(dp=dp, dr=dr, bump=_bump_head(model, cells.outputs(len(names) - 1)), positions=positions,
-                      rotations=rotations)
+    return Prediction(
+        dp=dp, dr=dr, bump=_bump_head(model, cells.outputs(len(names) - 1)), positions=positions, rotations=rotations
+    )

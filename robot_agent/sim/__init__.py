@@ -11,8 +11,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from robot_agent.sim.car import LIMITS, CarParams  # noqa: E402
-from robot_agent.sim.course import (  # noqa: E402
+from .car import LIMITS, CarParams  # noqa: E402
+from .course import (  # noqa: E402
     TERRAIN_TYPES,
     Appearance,
     Course,
@@ -20,8 +20,8 @@ from robot_agent.sim.course import (  # noqa: E402
     Tree,
     generate_course,
 )
-from robot_agent.sim.driver import GroundTruth, SimDriver, SimState, TerminationParams  # noqa: E402
-from robot_agent.sim.sensors import SensorParams  # noqa: E402
+from .driver import GroundTruth, SimDriver, SimState, TerminationParams  # noqa: E402
+from .sensors import SensorParams  # noqa: E402
 
 __all__ = [
     "LIMITS",

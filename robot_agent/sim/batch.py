@@ -35,16 +35,22 @@ import mujoco
 import mujoco.rollout as mjr
 import numpy as np
 
-from planner.geometry import quats_to_matrices
-from robot_agent.driver import Termination
-from robot_agent.sim import car as carmod
-from robot_agent.sim.driver import _RR, _VISC, CAMERA_EVERY, IMU_EVERY, STEPS_PER_SECOND, SimDriver
+from cropnav.planner.geometry import quats_to_matrices
+
+from ..driver import Termination
+from . import car as carmod
+from .driver import _RR, _VISC, CAMERA_EVERY, IMU_EVERY, STEPS_PER_SECOND, SimDriver
 
 __all__ = ["BatchResult", "BatchRollout", "TERMINATION_CODES", "shape_commands"]
 
 # Termination codes in results (-1: none); the index into this tuple.
-TERMINATION_CODES = (Termination.STUCK, Termination.COLLISION, Termination.FLIPPED, Termination.OFF_MAP,
-                     Termination.OFF_PATH)
+TERMINATION_CODES = (
+    Termination.STUCK,
+    Termination.COLLISION,
+    Termination.FLIPPED,
+    Termination.OFF_MAP,
+    Termination.OFF_PATH,
+)
 _STUCK, _COLLISION, _FLIPPED, _OFF_MAP, _OFF_PATH = range(5)
 
 # The car's footprint in base_link (m): rear bumper to front bumper, outer tyre walls.
@@ -94,8 +100,15 @@ def _ackermann(p: carmod.CarParams, steering: np.ndarray, speed: np.ndarray) -> 
     tan = np.where(straight, 1.0, np.tan(np.where(straight, 0.1, steering)))
     R = L / tan
     angles = np.stack([np.arctan(L / (R - t)), np.arctan(L / (R + t))], axis=1)
-    speeds = np.stack([speed * np.hypot(L, R - t) / np.abs(R), speed * np.hypot(L, R + t) / np.abs(R),
-                       speed * (R - t) / R, speed * (R + t) / R], axis=1)
+    speeds = np.stack(
+        [
+            speed * np.hypot(L, R - t) / np.abs(R),
+            speed * np.hypot(L, R + t) / np.abs(R),
+            speed * (R - t) / R,
+            speed * (R + t) / R,
+        ],
+        axis=1,
+    )
     angles[straight] = 0.0
     speeds[straight] = speed[straight, None]
     return angles, speeds
@@ -159,7 +172,10 @@ class BatchRollout:
         hx, hy = 0.5 * (_FOOT_X[1] - _FOOT_X[0]), _FOOT_Y
         centre = pos[:, :2] + cx * fx
         if len(circles):
-            near = np.abs(circles[None, :, 0] - centre[:, None, 0]) + np.abs(circles[None, :, 1] - centre[:, None, 1]) < 2.0
+            near = (
+                np.abs(circles[None, :, 0] - centre[:, None, 0]) + np.abs(circles[None, :, 1] - centre[:, None, 1])
+                < 2.0
+            )
             if near.any():
                 rel = circles[None, :, :2] - centre[:, None, :]  # (K, N, 2)
                 u = np.einsum("knj,kj->kn", rel, fx)
@@ -221,7 +237,7 @@ class BatchRollout:
         win = int(round(tp.stuck_window * 10))
         hist = np.zeros((K, len(hist0) + T, 3))
         if hist0:
-            hist[:, :len(hist0)] = np.array(hist0)[None]
+            hist[:, : len(hist0)] = np.array(hist0)[None]
         nh = len(hist0)
         off_since = np.full(K, np.nan if drv._off_since is None else float(drv._off_since))
         active = np.arange(K)
@@ -245,10 +261,10 @@ class BatchRollout:
                 if len(active) == 0:
                     break
                 st = state[active]
-                qpos = st[:, 1:1 + nq]
-                qvel = st[:, 1 + nq:1 + nq + nv]
-                pos = qpos[:, qa:qa + 3]
-                R = _quat_to_R(qpos[:, qa + 3:qa + 7])
+                qpos = st[:, 1 : 1 + nq]
+                qvel = st[:, 1 + nq : 1 + nq + nv]
+                pos = qpos[:, qa : qa + 3]
+                R = _quat_to_R(qpos[:, qa + 3 : qa + 7])
                 # terrain resistance at the wheels, from the state at the period's start
                 off = np.broadcast_to(wheel_off, (len(active), 4, 3)).copy()
                 off[:, :, 2] += qpos[:, susp]
@@ -256,9 +272,9 @@ class BatchRollout:
                 j = np.clip(((xp[..., 0] - course.x0) / course.res + 0.5).astype(np.int64), 0, nx - 1)
                 i = np.clip(((xp[..., 1] - course.y0) / course.res + 0.5).astype(np.int64), 0, ny - 1)
                 codes, ground = types[i, j], heights[i, j]
-                om = np.einsum("kij,kj->ki", R, qvel[:, da + 3:da + 6])
+                om = np.einsum("kij,kj->ki", R, qvel[:, da + 3 : da + 6])
                 r = xp - pos[:, None, :]
-                v = qvel[:, da:da + 3]
+                v = qvel[:, da : da + 3]
                 vx = v[:, None, 0] + om[:, None, 1] * r[..., 2] - om[:, None, 2] * r[..., 1]
                 vy = v[:, None, 1] + om[:, None, 2] * r[..., 0] - om[:, None, 0] * r[..., 2]
                 on = (xp[..., 2] - ground) < (p.wheel_radius + 0.04)
@@ -278,24 +294,37 @@ class BatchRollout:
                 steer[active] = s_act
                 out_state = np.empty((len(active), nsub, state.shape[1]))
                 sens = np.empty((len(active), nsub, m.nsensordata))
-                mjr.rollout([m] * len(active), self._datas, np.ascontiguousarray(st), np.ascontiguousarray(ctl),
-                            control_spec=self._cspec, nstep=nsub, state=out_state, sensordata=sens,
-                            persistent_pool=True, skip_checks=True)
+                mjr.rollout(
+                    [m] * len(active),
+                    self._datas,
+                    np.ascontiguousarray(st),
+                    np.ascontiguousarray(ctl),
+                    control_spec=self._cspec,
+                    nstep=nsub,
+                    state=out_state,
+                    sensordata=sens,
+                    persistent_pool=True,
+                    skip_checks=True,
+                )
                 steps += len(active) * nsub
                 n += IMU_EVERY
                 state[active] = out_state[:, -1]
                 col = tick * per_tick + period
                 acc[active, col] = sens[:, :, acc_adr].mean(axis=1)
                 # terminations, as SimDriver._check_termination at this IMU tick
-                qpos = out_state[:, -1, 1:1 + nq]
-                pos = qpos[:, qa:qa + 3]
-                R = _quat_to_R(qpos[:, qa + 3:qa + 7])
+                qpos = out_state[:, -1, 1 : 1 + nq]
+                pos = qpos[:, qa : qa + 3]
+                R = _quat_to_R(qpos[:, qa + 3 : qa + 7])
                 last_pos[active], last_R[active] = pos, R
                 code = np.full(len(active), -1, np.int64)
                 code[self._collides(pos, R)] = _COLLISION
                 code[(code < 0) & (R[:, 2, 2] < cos_flip)] = _FLIPPED
-                inside = ((pos[:, 0] >= xmin + tp.map_margin) & (pos[:, 0] <= xmax - tp.map_margin)
-                          & (pos[:, 1] >= ymin + tp.map_margin) & (pos[:, 1] <= ymax - tp.map_margin))
+                inside = (
+                    (pos[:, 0] >= xmin + tp.map_margin)
+                    & (pos[:, 0] <= xmax - tp.map_margin)
+                    & (pos[:, 1] >= ymin + tp.map_margin)
+                    & (pos[:, 1] <= ymax - tp.map_margin)
+                )
                 code[(code < 0) & (~inside | (pos[:, 2] < zmin - 1.0))] = _OFF_MAP
                 stamp = n / STEPS_PER_SECOND
                 if tp.off_path:
@@ -310,7 +339,7 @@ class BatchRollout:
                     if nh + 1 >= win + 1:
                         h0 = hist[active, nh - win]
                         moved = np.hypot(pos[:, 0] - h0[:, 0], pos[:, 1] - h0[:, 1])
-                        cmin = hist[active, nh - win:nh + 1, 2].min(axis=1)
+                        cmin = hist[active, nh - win : nh + 1, 2].min(axis=1)
                         code[(code < 0) & (moved < tp.stuck_max_motion) & (cmin >= tp.stuck_min_command)] = _STUCK
                 done = code >= 0
                 if done.any():
@@ -321,5 +350,12 @@ class BatchRollout:
             nh += 1
             P[:, tick], Rs[:, tick] = last_pos, last_R
         stamps = (drv._n + IMU_EVERY * (1 + np.arange(T * per_tick))) / STEPS_PER_SECOND
-        return BatchResult(positions=P, rotations=Rs, acc_z=acc, imu_stamps=stamps, termination=term,
-                           termination_tick=term_tick, physics_steps=steps)
+        return BatchResult(
+            positions=P,
+            rotations=Rs,
+            acc_z=acc,
+            imu_stamps=stamps,
+            termination=term,
+            termination_tick=term_tick,
+            physics_steps=steps,
+        )

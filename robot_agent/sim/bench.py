@@ -15,8 +15,8 @@ import os
 import sys
 import time
 
-from robot_agent.sim.driver import SimDriver
-from robot_agent.sim.scenarios import follow_command
+from .driver import SimDriver
+from .scenarios import follow_command
 
 
 def _run(seed: int, seconds: float, render: bool) -> dict:
@@ -40,8 +40,14 @@ def _run(seed: int, seconds: float, render: bool) -> dict:
         cpu += time.process_time() - c
         if drv.termination() is not None:
             drv.reset()
-    out = {"build_s": build, "sim_s": steps * 0.1, "wall_s": adv, "rtf": steps * 0.1 / adv,
-           "cpu_per_sim_s": cpu / (steps * 0.1), "readings": n_read}
+    out = {
+        "build_s": build,
+        "sim_s": steps * 0.1,
+        "wall_s": adv,
+        "rtf": steps * 0.1 / adv,
+        "cpu_per_sim_s": cpu / (steps * 0.1),
+        "readings": n_read,
+    }
     if render:
         r = drv._renderer
         out["rgb_ms"] = 1e3 * r.time_rgb / max(r.frames, 1)
@@ -52,7 +58,7 @@ def _run(seed: int, seconds: float, render: bool) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import ArgumentParser, float_range, nonnegative_int
+    from cropnav.planner.cli_args import ArgumentParser, float_range, nonnegative_int
 
     ap = ArgumentParser(prog="cropnav bench sim", description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float_range(0.1), default=20.0, help="simulated seconds per run")
@@ -60,23 +66,33 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"cropnav bench sim: world seed {args.world_seed}, {args.seconds:g} s simulated, "
-          f"{cores} cores, load {load:.1f}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    print(
+        f"cropnav bench sim: world seed {args.world_seed}, {args.seconds:g} s simulated, "
+        f"{cores} cores, load {load:.1f}, MUJOCO_GL={os.environ.get('MUJOCO_GL')}"
+    )
     full = _run(args.world_seed, args.seconds, render=True)
-    print(f"all sensors on : real-time factor {full['rtf']:.2f}x "
-          f"({full['sim_s']:.1f} s simulated in {full['wall_s']:.2f} s, {full['readings']} readings)")
-    print(f"  per rendered frame (336x188): RGB {full['rgb_ms']:.1f} ms, depth {full['depth_ms']:.1f} ms "
-          f"({full['frames']} frames)")
-    print(f"  CPU time {full['cpu_per_sim_s']:.3f} s per simulated second (all threads): about "
-          f"{1 / full['cpu_per_sim_s']:.1f}x real time on otherwise idle cores")
+    print(
+        f"all sensors on : real-time factor {full['rtf']:.2f}x "
+        f"({full['sim_s']:.1f} s simulated in {full['wall_s']:.2f} s, {full['readings']} readings)"
+    )
+    print(
+        f"  per rendered frame (336x188): RGB {full['rgb_ms']:.1f} ms, depth {full['depth_ms']:.1f} ms "
+        f"({full['frames']} frames)"
+    )
+    print(
+        f"  CPU time {full['cpu_per_sim_s']:.3f} s per simulated second (all threads): about "
+        f"{1 / full['cpu_per_sim_s']:.1f}x real time on otherwise idle cores"
+    )
     print(f"  world build {full['build_s']:.1f} s (course, texture, models)")
     blind = _run(args.world_seed, args.seconds, render=False)
-    print(f"camera off     : real-time factor {blind['rtf']:.1f}x (physics, IMU, VIO; "
-          f"CPU {blind['cpu_per_sim_s']:.3f} s per simulated second)")
+    print(
+        f"camera off     : real-time factor {blind['rtf']:.1f}x (physics, IMU, VIO; "
+        f"CPU {blind['cpu_per_sim_s']:.3f} s per simulated second)"
+    )
     return 0
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     sys.exit(run_main(main, prog="cropnav bench sim"))

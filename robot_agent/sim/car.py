@@ -18,8 +18,9 @@ import math
 
 import numpy as np
 
-from planner.geometry import CameraModel, matrix_to_quat
-from robot_agent.driver import CommandLimits
+from cropnav.planner.geometry import CameraModel, matrix_to_quat
+
+from ..driver import CommandLimits
 
 __all__ = ["CarParams", "LIMITS", "WHEELS", "ackermann", "camera_model", "car_xml"]
 
@@ -190,8 +191,12 @@ def car_xml(p: CarParams, *, physics: bool) -> str:
                 f' friction="{p.wheel_friction} 0.02 0.002" solref="{p.tyre_solref[0]} {p.tyre_solref[1]}"/>'
             )
         else:
-            parts.append(f'<geom type="cylinder" size="{r} {w / 2}" euler="1.5707963 0 0" rgba="0.08 0.08 0.08 1" {vis}/>')
-            parts.append(f'<geom type="cylinder" size="{r * 0.55} {w / 2 + 0.002}" euler="1.5707963 0 0" rgba="0.7 0.7 0.7 1" {vis}/>')
+            parts.append(
+                f'<geom type="cylinder" size="{r} {w / 2}" euler="1.5707963 0 0" rgba="0.08 0.08 0.08 1" {vis}/>'
+            )
+            parts.append(
+                f'<geom type="cylinder" size="{r * 0.55} {w / 2 + 0.002}" euler="1.5707963 0 0" rgba="0.7 0.7 0.7 1" {vis}/>'
+            )
             parts.append(f'<geom type="box" size="{r * 0.5} {w / 2 + 0.004} 0.01" rgba="0.3 0.3 0.3 1" {vis}/>')
         parts.append("</body></body>")
     parts.append("</body>")

@@ -112,7 +112,6 @@ class CourseParams:
     texel: float = 0.025  # ground texture resolution
     tile: float = 4.0  # render tile size
 
-
     @classmethod
     def test_family(cls, **overrides) -> CourseParams:
         """The v2 benchmark's test courses (``cropnav eval nav --course test``):
@@ -121,8 +120,9 @@ class CourseParams:
         edge every ~14 m per side, and a solid obstacle every ~12 m on or
         beside the straw, of shapes and colours no training world contains.
         Training worlds stay :class:`CourseParams` () (``--course train``)."""
-        base = dict(curviness=0.6, wavelength=(14.0, 30.0), straight_start=4.0, edge_tree_spacing=8.0,
-                    obstacle_spacing=12.0)
+        base = dict(
+            curviness=0.6, wavelength=(14.0, 30.0), straight_start=4.0, edge_tree_spacing=8.0, obstacle_spacing=12.0
+        )
         base.update(overrides)
         return cls(**base)
 
@@ -200,8 +200,7 @@ class Obstacle:
 
 # Saturated colours that no training world contains (its ground, trunks and
 # crowns are browns, greens and greys).
-_OBSTACLE_COLOURS = ((0.10, 0.35, 0.85), (0.95, 0.45, 0.05), (0.85, 0.85, 0.90), (0.60, 0.15, 0.65),
-                     (0.95, 0.85, 0.10))
+_OBSTACLE_COLOURS = ((0.10, 0.35, 0.85), (0.95, 0.45, 0.05), (0.85, 0.85, 0.90), (0.60, 0.15, 0.65), (0.95, 0.85, 0.10))
 
 
 @dataclasses.dataclass(eq=False)
@@ -242,8 +241,7 @@ class Course:
     def point_along(self, distance_m: float) -> np.ndarray:
         """The centreline point ``distance_m`` along the path from the start (x, y)."""
         return np.array(
-            [np.interp(distance_m, self.s, self.centerline[:, 0]),
-             np.interp(distance_m, self.s, self.centerline[:, 1])]
+            [np.interp(distance_m, self.s, self.centerline[:, 0]), np.interp(distance_m, self.s, self.centerline[:, 1])]
         )
 
     def heading_along(self, distance_m: float) -> float:
@@ -306,8 +304,9 @@ class Course:
         xmin, xmax, ymin, ymax = self.bounds
         return xmin + margin <= x <= xmax - margin and ymin + margin <= y <= ymax - margin
 
-    def find(self, code: int, *, s_range: tuple[float, float] = (2.0, 60.0),
-             d_range: tuple[float, float] = (-10.0, 10.0)) -> np.ndarray:
+    def find(
+        self, code: int, *, s_range: tuple[float, float] = (2.0, 60.0), d_range: tuple[float, float] = (-10.0, 10.0)
+    ) -> np.ndarray:
         """Grid points (x, y) of one terrain code within an s and d window."""
         sel = self.types == code
         ii, jj = np.nonzero(sel)
@@ -329,8 +328,7 @@ def _noise2d(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> 
         step = sigma / 2.0
         cy, cx = int(math.ceil(ny / step)) + 3, int(math.ceil(nx / step)) + 3
         small = cv2.GaussianBlur(rng.standard_normal((cy, cx)).astype(np.float32), (0, 0), 2.0)
-        big = cv2.resize(small, (int(round(cx * step)), int(round(cy * step))),
-                         interpolation=cv2.INTER_CUBIC)
+        big = cv2.resize(small, (int(round(cx * step)), int(round(cy * step))), interpolation=cv2.INTER_CUBIC)
         out = big[:ny, :nx]
     else:
         out = rng.standard_normal(shape).astype(np.float32)
@@ -343,7 +341,7 @@ def _noise2d(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> 
 def _noise1d(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
     w = rng.standard_normal(n + int(6 * sigma) * 2)
     k = np.exp(-0.5 * (np.arange(-int(3 * sigma), int(3 * sigma) + 1) / sigma) ** 2)
-    out = np.convolve(w, k / k.sum(), mode="same")[int(6 * sigma): int(6 * sigma) + n]
+    out = np.convolve(w, k / k.sum(), mode="same")[int(6 * sigma) : int(6 * sigma) + n]
     out -= out.mean()
     return out / (out.std() + 1e-12)
 
@@ -353,8 +351,9 @@ def _smoothstep(t):
     return t * t * (3 - 2 * t)
 
 
-def _stamp_polyline(field: np.ndarray, x0: float, y0: float, res: float, pts: np.ndarray,
-                    height: float, sigma: float) -> None:
+def _stamp_polyline(
+    field: np.ndarray, x0: float, y0: float, res: float, pts: np.ndarray, height: float, sigma: float
+) -> None:
     """field = max(field, height * exp(-dist^2 / 2 sigma^2)) around a polyline."""
     ny, nx = field.shape
     pad = 3 * sigma
@@ -378,8 +377,18 @@ def _stamp_polyline(field: np.ndarray, x0: float, y0: float, res: float, pts: np
     np.maximum(field[iy0:iy1, jx0:jx1], bump, out=field[iy0:iy1, jx0:jx1])
 
 
-def _stamp_rock(field: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
-                a: float, b: float, ang: float, height: float) -> None:
+def _stamp_rock(
+    field: np.ndarray,
+    x0: float,
+    y0: float,
+    res: float,
+    cx: float,
+    cy: float,
+    a: float,
+    b: float,
+    ang: float,
+    height: float,
+) -> None:
     ny, nx = field.shape
     r = max(a, b)
     jx0, jx1 = max(int((cx - r - x0) / res), 0), min(int((cx + r - x0) / res) + 2, nx)
@@ -441,8 +450,7 @@ def _generate(seed: int, p: CourseParams) -> Course:
     jj = np.clip(np.rint((cx - xmin) / res).astype(int), 0, nx - 1)
     ii = np.clip(np.rint((cy - ymin) / res).astype(int), 0, ny - 1)
     seed_img[ii, jj] = 0
-    _, labels = cv2.distanceTransformWithLabels(seed_img, cv2.DIST_L2, 5,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
+    _, labels = cv2.distanceTransformWithLabels(seed_img, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
     lab2k = np.zeros(int(labels.max()) + 1, np.int32)
     lab2k[labels[ii, jj]] = np.arange(len(s), dtype=np.int32)
     nearest = lab2k[labels]
@@ -482,10 +490,13 @@ def _generate(seed: int, p: CourseParams) -> Course:
     e += 0.05 * _noise2d(rng, (ny, nx), 6.0)  # ragged edges
     sl, ol = p.edge_slope, p.outer_slope
     prof = np.where(
-        e <= 0, 0.0,
-        np.where(e < sl, -depth * _smoothstep(e / sl),
-                 np.where(e < sl + dw, -depth,
-                          -depth * (1 - _smoothstep((e - sl - dw) / ol)))),
+        e <= 0,
+        0.0,
+        np.where(
+            e < sl,
+            -depth * _smoothstep(e / sl),
+            np.where(e < sl + dw, -depth, -depth * (1 - _smoothstep((e - sl - dw) / ol))),
+        ),
     ).astype(np.float32)
 
     # area types
@@ -518,8 +529,16 @@ def _generate(seed: int, p: CourseParams) -> Course:
         return path_half[k] + margins[side][k]
 
     def add_tree(x, y, r):
-        trees.append(Tree(float(x), float(y), float(r), float(rng.uniform(3.5, 6.0)),
-                          float(rng.uniform(1.2, 2.4)), float(rng.uniform(3.0, 4.5))))
+        trees.append(
+            Tree(
+                float(x),
+                float(y),
+                float(r),
+                float(rng.uniform(3.5, 6.0)),
+                float(rng.uniform(1.2, 2.4)),
+                float(rng.uniform(3.0, 4.5)),
+            )
+        )
 
     if p.trees:
         for side, sgn in ((0, 1.0), (1, -1.0)):
@@ -587,8 +606,18 @@ def _generate(seed: int, p: CourseParams) -> Course:
         d *= 1.0 if side == 0 else -1.0
         th = heading[k]
         a = rng.uniform(0.05, 0.14)
-        _stamp_rock(rock_h, xmin, ymin, res, cx[k] - d * math.sin(th), cy[k] + d * math.cos(th),
-                    a, a * rng.uniform(0.6, 1.0), rng.uniform(0, math.pi), rng.uniform(0.025, 0.075))
+        _stamp_rock(
+            rock_h,
+            xmin,
+            ymin,
+            res,
+            cx[k] - d * math.sin(th),
+            cy[k] + d * math.cos(th),
+            a,
+            a * rng.uniform(0.6, 1.0),
+            rng.uniform(0, math.pi),
+            rng.uniform(0.025, 0.075),
+        )
 
     h += root_h + rock_h
     types = area.copy()
@@ -610,8 +639,11 @@ def _generate(seed: int, p: CourseParams) -> Course:
     m = np.abs(gy) <= 0.3
     h -= float(h[np.ix_(m, k)].mean())
 
-    obstacles = _obstacles(seed, p, cx, cy, heading, s, path_half, trees, h, float(xmin), float(ymin), res) \
-        if p.obstacle_spacing > 0 else ()
+    obstacles = (
+        _obstacles(seed, p, cx, cy, heading, s, path_half, trees, h, float(xmin), float(ymin), res)
+        if p.obstacle_spacing > 0
+        else ()
+    )
 
     layers = {
         "area": area,
@@ -639,9 +671,20 @@ def _generate(seed: int, p: CourseParams) -> Course:
     )
 
 
-def _obstacles(seed: int, p: CourseParams, cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, s: np.ndarray,
-               path_half: np.ndarray, trees: list[Tree], h: np.ndarray, xmin: float, ymin: float,
-               res: float) -> tuple[Obstacle, ...]:
+def _obstacles(
+    seed: int,
+    p: CourseParams,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    heading: np.ndarray,
+    s: np.ndarray,
+    path_half: np.ndarray,
+    trees: list[Tree],
+    h: np.ndarray,
+    xmin: float,
+    ymin: float,
+    res: float,
+) -> tuple[Obstacle, ...]:
     """Obstacles from their own random stream (a course without them is the same bit for bit)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0B57AC1E]))
     ny, nx = h.shape
@@ -674,8 +717,17 @@ def _obstacles(seed: int, p: CourseParams, cx: np.ndarray, cy: np.ndarray, headi
             continue  # not jammed against a trunk (a trunk at the edge is the hazard there already)
         j = int(np.clip(round((x - xmin) / res), 0, nx - 1))
         i = int(np.clip(round((y - ymin) / res), 0, ny - 1))
-        out.append(Obstacle(kind=kind, x=float(x), y=float(y), z=float(h[i, j]), yaw=float(yaw), size=size,
-                            rgb=tuple(float(c) for c in rgb)))
+        out.append(
+            Obstacle(
+                kind=kind,
+                x=float(x),
+                y=float(y),
+                z=float(h[i, j]),
+                yaw=float(yaw),
+                size=size,
+                rgb=tuple(float(c) for c in rgb),
+            )
+        )
     return tuple(out)
 
 
@@ -697,8 +749,7 @@ _COLORS = {
 
 
 def _remap(field: np.ndarray, mx: np.ndarray, my: np.ndarray, nearest: bool = False) -> np.ndarray:
-    return cv2.remap(field, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(field, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def ground_texture(course: Course, appearance: Appearance | None = None) -> np.ndarray:
@@ -752,21 +803,24 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
     paint(idx, _COLORS["straw"], 0.10 * strands + 0.05 * n4[idx] + 0.04 * n8[idx])
     # dirt: like the straw, a little darker, speckled with pebbles
     idx = np.flatnonzero(area == DIRT)
-    paint(idx, _COLORS["dirt"], 0.06 * n2[idx] + 0.07 * n8[idx] + 0.04 * n1[idx]
-          - 0.25 * (n1[idx] > 2.3))
+    paint(idx, _COLORS["dirt"], 0.06 * n2[idx] + 0.07 * n8[idx] + 0.04 * n1[idx] - 0.25 * (n1[idx] > 2.3))
     # leaves: blotches of three browns
     idx = np.flatnonzero(area == DITCH)
     pick = n2[idx] + 0.5 * n8[idx]
-    base = np.where((pick > 0.45)[:, None], _COLORS["leaf_b"],
-                    np.where((pick < -0.45)[:, None], _COLORS["leaf_c"], _COLORS["leaf_a"]))
+    base = np.where(
+        (pick > 0.45)[:, None],
+        _COLORS["leaf_b"],
+        np.where((pick < -0.45)[:, None], _COLORS["leaf_c"], _COLORS["leaf_a"]),
+    )
     col[idx] = base * (1 + 0.12 * n1[idx] + 0.08 * n4[idx])[:, None]
     leaf_idx = idx
     # the field: green and dry grass
     idx = np.flatnonzero(area == GRASS)
     field_green = 0.45 + 0.5 * ap.grass_amount
     mix = np.clip(0.5 + 0.8 * (n8[idx] + 2.0 * (field_green - 0.5)), 0, 1)[:, None]
-    col[idx] = (mix * _COLORS["grass"] + (1 - mix) * _COLORS["dry_grass"]) * \
-        (1 + 0.15 * n1[idx] + 0.08 * n2[idx])[:, None]
+    col[idx] = (mix * _COLORS["grass"] + (1 - mix) * _COLORS["dry_grass"]) * (1 + 0.15 * n1[idx] + 0.08 * n2[idx])[
+        :, None
+    ]
 
     # green speckle on the road edges and ditch slopes (appearance only)
     near = np.flatnonzero((e > -1.2) & (e < p.edge_slope + 0.3) & (area != GRASS))
@@ -811,8 +865,7 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
             bx, by = (t.x - course.x0) / tex, (t.y - course.y0) / tex
             ex = bx + away[0] * (t.crown_z - t.crown_radius) / math.tan(el) / tex
             ey = by + away[1] * (t.crown_z - t.crown_radius) / math.tan(el) / tex
-            cv2.line(shadow, (int(bx), int(by)), (int(ex), int(ey)), 1.0,
-                     max(1, int(2 * t.radius / tex)))
+            cv2.line(shadow, (int(bx), int(by)), (int(ex), int(ey)), 1.0, max(1, int(2 * t.radius / tex)))
     shadow = cv2.GaussianBlur(shadow, (0, 0), 5.0)
     shadow *= np.clip(0.8 + 0.35 * n8.reshape(shape), 0, 1)  # dappled: gaps in the crowns
     light *= 1 - 0.5 * np.clip(shadow, 0, 1)

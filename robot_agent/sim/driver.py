@@ -19,8 +19,9 @@ import time as _time
 import mujoco
 import numpy as np
 
-from planner.geometry import CameraModel, matrix_to_quat
-from robot_agent.driver import (
+from cropnav.planner.geometry import CameraModel, matrix_to_quat
+
+from ..driver import (
     CameraFrame,
     Command,
     CommandLimits,
@@ -30,9 +31,9 @@ from robot_agent.driver import (
     Termination,
     VioPose,
 )
-from robot_agent.sim import car as carmod
-from robot_agent.sim import world as worldmod
-from robot_agent.sim.course import (
+from . import car as carmod
+from . import world as worldmod
+from .course import (
     TERRAIN_PHYSICS,
     TERRAIN_TYPES,
     Appearance,
@@ -40,7 +41,7 @@ from robot_agent.sim.course import (
     CourseParams,
     generate_course,
 )
-from robot_agent.sim.sensors import CameraRenderer, ImuModel, SensorParams, VioModel
+from .sensors import CameraRenderer, ImuModel, SensorParams, VioModel
 
 __all__ = ["GroundTruth", "SimDriver", "SimState", "TerminationParams"]
 
@@ -195,8 +196,9 @@ class SimDriver(Driver):
         self._qadr = self.model.jnt_qposadr[self.model.body_jntadr[self.world.chassis]]
         self._dadr = int(self.model.jnt_dofadr[self.model.body_jntadr[self.world.chassis]])
         m = self.model
-        self._susp_adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{w}_susp")]
-                                   for w in carmod.WHEELS])
+        self._susp_adr = np.array(
+            [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{w}_susp")] for w in carmod.WHEELS]
+        )
         wxy = self.car_params.wheel_xy()
         self._wheel_off = np.array([[*wxy[w], self.car_params.wheel_radius] for w in carmod.WHEELS])
         self._zmin = float(self.course.heights.min())
@@ -205,8 +207,17 @@ class SimDriver(Driver):
         if self.render_enabled:
             self._render_world = worldmod.build_render(self.course, self.appearance, self.car_params)
 
-    def place(self, x: float, y: float, yaw: float, *, roll: float = 0.0, pitch: float = 0.0,
-              settle: float = 0.5, _restart_vio: bool = True) -> None:
+    def place(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        *,
+        roll: float = 0.0,
+        pitch: float = 0.0,
+        settle: float = 0.5,
+        _restart_vio: bool = True,
+    ) -> None:
         """Put the car at rest at (x, y) with ``yaw`` (course frame), wheels on
         the ground, let it settle for ``settle`` s of physics that the clock
         does not count, and clear the termination state. For scenarios and tests."""
@@ -224,8 +235,8 @@ class SimDriver(Driver):
             z += 0.6  # upside down or on its side: drop it from above the roof height
         q = carmod.quat_wxyz_of_yaw(yaw, roll, pitch)
         a = self._qadr
-        d.qpos[a: a + 3] = (x, y, z + 0.01)
-        d.qpos[a + 3: a + 7] = q
+        d.qpos[a : a + 3] = (x, y, z + 0.01)
+        d.qpos[a + 3 : a + 7] = q
         mujoco.mj_forward(m, d)
         self._steer = 0.0
         self._cmd = Command(speed=0.0, steering=0.0)
@@ -238,8 +249,8 @@ class SimDriver(Driver):
         mujoco.mj_forward(m, d)
         self._acc_sum = np.zeros(3)
         self._gyro_sum = np.zeros(3)
-        self._acc_true = d.sensordata[self.world.accel_adr: self.world.accel_adr + 3].copy()
-        self._gyro_true = d.sensordata[self.world.gyro_adr: self.world.gyro_adr + 3].copy()
+        self._acc_true = d.sensordata[self.world.accel_adr : self.world.accel_adr + 3].copy()
+        self._gyro_true = d.sensordata[self.world.gyro_adr : self.world.gyro_adr + 3].copy()
         self._codes_win = np.zeros(4, np.int64)
         self._stuck_hist: list[tuple[float, float, float]] = []
         self._termination = None
@@ -300,7 +311,7 @@ class SimDriver(Driver):
         codes = c.types[i, j]
         ground = c.heights[i, j]
         a = self._dadr
-        om = R @ d.qvel[a + 3: a + 6]
+        om = R @ d.qvel[a + 3 : a + 6]
         r = xp - pos
         vx = d.qvel[a] + om[1] * r[:, 2] - om[2] * r[:, 1]
         vy = d.qvel[a + 1] + om[2] * r[:, 0] - om[0] * r[:, 2]
@@ -348,8 +359,15 @@ class SimDriver(Driver):
                 pos, R = self._pose()
                 v, wv = self._body_velocity(R)
                 p_, R_, v_, w_ = self._vio.measure(pos, R, v, wv)
-                out.append(VioPose(stamp=stamp, position=p_, orientation=matrix_to_quat(R_),
-                                   linear_velocity=v_, angular_velocity=w_))
+                out.append(
+                    VioPose(
+                        stamp=stamp,
+                        position=p_,
+                        orientation=matrix_to_quat(R_),
+                        linear_velocity=v_,
+                        angular_velocity=w_,
+                    )
+                )
                 sensors_t += _time.perf_counter() - ts
                 continue
             self._acc_true = self._acc_sum / IMU_EVERY
@@ -366,8 +384,15 @@ class SimDriver(Driver):
             if n % VIO_EVERY == 0:
                 v, wv = self._body_velocity(R)
                 p_, R_, v_, w_ = self._vio.measure(pos, R, v, wv)
-                out.append(VioPose(stamp=stamp, position=p_, orientation=matrix_to_quat(R_),
-                                   linear_velocity=v_, angular_velocity=w_))
+                out.append(
+                    VioPose(
+                        stamp=stamp,
+                        position=p_,
+                        orientation=matrix_to_quat(R_),
+                        linear_velocity=v_,
+                        angular_velocity=w_,
+                    )
+                )
             if render and n % CAMERA_EVERY == 0:
                 out.append(self._frame(stamp))
             sensors_t += _time.perf_counter() - ts
@@ -385,31 +410,31 @@ class SimDriver(Driver):
 
     def _pose(self) -> tuple[np.ndarray, np.ndarray]:
         """base_link position and rotation from the current qpos."""
-        q = self.data.qpos[self._qadr: self._qadr + 7]
+        q = self.data.qpos[self._qadr : self._qadr + 7]
         w, x, y, z = q[3:7] / math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
-        R = np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ])
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         return np.array(q[0:3]), R
 
     def _body_velocity(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """base_link linear and angular velocity in base_link axes."""
         a = self._dadr
         qv = self.data.qvel
-        return R.T @ qv[a: a + 3], qv[a + 3: a + 6].copy()
+        return R.T @ qv[a : a + 3], qv[a + 3 : a + 6].copy()
 
     def _frame(self, stamp: float) -> CameraFrame:
         r = self._renderer
         if r is None:
-            r = self._renderer = CameraRenderer(self._render_world, self.camera.width,
-                                                self.camera.height, self._hfov)
+            r = self._renderer = CameraRenderer(self._render_world, self.camera.width, self.camera.height, self._hfov)
         rgb, depth = r.render(self.data.qpos)
         t0 = _time.perf_counter()
         sp = self.sensor_params
-        depth = depth + (sp.depth_noise * depth * depth *
-                         self._rng_cam.standard_normal(depth.shape, dtype=np.float32))
+        depth = depth + (sp.depth_noise * depth * depth * self._rng_cam.standard_normal(depth.shape, dtype=np.float32))
         depth[(depth > sp.depth_max) | (depth <= 0)] = 0.0
         r.time_depth += _time.perf_counter() - t0  # the depth's noise is part of its cost
         return CameraFrame(stamp=stamp, rgb=rgb, depth=depth.astype(np.float32, copy=False))
@@ -421,7 +446,7 @@ class SimDriver(Driver):
         tr["y"].append(pos[1])
         tr["z"].append(pos[2])
         tr["yaw"].append(math.atan2(R[1, 0], R[0, 0]))
-        tr["speed"].append(float(R[:, 0] @ self.data.qvel[self._dadr: self._dadr + 3]))
+        tr["speed"].append(float(R[:, 0] @ self.data.qvel[self._dadr : self._dadr + 3]))
         tr["acc_z"].append(self._acc_true[2])
         tr["terrain"].append(self._codes_win.copy())
         self._codes_win[:] = 0
@@ -527,8 +552,7 @@ class SimDriver(Driver):
             "cam_rng": copy.deepcopy(self._rng_cam.bit_generator.state),
             "trace_len": len(self._trace["t"]),
         }
-        return SimState(world_seed=int(self.world_seed), episode=self.episode,
-                        physics=buf, python=copy.deepcopy(py))
+        return SimState(world_seed=int(self.world_seed), episode=self.episode, physics=buf, python=copy.deepcopy(py))
 
     def set_state(self, state: SimState) -> None:
         """Restore a snapshot taken from this world (same seed)."""
@@ -554,19 +578,19 @@ class SimDriver(Driver):
         self._vio.set_state(py["vio"])
         self._rng_cam.bit_generator.state = py["cam_rng"]
         for v in self._trace.values():
-            del v[py["trace_len"]:]
+            del v[py["trace_len"] :]
         self._wall_anchor = None
 
     # ------------------------------------------------------------------ misc
-    def render_view(self, camera: mujoco.MjvCamera | None = None, *, size: tuple[int, int] | None = None,
-                    lod: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    def render_view(
+        self, camera: mujoco.MjvCamera | None = None, *, size: tuple[int, int] | None = None, lod: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Render the current state from the car's camera (or another camera),
         without noise and without touching the clock (gallery, debugging)."""
         if self._render_world is None:
             raise RuntimeError("SimDriver(render=False) has no renderer")
         if self._renderer is None:
-            self._renderer = CameraRenderer(self._render_world, self.camera.width,
-                                            self.camera.height, self._hfov)
+            self._renderer = CameraRenderer(self._render_world, self.camera.width, self.camera.height, self._hfov)
         return self._renderer.render(self.data.qpos, camera=camera, size=size, lod=lod)
 
     def close(self) -> None:

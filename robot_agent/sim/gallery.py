@@ -17,11 +17,11 @@ import cv2
 import mujoco
 import numpy as np
 
-from robot_agent.sim.course import FAMILIES, Appearance, ground_texture
-from robot_agent.sim.driver import SimDriver
-from robot_agent.sim.scenarios import place_on_course
+from .course import FAMILIES, Appearance, ground_texture
+from .driver import SimDriver
+from .scenarios import place_on_course
 
-DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "gallery"
+DEFAULT_OUT = Path("docs") / "gallery"  # run from the checkout: the docs' gallery
 
 
 def _bgr(rgb: np.ndarray) -> np.ndarray:
@@ -93,11 +93,14 @@ def test_family_sheet(seeds=(4000, 4001, 4002), scale: float = 0.08) -> np.ndarr
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m robot_agent.sim.gallery", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m cropnav.robot_agent.sim.gallery", description=__doc__.split("\n")[0])
     ap.add_argument("--world-seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    ap.add_argument("--test-family", action="store_true",
-                    help="write only test_family.png: three courses of the v2 benchmark's test family")
+    ap.add_argument(
+        "--test-family",
+        action="store_true",
+        help="write only test_family.png: three courses of the v2 benchmark's test family",
+    )
     args = ap.parse_args(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -142,12 +145,15 @@ def main(argv: list[str] | None = None) -> int:
         cv2.imwrite(str(out / f"{name}.png"), _bgr(img))
     cv2.imwrite(str(out / "course_map.png"), _bgr(course_map(drv)))
 
-    tiles = [_label(shots[k], k.replace("_", " ")) for k in
-             ("straw_path", "depth", "road_edge_ditch", "tree_ahead", "two_months_later") if k in shots]
+    tiles = [
+        _label(shots[k], k.replace("_", " "))
+        for k in ("straw_path", "depth", "road_edge_ditch", "tree_ahead", "two_months_later")
+        if k in shots
+    ]
     tiles.append(_label(cv2.resize(shots["chase_view"], (336, 188), interpolation=cv2.INTER_AREA), "chase view"))
     while len(tiles) % 2:
         tiles.append(np.zeros_like(tiles[0]))
-    rows = [np.hstack(tiles[i:i + 2]) for i in range(0, len(tiles), 2)]
+    rows = [np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)]
     sheet = np.vstack(rows)
     cv2.imwrite(str(out / "gallery.png"), _bgr(sheet))
     for p in sorted(out.glob("*.png")):

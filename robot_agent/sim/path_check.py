@@ -25,10 +25,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from robot_agent.driver import Command
-from robot_agent.sim.course import FAMILIES
-from robot_agent.sim.driver import SimDriver, TerminationParams
-from robot_agent.sim.scenarios import follow_command
+from ..driver import Command
+from .course import FAMILIES
+from .driver import SimDriver, TerminationParams
+from .scenarios import follow_command
 
 
 def _aim_command(driver, goals: np.ndarray, speed: float) -> Command:
@@ -73,12 +73,16 @@ def drive_and_measure(driver: SimDriver, style: str, *, length: float = 45.0, se
         if gt.s >= length:
             break
     b = np.array(beyond)
-    return {"max_beyond": float(b.max()), "p99_beyond": float(np.percentile(b, 99)), "end": ends,
-            "along": float(driver.ground_truth().s)}
+    return {
+        "max_beyond": float(b.max()),
+        "p99_beyond": float(np.percentile(b, 99)),
+        "end": ends,
+        "along": float(driver.ground_truth().s),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from planner.cli_args import ArgumentParser, nonnegative_int, positive_int
+    from cropnav.planner.cli_args import ArgumentParser, nonnegative_int, positive_int
 
     p = ArgumentParser(prog="cropnav bench offpath", description=__doc__.splitlines()[0])
     p.add_argument("--worlds", type=positive_int, default=10)
@@ -87,28 +91,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     tp = TerminationParams.paper()
     rows = collections.defaultdict(list)
-    driver = SimDriver(world_seed=args.world_seed, render=False, course_params=FAMILIES[args.course],
-                       termination_params=TerminationParams())
+    driver = SimDriver(
+        world_seed=args.world_seed,
+        render=False,
+        course_params=FAMILIES[args.course],
+        termination_params=TerminationParams(),
+    )
     try:
         for i in range(args.worlds):
             driver.reset(seed=args.world_seed + i)
             for style in ("careful", "sloppy", "straight"):
                 r = drive_and_measure(driver, style, seed=i)
                 rows[style].append(r)
-                print(f"world {args.world_seed + i} {style:8s}: centre beyond the straw edge max {r['max_beyond']:+.2f} m "
-                      f"(p99 {r['p99_beyond']:+.2f}), reached s = {r['along']:.1f} m, end {r['end']}", flush=True)
+                print(
+                    f"world {args.world_seed + i} {style:8s}: centre beyond the straw edge max {r['max_beyond']:+.2f} m "
+                    f"(p99 {r['p99_beyond']:+.2f}), reached s = {r['along']:.1f} m, end {r['end']}",
+                    flush=True,
+                )
     finally:
         driver.close()
-    print(f"\noff_path fires when the centre is > {tp.off_path_margin:.2f} m beyond the straw edge for "
-          f"{tp.off_path_grace:.1f} s")
+    print(
+        f"\noff_path fires when the centre is > {tp.off_path_margin:.2f} m beyond the straw edge for "
+        f"{tp.off_path_grace:.1f} s"
+    )
     for style, rs in rows.items():
         mx = np.array([r["max_beyond"] for r in rs])
-        print(f"{style:8s}: max beyond the edge over {len(rs)} worlds: median {np.median(mx):+.2f} m, "
-              f"worst {mx.max():+.2f} m; worlds past the margin {int(np.sum(mx > tp.off_path_margin))}/{len(rs)}")
+        print(
+            f"{style:8s}: max beyond the edge over {len(rs)} worlds: median {np.median(mx):+.2f} m, "
+            f"worst {mx.max():+.2f} m; worlds past the margin {int(np.sum(mx > tp.off_path_margin))}/{len(rs)}"
+        )
     return 0
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     raise SystemExit(run_main(main, prog="cropnav bench offpath"))

@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 
-from robot_agent.driver import Command, ImuSample
-from robot_agent.sim.course import TERRAIN_TYPES
+from ..driver import Command, ImuSample
+from .course import TERRAIN_TYPES
 
 
 def place_on_course(driver, s: float, d: float = 0.0, heading_offset: float = 0.0, **kw) -> None:
@@ -52,8 +52,9 @@ def drive(driver, seconds: float, command_fn, *, dt: float = 0.1, stop_on_termin
     return out
 
 
-def labelled_windows(readings, trace, *, window: float = 1.0, skip: float = 1.0,
-                     min_speed: float = 0.2) -> list[tuple[str, float, float]]:
+def labelled_windows(
+    readings, trace, *, window: float = 1.0, skip: float = 1.0, min_speed: float = 0.2
+) -> list[tuple[str, float, float]]:
     """Non-overlapping 1-s windows of the IMU's z acceleration: (terrain,
     variance, mean speed). A window's terrain is the highest-priority type any
     wheel touched during it (straw < dirt < grass < rock < root < ditch < tree)."""

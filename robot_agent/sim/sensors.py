@@ -16,7 +16,7 @@ import weakref
 import mujoco
 import numpy as np
 
-from robot_agent.sim import world as worldmod
+from . import world as worldmod
 
 __all__ = ["CameraRenderer", "ImuModel", "SensorParams", "VioModel"]
 
@@ -58,8 +58,7 @@ class ImuModel:
 
     def measure(self, acc: np.ndarray, gyro: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.rng.standard_normal(6)
-        return (acc + self.accel_bias + self.p.accel_noise * n[:3],
-                gyro + self.gyro_bias + self.p.gyro_noise * n[3:])
+        return (acc + self.accel_bias + self.p.accel_noise * n[:3], gyro + self.gyro_bias + self.p.gyro_noise * n[3:])
 
     def get_state(self) -> dict:
         return {"rng": self.rng.bit_generator.state, "ab": self.accel_bias.copy(), "gb": self.gyro_bias.copy()}
@@ -117,8 +116,13 @@ class VioModel:
         return out_p, out_R, v, w
 
     def get_state(self) -> dict:
-        return {"rng": self.rng.bit_generator.state, "scale": self.scale, "yaw": self.yaw_err,
-                "est": self.est.copy(), "last": self.last_true.copy()}
+        return {
+            "rng": self.rng.bit_generator.state,
+            "scale": self.scale,
+            "yaw": self.yaw_err,
+            "est": self.est.copy(),
+            "last": self.last_true.copy(),
+        }
 
     def set_state(self, st: dict) -> None:
         self.rng.bit_generator.state = st["rng"]
@@ -185,9 +189,15 @@ class CameraRenderer:
         # (before PyOpenGL is torn down), whichever comes first
         self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl)
 
-    def render(self, qpos: np.ndarray, *, camera: mujoco.MjvCamera | None = None,
-               lod: int | None = None, size: tuple[int, int] | None = None,
-               depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    def render(
+        self,
+        qpos: np.ndarray,
+        *,
+        camera: mujoco.MjvCamera | None = None,
+        lod: int | None = None,
+        size: tuple[int, int] | None = None,
+        depth: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """(rgb uint8 HxWx3, depth float32 HxW metres along the optical axis, 0 at
         the far plane) for the car at ``qpos``. ``camera`` replaces the car's
         camera (gallery views); ``lod`` forces one level for every tile."""

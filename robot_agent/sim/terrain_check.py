@@ -20,10 +20,10 @@ import sys
 
 import numpy as np
 
-from robot_agent.driver import Command, ImuSample
-from robot_agent.sim.course import TERRAIN_TYPES, CourseParams
-from robot_agent.sim.driver import SimDriver
-from robot_agent.sim.scenarios import drive, follow_command, labelled_windows, place_on_course
+from ..driver import Command, ImuSample
+from .course import TERRAIN_TYPES, CourseParams
+from .driver import SimDriver
+from .scenarios import drive, follow_command, labelled_windows, place_on_course
 
 LANE_PARAMS = CourseParams(dirt_margin=(1.1, 1.1), trees=False, rock_density=3.0)
 
@@ -35,8 +35,15 @@ def run_lanes(seed: int, speed: float, seconds: float) -> dict[str, list[float]]
     dirt_d = half + 0.5 * p.dirt_margin[0]
     grass_d = half + p.dirt_margin[0] + p.edge_slope + p.ditch_width + p.outer_slope + 1.2
     per: dict[str, list[float]] = {k: [] for k in TERRAIN_TYPES}
-    lanes = [("straw", 0.0), ("straw", 0.25), ("straw", -0.25), ("dirt", dirt_d), ("dirt", -dirt_d),
-             ("grass", grass_d), ("grass", -grass_d)]
+    lanes = [
+        ("straw", 0.0),
+        ("straw", 0.25),
+        ("straw", -0.25),
+        ("dirt", dirt_d),
+        ("dirt", -dirt_d),
+        ("grass", grass_d),
+        ("grass", -grass_d),
+    ]
     for _, d_off in lanes:
         drv.reset()
         place_on_course(drv, 3.0, d_off)
@@ -81,10 +88,14 @@ def run_tree(seed: int, speed: float) -> dict:
     term = drv.termination()
     drv.close()
     # the highest 1-s variance over sliding windows
-    best_var = max(az[i:i + 100].var() for i in range(0, len(az) - 100, 5))
-    return {"termination": term.value if term else None, "max_window_var": float(best_var),
-            "peak_abs_az_minus_g": float(np.abs(az - 9.81).max()),
-            "peak_decel_x": float(-ax.min()), "t": ts}
+    best_var = max(az[i : i + 100].var() for i in range(0, len(az) - 100, 5))
+    return {
+        "termination": term.value if term else None,
+        "max_window_var": float(best_var),
+        "peak_abs_az_minus_g": float(np.abs(az - 9.81).max()),
+        "peak_decel_x": float(-ax.min()),
+        "t": ts,
+    }
 
 
 MIN_WINDOWS = 5  # of each of straw, root and ditch before the ratio is judged
@@ -94,20 +105,22 @@ def verdict(per: dict[str, list[float]], *, seconds: float, speed: float) -> tup
     """The verdict on 'ditch and roots >= 3x straw', saying what was measured, and the exit
     status (0 also when there are too few windows to judge)."""
     counts = {k: len(per.get(k, [])) for k in ("straw", "root", "ditch")}
-    measured = (f"{', '.join(f'{k} {n}' for k, n in counts.items())} windows from {seconds:g} s per lane "
-                f"at {speed:g} m/s")
+    measured = (
+        f"{', '.join(f'{k} {n}' for k, n in counts.items())} windows from {seconds:g} s per lane at {speed:g} m/s"
+    )
     head = "ditch and roots >= 3x straw"
     if min(counts.values()) < MIN_WINDOWS:
-        return (f"{head}: too short to judge ({measured}; need >= {MIN_WINDOWS} windows of each: "
-                f"try --seconds 10)", 0)
+        return (f"{head}: too short to judge ({measured}; need >= {MIN_WINDOWS} windows of each: try --seconds 10)", 0)
     straw, root, ditch = (float(np.mean(per[k])) for k in ("straw", "root", "ditch"))
     ok = ditch >= 3 * straw and root >= 3 * straw
-    return (f"{head}: {'yes' if ok else 'NO'} (ditch {ditch / straw:.1f}x, root {root / straw:.1f}x straw; "
-            f"{measured})", 0 if ok else 1)
+    return (
+        f"{head}: {'yes' if ok else 'NO'} (ditch {ditch / straw:.1f}x, root {root / straw:.1f}x straw; {measured})",
+        0 if ok else 1,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import ArgumentParser, nonnegative_int, positive_float
+    from cropnav.planner.cli_args import ArgumentParser, nonnegative_int, positive_float
 
     ap = ArgumentParser(prog="cropnav bench terrain", description=__doc__.split("\n")[0])
     ap.add_argument("--world-seed", type=nonnegative_int, default=0)
@@ -115,8 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=positive_float, default=10.0, help="per lane")
     args = ap.parse_args(argv)
     per = run_lanes(args.world_seed, args.speed, args.seconds)
-    print(f"bumpiness = variance of IMU z acceleration over 1 s windows, (m/s^2)^2, "
-          f"world seed {args.world_seed}, {args.speed} m/s, {args.seconds:g} s per lane")
+    print(
+        f"bumpiness = variance of IMU z acceleration over 1 s windows, (m/s^2)^2, "
+        f"world seed {args.world_seed}, {args.speed} m/s, {args.seconds:g} s per lane"
+    )
     print(f"{'terrain':<8} {'windows':>7} {'mean':>8} {'median':>8} {'x straw':>8}")
     straw = float(np.mean(per["straw"])) if per["straw"] else float("nan")
     for typ in ("straw", "dirt", "grass", "rock", "root", "ditch"):
@@ -130,19 +145,18 @@ def main(argv: list[str] | None = None) -> int:
     tree = run_tree(args.world_seed, 2.0)
     if tree:
         times = f" ({tree['max_window_var'] / straw:.0f}x straw)" if straw == straw else ""
-        print(f"tree hit at 2.0 m/s: termination={tree['termination']}, highest 1-s variance "
-              f"{tree['max_window_var']:.2f}{times}, "
-              f"peak |a_z - g| {tree['peak_abs_az_minus_g']:.1f} m/s^2, "
-              f"peak deceleration {tree['peak_decel_x']:.1f} m/s^2")
+        print(
+            f"tree hit at 2.0 m/s: termination={tree['termination']}, highest 1-s variance "
+            f"{tree['max_window_var']:.2f}{times}, "
+            f"peak |a_z - g| {tree['peak_abs_az_minus_g']:.1f} m/s^2, "
+            f"peak deceleration {tree['peak_decel_x']:.1f} m/s^2"
+        )
     line, code = verdict(per, seconds=args.seconds, speed=args.speed)
     print(line)
     return code
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     sys.exit(run_main(main, prog="cropnav bench terrain"))
-
-
-

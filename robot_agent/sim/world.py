@@ -18,8 +18,8 @@ import math
 import mujoco
 import numpy as np
 
-from robot_agent.sim import car as carmod
-from robot_agent.sim.course import Appearance, Course, ground_texture
+from . import car as carmod
+from .course import Appearance, Course, ground_texture
 
 __all__ = ["PhysicsWorld", "RenderWorld", "build_physics", "build_render"]
 
@@ -88,7 +88,12 @@ def build_physics(course: Course, car: carmod.CarParams) -> PhysicsWorld:
     m = mujoco.MjModel.from_xml_string(xml)
     m.hfield_data[:] = ((h - zmin) / zr).reshape(-1)
     name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
-    B, G, A, S = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_SENSOR
+    B, G, A, S = (
+        mujoco.mjtObj.mjOBJ_BODY,
+        mujoco.mjtObj.mjOBJ_GEOM,
+        mujoco.mjtObj.mjOBJ_ACTUATOR,
+        mujoco.mjtObj.mjOBJ_SENSOR,
+    )
     chassis = name(B, "chassis")
     car_geom_ids = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0]
     tg = (name(G, "tree0"), name(G, "tree0") + len(course.trees)) if course.trees else (0, 0)
@@ -119,8 +124,10 @@ def _obstacle_geom(o, i: int, *, physics: bool) -> str:
         shape = f'type="sphere" size="{o.size[0]:.4f}" pos="{o.x:.4f} {o.y:.4f} {o.z:.4f}"'
         quat = ""
     else:  # a log: the cylinder's axis along the yawed x axis, resting on the ground
-        shape = (f'type="cylinder" size="{o.size[0]:.4f} {o.size[1]:.4f}" '
-                 f'pos="{o.x:.4f} {o.y:.4f} {o.z + o.size[0] - 0.02:.4f}"')
+        shape = (
+            f'type="cylinder" size="{o.size[0]:.4f} {o.size[1]:.4f}" '
+            f'pos="{o.x:.4f} {o.y:.4f} {o.z + o.size[0] - 0.02:.4f}"'
+        )
         # yaw about z, then lay the cylinder's z axis along x: R = Rz(yaw) Ry(pi/2)
         q = _quat_mul((c, 0.0, 0.0, s), (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0))
         quat = f'quat="{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}"'
@@ -132,16 +139,21 @@ def _obstacle_geom(o, i: int, *, physics: bool) -> str:
 def _quat_mul(a, b) -> tuple[float, float, float, float]:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
 
 
 def _rgb(v) -> str:
     return " ".join(f"{min(max(float(x), 0.0), 1.0):.4f}" for x in v)
 
 
-def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
-                 *, max_width: int = 1280, max_height: int = 720) -> RenderWorld:
+def build_render(
+    course: Course, appearance: Appearance, car: carmod.CarParams, *, max_width: int = 1280, max_height: int = 720
+) -> RenderWorld:
     p = course.params
     ap = appearance
     tex = ground_texture(course, ap)
@@ -165,7 +177,9 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
         assets.append(f'<material name="crown{k}" rgba="{_rgb(c)} 1" specular="0" shininess="0"/>')
     geoms = []
     ny_t, nx_t = tex.shape[:2]
-    assets.append(f'<texture name="ground" type="2d" builtin="flat" width="{nx_t}" height="{ny_t}" rgb1="0.5 0.5 0.5"/>')
+    assets.append(
+        f'<texture name="ground" type="2d" builtin="flat" width="{nx_t}" height="{ny_t}" rgb1="0.5 0.5 0.5"/>'
+    )
     assets.append('<material name="ground" texture="ground" specular="0" shininess="0" reflectance="0"/>')
     rng = np.random.default_rng(np.random.SeedSequence([course.seed, 0x7BEE]))
     tree_geom_names = []
@@ -188,7 +202,9 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
     geoms += [_obstacle_geom(o, i, physics=False) for i, o in enumerate(course.obstacles)]
     for i, (x, y, z, r, col) in enumerate(p.markers):
         assets.append(f'<material name="marker{i}" rgba="{_rgb(col)} 1" emission="1" specular="0"/>')
-        geoms.append(f'<geom name="marker{i}" type="sphere" size="{r}" pos="{x} {y} {z}" material="marker{i}" contype="0" conaffinity="0"/>')
+        geoms.append(
+            f'<geom name="marker{i}" type="sphere" size="{r}" pos="{x} {y} {z}" material="marker{i}" contype="0" conaffinity="0"/>'
+        )
     sd = -sun
     xml = f"""<mujoco model="cropnav_render">
 <compiler angle="radian" autolimits="true"/>
@@ -226,7 +242,7 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
             centres.append((cx, cy))
             j0, i0 = a * cells, bb * cells
             for lod, step in enumerate(LOD_STEPS):
-                sub = h[i0: i0 + cells + 1: step, j0: j0 + cells + 1: step].astype(np.float64)
+                sub = h[i0 : i0 + cells + 1 : step, j0 : j0 + cells + 1 : step].astype(np.float64)
                 n = sub.shape[0]
                 gx = xmin + (j0 + np.arange(n) * step) * course.res
                 gy = ymin + (i0 + np.arange(n) * step) * course.res
@@ -250,7 +266,7 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
     G = mujoco.mjtObj.mjOBJ_GEOM
     tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "ground")
     adr = m.tex_adr[tid]
-    m.tex_data[adr: adr + tex.size] = tex.reshape(-1)
+    m.tex_data[adr : adr + tex.size] = tex.reshape(-1)
     tile_geoms = np.array([[mujoco.mj_name2id(m, G, f"tile{k}_{lod}") for lod in range(2)] for k in names], np.int64)
     tree_geoms = [[mujoco.mj_name2id(m, G, n) for n in names] for names in tree_geom_names]
     return RenderWorld(
@@ -263,8 +279,15 @@ def build_render(course: Course, appearance: Appearance, car: carmod.CarParams,
     )
 
 
-def lod_groups(world: RenderWorld, cam_pos: np.ndarray, cam_forward: np.ndarray, hfov: float,
-               *, fine_dist: float = 5.0, max_dist: float = 42.0) -> None:
+def lod_groups(
+    world: RenderWorld,
+    cam_pos: np.ndarray,
+    cam_forward: np.ndarray,
+    hfov: float,
+    *,
+    fine_dist: float = 5.0,
+    max_dist: float = 42.0,
+) -> None:
     """Show near tiles fine and far ones coarse, hide what is behind or beyond
     ``max_dist`` (writes ``model.geom_group``, which only affects drawing)."""
     m = world.model
@@ -272,8 +295,11 @@ def lod_groups(world: RenderWorld, cam_pos: np.ndarray, cam_forward: np.ndarray,
     nf = np.linalg.norm(fwd)
     rel = world.tile_centres - cam_pos[:2]
     dist = np.hypot(rel[:, 0], rel[:, 1])
-    half_diag = 0.5 * math.sqrt(2.0) * (world.tile_centres[1, 1] - world.tile_centres[0, 1]
-                                        if len(world.tile_centres) > 1 else 4.0)
+    half_diag = (
+        0.5
+        * math.sqrt(2.0)
+        * (world.tile_centres[1, 1] - world.tile_centres[0, 1] if len(world.tile_centres) > 1 else 4.0)
+    )
     if nf < 1e-3:  # looking straight down: everything within range
         vis = dist < max_dist
     else:

@@ -77,7 +77,9 @@ class Subscription:
                 self.malformed += 1
                 count = self.malformed
             if count <= 10 or count % 1000 == 0:
-                log.warning("malformed %s payload on %s (%d so far): %s", self.topic.typename, sample.key_expr, count, exc)
+                log.warning(
+                    "malformed %s payload on %s (%d so far): %s", self.topic.typename, sample.key_expr, count, exc
+                )
             return
         with self._lock:
             self.received += 1
@@ -193,7 +195,9 @@ class Bus:
             except Exception:  # noqa: BLE001
                 log.exception("raw subscriber for %s failed", topic.name)
 
-        sub = self._session.declare_subscriber(topic.key(self.robot), zenoh.handlers.Callback(on_sample, indirect=False))
+        sub = self._session.declare_subscriber(
+            topic.key(self.robot), zenoh.handlers.Callback(on_sample, indirect=False)
+        )
         self._closeables.append(sub)
         return sub
 

@@ -77,7 +77,7 @@ class EpisodeMetadata:
     label: str = ""
     software_version: str = dataclasses.field(default_factory=software_version)
     started_at: str = dataclasses.field(
-        default_factory=lambda: datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        default_factory=lambda: datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     )
 
     def to_record(self) -> dict[str, str]:
@@ -155,7 +155,9 @@ class Recorder:
             if self.closed:
                 raise RuntimeError(f"recorder for {self.path} is closed")
             channel = self._channel(topic, robot or self.metadata.robot)
-            self._writer.add_message(channel_id=channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self.messages)
+            self._writer.add_message(
+                channel_id=channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self.messages
+            )
             self.messages += 1
             self.bytes += len(data)
             if self.first_time is None:
@@ -188,7 +190,9 @@ class Recorder:
 class BusRecorder:
     """Records topics from a live bus into an episode file, payloads untouched."""
 
-    def __init__(self, bus: Bus, path: str | os.PathLike, *, topics: Iterable[Topic], metadata: EpisodeMetadata, **kw: Any):
+    def __init__(
+        self, bus: Bus, path: str | os.PathLike, *, topics: Iterable[Topic], metadata: EpisodeMetadata, **kw: Any
+    ):
         self.recorder = Recorder(path, metadata=metadata, **kw)
         self._subs = []
         for topic in topics:
@@ -293,8 +297,12 @@ def read_head(path: str | os.PathLike) -> LogHead:
             st = summary.statistics
             if st is None:
                 return LogHead(metadata=meta, indexed=True)
-            return LogHead(metadata=meta, indexed=True, message_count=int(st.message_count),
-                           duration=max(0.0, (st.message_end_time - st.message_start_time) * 1e-9))
+            return LogHead(
+                metadata=meta,
+                indexed=True,
+                message_count=int(st.message_count),
+                duration=max(0.0, (st.message_end_time - st.message_start_time) * 1e-9),
+            )
         except Exception:  # noqa: BLE001 - no usable summary: the metadata is at the head of the file
             f.seek(0)
             meta, error = {}, ""
@@ -306,8 +314,9 @@ def read_head(path: str | os.PathLike) -> LogHead:
                         break
             except Exception as exc:  # noqa: BLE001
                 error = f"unreadable: {exc}"
-            return LogHead(metadata=meta, indexed=False,
-                           error=error or "truncated (no index): opens up to its last complete chunk")
+            return LogHead(
+                metadata=meta, indexed=False, error=error or "truncated (no index): opens up to its last complete chunk"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,8 +379,10 @@ class LogReader:
         else:
             self._channels = dict(self._summary.channels)
             self._schemas = dict(self._summary.schemas)
-            self._chunks = [_ChunkAt(c.chunk_start_offset, c.chunk_length)
-                            for c in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)]
+            self._chunks = [
+                _ChunkAt(c.chunk_start_offset, c.chunk_length)
+                for c in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+            ]
             with open(self.path, "rb") as f:
                 self._metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
             stats = self._summary.statistics
@@ -440,9 +451,11 @@ class LogReader:
         self.message_count = sum(len(ti) for ti in self._index.values())
         self._start_ns = min(int(ti.log_ns[0]) for ti in self._index.values())
         self._end_ns = max(int(ti.log_ns[-1]) for ti in self._index.values())
-        self.damage = (f"no index: recovered {self.message_count} messages ({self.duration:.1f} s) in "
-                       f"{len(self._chunks) - len(self._bad)} complete chunks, read up to byte {good} of {self.size}"
-                       + (f" ({stop})" if stop else ""))
+        self.damage = (
+            f"no index: recovered {self.message_count} messages ({self.duration:.1f} s) in "
+            f"{len(self._chunks) - len(self._bad)} complete chunks, read up to byte {good} of {self.size}"
+            + (f" ({stop})" if stop else "")
+        )
         log.warning("%s: %s", self.path, self.damage)
 
     # -- the index ---------------------------------------------------------------------
@@ -474,8 +487,15 @@ class LogReader:
                 continue  # its Channel record was lost to the damage
             sel = a[a[:, 0] == cid]
             schema = self._schemas.get(ch.schema_id)
-            ti = TopicIndex(topic=ch.topic, typename=normalise_type(schema.name if schema else ""), channel=cid,
-                            log_ns=sel[:, 1], times=sel[:, 1] * 1e-9, chunk=sel[:, 2].astype(np.int32), rank=sel[:, 3])
+            ti = TopicIndex(
+                topic=ch.topic,
+                typename=normalise_type(schema.name if schema else ""),
+                channel=cid,
+                log_ns=sel[:, 1],
+                times=sel[:, 1] * 1e-9,
+                chunk=sel[:, 2].astype(np.int32),
+                rank=sel[:, 3],
+            )
             if ch.topic not in out or len(ti) > len(out[ch.topic]):
                 out[ch.topic] = ti
         return out
@@ -605,8 +625,11 @@ class LogReader:
     @property
     def topics(self) -> dict[str, str]:
         """{topic: type name} for every channel."""
-        return {ch.topic: normalise_type(self._schemas[ch.schema_id].name)
-                for ch in self._channels.values() if ch.schema_id in self._schemas}
+        return {
+            ch.topic: normalise_type(self._schemas[ch.schema_id].name)
+            for ch in self._channels.values()
+            if ch.schema_id in self._schemas
+        }
 
     @property
     def start_time(self) -> float:
@@ -647,7 +670,9 @@ class LogReader:
         if not self.truncated:
             with open(self.path, "rb") as f:
                 it = make_reader(f, validate_crcs=True).iter_messages(
-                    topics=None if wanted is None else selected, starting_at=start_ns, ending_before=end_ns,
+                    topics=None if wanted is None else selected,
+                    starting_at=start_ns,
+                    ending_before=end_ns,
                     log_time_order=True,
                 )
                 while True:
@@ -661,9 +686,13 @@ class LogReader:
                     yield LogMessage(channel.topic, types.get(channel.topic, ""), message.log_time, message.data)
         # No summary: the chunks the scan kept, in the index's time order (through
         # read(): each chunk is decompressed once, in order, while the cache holds it).
-        rows = [(t, topic, i) for topic, ti in self.index.items() if topic in selected
-                for i, t in enumerate(ti.log_ns.tolist())
-                if (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)]
+        rows = [
+            (t, topic, i)
+            for topic, ti in self.index.items()
+            if topic in selected
+            for i, t in enumerate(ti.log_ns.tolist())
+            if (start_ns is None or t >= start_ns) and (end_ns is None or t < end_ns)
+        ]
         rows.sort(key=lambda r: r[0])
         for _, topic, i in rows:
             try:

@@ -15,7 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from planner.geometry import CameraModel, matrix_to_quat
+from cropnav.planner.geometry import CameraModel, matrix_to_quat
 
 from ..driver import CameraFrame, Command, ImuSample, Reading, VioPose
 from ._topics import TOPICS, Topic
@@ -166,7 +166,9 @@ def camera_info_message(camera: CameraModel, t: float) -> Any:
 def tf_static_message(camera: CameraModel, t: float) -> Any:
     """The base_link -> camera optical frame transform, as tf_static carries it."""
     T = camera.T_base_camera
-    transform = _m("geometry_msgs/msg/Transform")(translation=_vec3(T[:3, 3]), rotation=_quat(matrix_to_quat(T[:3, :3])))
+    transform = _m("geometry_msgs/msg/Transform")(
+        translation=_vec3(T[:3, 3]), rotation=_quat(matrix_to_quat(T[:3, :3]))
+    )
     stamped = _m("geometry_msgs/msg/TransformStamped")(
         header=header(t, BASE_FRAME), child_frame_id=camera.frame_id, transform=transform
     )
@@ -175,7 +177,7 @@ def tf_static_message(camera: CameraModel, t: float) -> Any:
 
 def camera_model_from_info(info: Any, tf: Any) -> CameraModel:
     """Rebuild the CameraModel from a CameraInfo and the tf_static that places it."""
-    from planner.geometry import quat_to_matrix
+    from cropnav.planner.geometry import quat_to_matrix
 
     if not len(tf.transforms):
         raise ValueError("tf_static holds no transform: the camera cannot be placed")
@@ -242,7 +244,10 @@ def drive_message(command: Command, t: float) -> Any:
 
 def teleop_message(*, seq: int, client: str, speed: float, steering: float, t: float) -> Any:
     return _m("cropnav_msgs/msg/TeleopCommand")(
-        header=header(t, BASE_FRAME), seq=int(seq), client=str(client), drive=_drive(Command(speed=speed, steering=steering))
+        header=header(t, BASE_FRAME),
+        seq=int(seq),
+        client=str(client),
+        drive=_drive(Command(speed=speed, steering=steering)),
     )
 
 

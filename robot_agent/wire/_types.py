@@ -5,13 +5,14 @@ typestore shared by the bus and the logs."""
 from __future__ import annotations
 
 import functools
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-MSG_DIR = Path(__file__).with_name("msg")
+MSG_DIR = Path(str(resources.files(__package__).joinpath("msg")))  # package data, in a checkout and a wheel
 
 
 def _custom_definitions() -> dict[str, str]:

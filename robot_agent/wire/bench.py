@@ -40,7 +40,7 @@ def _imu(t: float) -> ImuSample:
 
 
 def _camera():
-    from planner.geometry import CameraModel
+    from cropnav.planner.geometry import CameraModel
 
     T = np.eye(4)
     T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
@@ -120,13 +120,15 @@ def verdict(ok: bool, *, seconds: float, frames: int, imu: int) -> tuple[str, in
 
 
 def main(argv: list[str] | None = None) -> int:
-    from planner.cli_args import ArgumentParser, endpoint, float_range
+    from cropnav.planner.cli_args import ArgumentParser, endpoint, float_range
 
     parser = ArgumentParser(prog="cropnav bench bus", description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float_range(0.1), default=10.0, help="how long to stream (default 10)")
     parser.add_argument(
-        "--endpoint", type=endpoint, default="tcp/127.0.0.1:7457",
-        help=f"loopback endpoint to use (default tcp/127.0.0.1:7457, not {DEFAULT_ENDPOINT}, so a running agent is undisturbed)"
+        "--endpoint",
+        type=endpoint,
+        default="tcp/127.0.0.1:7457",
+        help=f"loopback endpoint to use (default tcp/127.0.0.1:7457, not {DEFAULT_ENDPOINT}, so a running agent is undisturbed)",
     )
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -149,7 +151,16 @@ def main(argv: list[str] | None = None) -> int:
         for topic in (*_CAMERA_TOPICS, TOPICS.IMU):
             bus.subscribe(topic, on(topic))
         child = subprocess.Popen(
-            [sys.executable, "-m", "robot_agent.wire.bench", "--child", "--seconds", str(args.seconds), "--endpoint", args.endpoint],
+            [
+                sys.executable,
+                "-m",
+                "cropnav.robot_agent.wire.bench",
+                "--child",
+                "--seconds",
+                str(args.seconds),
+                "--endpoint",
+                args.endpoint,
+            ],
             stdout=subprocess.PIPE,
             text=True,
         )
@@ -177,13 +188,14 @@ def main(argv: list[str] | None = None) -> int:
     rate, live = recorder_rate()
     print(f"recorder: {rate:.1f} MB/s sustained vs {live:.2f} MB/s live = {rate / live:.1f}x (target >= 10x)")
     ok &= rate / live >= 10
-    line, code = verdict(ok, seconds=args.seconds, frames=min(sent[t.name] for t in _CAMERA_TOPICS),
-                         imu=sent[TOPICS.IMU.name])
+    line, code = verdict(
+        ok, seconds=args.seconds, frames=min(sent[t.name] for t in _CAMERA_TOPICS), imu=sent[TOPICS.IMU.name]
+    )
     print(line)
     return code
 
 
 if __name__ == "__main__":
-    from planner.cli_args import run_main
+    from cropnav.planner.cli_args import run_main
 
     sys.exit(run_main(main, prog="cropnav bench bus"))
