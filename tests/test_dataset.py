@@ -466,7 +466,11 @@ def test_the_builder_reads_logs_through_the_one_reader():
     names = set()
     for node in ast.walk(ast.parse(src.read_text())):
         if isinstance(node, (ast.Import, ast.ImportFrom)):
-            names |= {a.name for a in node.names} if isinstance(node, ast.Import) else {"." * node.level + (node.module or "")}
+            names |= (
+                {a.name for a in node.names}
+                if isinstance(node, ast.Import)
+                else {"." * node.level + (node.module or "")}
+            )
     assert ".wire" in names  # robot_agent/wire, from robot_agent/dataset.py
     assert not any(n.split(".")[0] in ("mcap", "mcap_ros2", "dashboard") for n in names), names
 
