@@ -59,7 +59,7 @@ from .modes import Mode, ModeMachine, NavigationResult, Observation, Planner, va
 from .navigator import Navigator, goal_distance
 from .random_commands import RandomCommandConfig
 from .recorder import EpisodeRecorder, EpisodeSummary
-from .safety import SensorWatchdog, TeleopGate
+from .safety import RateMeter, SensorWatchdog, TeleopGate
 from .wire import (
     DEFAULT_ROBOT,
     SERVICES,
@@ -101,6 +101,9 @@ class AgentConfig:
     write_index: bool = False  # keep record_dir/index.json up to date (the live agent)
     request_timeout: float = 10.0  # s a bus request waits for the loop
     robot: str = DEFAULT_ROBOT
+    plan_in_background: bool = False  # navigate: plan on a worker thread, the loop never waits (the live agent)
+    max_plan_age: float = 1.0  # s: with background planning, an older plan stops the car (fault plan_stale)
+    rate_window: float = 2.0  # s over which the status's camera_hz, imu_hz and tick_hz are counted
 
 
 class Agent:
@@ -142,7 +145,15 @@ class Agent:
             episodes=cfg.collect_episodes,
             dt=cfg.dt,
         )
-        self.navigator = Navigator(planner, arrival_radius=cfg.arrival_radius, time_limit=cfg.navigate_time_limit)
+        self.navigator = Navigator(
+            planner,
+            arrival_radius=cfg.arrival_radius,
+            time_limit=cfg.navigate_time_limit,
+            background=cfg.plan_in_background,
+            max_plan_age=cfg.max_plan_age,
+        )
+        # what the agent delivers, on its clock (wall time live): the status's health figures
+        self.rates = {name: RateMeter(window=cfg.rate_window) for name in ("camera", "imu", "tick")}
         self.world_seed = int(cfg.world_seed)
         self.goal: np.ndarray | None = None
         self.applied: Command = STOP
@@ -186,6 +197,11 @@ class Agent:
     @property
     def planner_errors(self) -> int:
         return self.navigator.planner_errors
+
+    @property
+    def plan_age(self) -> float:
+        """Seconds since the observation of the plan in force (0 outside navigate)."""
+        return self.navigator.plan_age(self.driver.time) if self.mode is Mode.NAVIGATE else 0.0
 
     @property
     def recorder(self) -> Recorder | None:
@@ -369,6 +385,8 @@ class Agent:
         if planner is None and self.modes.mode is Mode.NAVIGATE:
             self.modes.force(Mode.IDLE)
             self._mode_changed(Mode.NAVIGATE, "")
+        if self.navigator.background:  # a plan the old planner is computing is not this one's
+            self.navigator.forget(self.driver.time)
         self.navigator.planner = planner
 
     # --- episodes and resets ------------------------------------------------------------
@@ -426,6 +444,7 @@ class Agent:
         if self._bus is not None:
             self._bus.drain()
         now = self.clock()
+        self.rates["tick"].add(now)
         while self._inbox:
             arrived, message = self._inbox.popleft()
             self.gate.offer(message, now=arrived)
@@ -476,7 +495,7 @@ class Agent:
                 has_goal=self.goal is not None,
                 observe=lambda: self._observation(t),
                 faults=faults,
-                publish=lambda message: self._publish_plan(message, t),
+                publish=self._publish_plan,
             )
         return None  # idle, estop
 
@@ -506,13 +525,16 @@ class Agent:
             )
             for topic, message in reading_messages(shifted, self.driver.camera):
                 self._emit(topic, message, _msg_stamp(message))
+        now = self.clock()
         for r in readings:  # our own state stays on the driver's clock
             if isinstance(r, CameraFrame):
                 self.last_frame = r
                 self.watchdog.saw("camera", r.stamp)
                 self.files.saw_frame()
+                self.rates["camera"].add(now)
             elif isinstance(r, ImuSample):
                 self._imu.append(r)
+                self.rates["imu"].add(now)
             elif isinstance(r, VioPose):
                 self.last_pose = r
                 self.watchdog.saw("odom", r.stamp)
@@ -602,6 +624,7 @@ class Agent:
             self.driver.send(self.applied)
         except Exception:  # noqa: BLE001 - a dead driver must not keep the file open
             log.exception("could not stop the driver")
+        self.navigator.close()
         self._end_episode("shutdown")
         if self._bus is not None:
             self._bus.close()
@@ -616,6 +639,7 @@ def _msg_stamp(message: Any) -> float:
 
 def status_message(agent: Agent, t: float) -> Any:
     """The cropnav_msgs/msg/AgentStatus of ``agent`` at stamp ``t``."""
+    now = agent.clock()
     pose = agent.last_pose
     ep = agent.files.episode
     return agent_status_message(
@@ -636,4 +660,8 @@ def status_message(agent: Agent, t: float) -> Any:
         plan_latency=float(agent.plan_latency if agent.mode is Mode.NAVIGATE else 0.0),
         world_seed=int(agent.world_seed),
         episodes=len(agent.episodes),
+        camera_hz=agent.rates["camera"].rate(now),
+        imu_hz=agent.rates["imu"].rate(now),
+        tick_hz=agent.rates["tick"].rate(now),
+        plan_age=agent.plan_age,
     )

@@ -41,7 +41,7 @@ from typing import Any
 from .control import CommandError, validate_command
 from .driver import Command
 
-__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "REASONS", "CONTROL_LEASE"]
+__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "RateMeter", "REASONS", "CONTROL_LEASE"]
 
 log = logging.getLogger(__name__)
 
@@ -185,3 +185,31 @@ class SensorWatchdog:
         ``ahead`` seconds (the tick about to start: nothing may drive on a
         reading older than ``timeout``)."""
         return [name for name in self._last if self.age(name, now) + ahead > self.timeout + EPS]
+
+
+class RateMeter:
+    """Events per second over the last ``window`` seconds (a sensor's or the loop's rate).
+
+    Before a whole window has passed, the rate is over the time since the first event."""
+
+    def __init__(self, *, window: float = 2.0):
+        self.window = window
+        self._times: collections.deque[float] = collections.deque()
+        self._first: float | None = None
+
+    def add(self, now: float) -> None:
+        if self._first is None:
+            self._first = now
+        self._times.append(now)
+        self._trim(now)
+
+    def _trim(self, now: float) -> None:
+        while self._times and self._times[0] <= now - self.window:
+            self._times.popleft()
+
+    def rate(self, now: float) -> float:
+        self._trim(now)
+        if self._first is None:
+            return 0.0
+        span = min(self.window, now - self._first)
+        return len(self._times) / span if span > EPS else 0.0

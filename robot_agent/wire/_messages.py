@@ -270,10 +270,15 @@ def agent_status_message(
     plan_latency: float = 0.0,
     world_seed: int = 0,
     episodes: int = 0,
+    camera_hz: float = 0.0,
+    imu_hz: float = 0.0,
+    tick_hz: float = 0.0,
+    plan_age: float = 0.0,
 ) -> Any:
     """cropnav_msgs/AgentStatus (2 Hz): the agent's mode, pose (odom), last
-    applied command, faults, recording and navigation state. ``goal`` None
-    means no goal (has_goal false)."""
+    applied command, faults, recording and navigation state, and its health
+    (sensor and tick rates, the plan's age). ``goal`` None means no goal
+    (has_goal false)."""
     g = (0.0, 0.0, 0.0) if goal is None else goal
     return _m("cropnav_msgs/msg/AgentStatus")(
         header=header(t, ODOM_FRAME),
@@ -293,6 +298,10 @@ def agent_status_message(
         plan_latency=float(plan_latency),
         world_seed=int(world_seed) & 0xFFFFFFFF,
         episodes=int(episodes),
+        camera_hz=float(camera_hz),
+        imu_hz=float(imu_hz),
+        tick_hz=float(tick_hz),
+        plan_age=float(plan_age),
     )
 
 

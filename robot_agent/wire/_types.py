@@ -49,7 +49,7 @@ def serialize(message: Any, typename: str) -> bytes:
 
 # Fields appended to a message after logs were recorded with it: CDR bytes of the
 # older definition end that many bytes early, and read with the fields zero.
-APPENDED_BYTES = {"cropnav_msgs/msg/Plan": 4}  # uint32 samples_used
+APPENDED_BYTES = {"cropnav_msgs/msg/Plan": 4, "cropnav_msgs/msg/AgentStatus": 16}  # samples_used; 4 health floats
 
 
 def deserialize(data: bytes | memoryview, typename: str) -> Any:

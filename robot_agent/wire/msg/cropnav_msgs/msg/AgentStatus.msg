@@ -28,3 +28,12 @@ float32 plan_latency
 uint32 world_seed
 # Episodes recorded by this agent since start.
 uint32 episodes
+# Health, counted by the agent over the last 2 s of its clock (wall time live):
+# camera frames, IMU samples and control ticks per second delivered.
+# Logs recorded before these fields existed read 0.
+float32 camera_hz
+float32 imu_hz
+float32 tick_hz
+# Navigate: seconds since the observation of the plan in force (or since there
+# has been none); 0 outside navigate. The car stops when it exceeds the limit.
+float32 plan_age
