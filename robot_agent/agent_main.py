@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import logging
+import os
 import signal
 import sys
 import threading
@@ -26,7 +27,7 @@ from .wire import DEFAULT_ENDPOINT, Bus
 
 log = logging.getLogger("cropnav.robot_agent.agent_main")
 
-DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "robot_agent.synthetic_driver:SyntheticDriver"}  # --driver's names
+DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "cropnav.robot_agent.synthetic_driver:SyntheticDriver"}  # --driver's names
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=positive_int,
         default=None,
         help="navigate: trajectories per Plan message, the cheapest (default: all K)",
+    )
+    p.add_argument(
+        "--max-plan-age",
+        type=positive_float,
+        default=1.0,
+        help="navigate: stop the car when the plan in force is older than this, s (default 1)",
     )
     p.add_argument(
         "--threads",
@@ -170,6 +177,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 episodes_per_world=args.episodes_per_world,
                 navigate_time_limit=args.navigate_time_limit,
                 wall_stamps=not args.lockstep,
+                # real time: plan off the loop, which never waits for it; lockstep keeps plans in the
+                # tick (reproducible), and so does the oracle, which reads the simulator the loop steps
+                plan_in_background=not args.lockstep and args.model != "oracle",
+                max_plan_age=args.max_plan_age,
                 write_index=True,
             )
             agent = Agent(driver, bus=bus, config=config, clock=time.monotonic, planner=planner)
@@ -202,6 +213,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _load_model(args: argparse.Namespace):
     """The dynamics model (None for the oracle, whose model is the driver); imports torch."""
+    # OpenMP's workers spin after each parallel region by default, taking the cores the
+    # 10 Hz loop and the renderer need; passive ones sleep (read when torch loads OpenMP)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     import cropnav.planner.models  # noqa: F401  (torchvision now, before any rendering)
