@@ -98,6 +98,7 @@ class AgentConfig:
     commands: RandomCommandConfig = dataclasses.field(default_factory=RandomCommandConfig)
     command_seed: int | None = None  # seed of the random commands; None = world_seed
     wall_stamps: bool = False  # stamps = driver time + wall-clock epoch (live), else driver time
+    stamp_epoch: float = 0.0  # without wall_stamps: stamps = driver time + this (a run's start, not 1970)
     write_index: bool = False  # keep record_dir/index.json up to date (the live agent)
     request_timeout: float = 10.0  # s a bus request waits for the loop
     robot: str = DEFAULT_ROBOT
@@ -270,7 +271,7 @@ class Agent:
         return max(0.0, t + self._offset)
 
     def _sync_stamps(self) -> None:
-        self._offset = time.time() - self.driver.time if self.config.wall_stamps else 0.0
+        self._offset = time.time() - self.driver.time if self.config.wall_stamps else self.config.stamp_epoch
 
     # --- requests (loop thread) ---------------------------------------------------------
 

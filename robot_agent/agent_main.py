@@ -177,6 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 episodes_per_world=args.episodes_per_world,
                 navigate_time_limit=args.navigate_time_limit,
                 wall_stamps=not args.lockstep,
+                stamp_epoch=float(int(time.time())),  # --lockstep: driver time from the run's start
                 # real time: plan off the loop, which never waits for it; lockstep keeps plans in the
                 # tick (reproducible), and so does the oracle, which reads the simulator the loop steps
                 plan_in_background=not args.lockstep and args.model != "oracle",

@@ -146,6 +146,7 @@ def collect(
         commands=commands or RandomCommandConfig(),
         command_seed=command_seed,
         wall_stamps=False,
+        stamp_epoch=float(int(time.time())),  # lockstep stamps from the run's start (rosbag2 tools), not 1970
     )
     k = config.episodes_per_world
     worlds = [list(range(w, min(w + k, episodes))) for w in range(0, episodes, k)]

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from .wire import EpisodeMetadata, Recorder, software_version
+from .wire import TF, TOPICS, EpisodeMetadata, Recorder, odom_tf_message, software_version, write_folder_metadata
 
 __all__ = ["EpisodeRecorder", "EpisodeSummary", "write_index", "INDEX_FORMAT"]
 
@@ -114,6 +114,13 @@ def write_index(root: Path, episodes: Iterable[EpisodeSummary | dict], *, info: 
         w.writeheader()
         w.writerows(rows)
     os.replace(root / ".index.csv.tmp", root / "index.csv")
+    # each folder of episode files is also a rosbag2 bag (ros2 bag info/play, rosbags)
+    folders: dict[Path, list[str]] = collections.defaultdict(list)
+    for d in rows:
+        f = root / d["file"]
+        folders[f.parent].append(f.name)
+    for folder, names in folders.items():
+        write_folder_metadata(folder, names)
     return index
 
 
@@ -163,6 +170,8 @@ class EpisodeRecorder:
     def write(self, topic: Any, message: Any, stamp: float) -> None:
         if self.recorder is not None:
             self.recorder.write(topic, message, log_time=stamp, robot=self.robot)
+            if topic is TOPICS.ODOM:  # the log's /tf: odom -> base_link from the VIO
+                self.recorder.write(TF, odom_tf_message(message), log_time=stamp, robot=self.robot)
 
     def saw_frame(self) -> None:
         if self.episode is not None:

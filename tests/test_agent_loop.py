@@ -144,6 +144,7 @@ def test_recorded_episode_decodes_and_its_duration_matches(tmp_path):
         "tf_static": 30,
         "imu": 300,
         "odom": 90,
+        "tf": 90,  # odom -> base_link, one per VIO pose (the log's /tf)
         "cmd/applied": 30,
         "cmd/teleop": 30,
         "status": 6,

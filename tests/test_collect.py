@@ -11,9 +11,11 @@ from cropnav.robot_agent.wire import LogReader
 
 
 def _applied(path):
+    log = LogReader(path)
+    epoch = float(log.end_metadata["stamp_epoch_s"])  # stamps count from the run's start (each run its own)
     return [
-        (m.log_time, m.decode().drive.speed, m.decode().drive.steering_angle)
-        for m in LogReader(path).messages(topics=["raicart/cmd/applied"])
+        (round(m.log_time - epoch, 6), m.decode().drive.speed, m.decode().drive.steering_angle)
+        for m in log.messages(topics=["raicart/cmd/applied"])
     ]
 
 

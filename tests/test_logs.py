@@ -188,3 +188,104 @@ def test_bus_recorder_records_live_topics(tmp_path):
     assert r.message_count == 55 and r.end_metadata["ended_by"] == "operator"
     cmds = [m.decode() for m in r.messages(topics=["/raicart/cmd/applied"])]
     assert len(cmds) == 5 and cmds[0].drive.speed == 0.5
+
+
+# --- rosbag2-ready logs (issue 16 item 4) -------------------------------------------------
+
+
+def _recorded_folder(tmp_path, *, epoch=1_700_000_000.0, seconds=2.0):
+    """A lockstep agent on the fake car recording one episode, stamps from ``epoch``."""
+    from fake_driver import FakeDriver
+
+    from cropnav.robot_agent.agent import Agent, AgentConfig
+    from cropnav.robot_agent.wire import teleop_message
+
+    driver = FakeDriver()
+    agent = Agent(driver, config=AgentConfig(record_dir=tmp_path, stamp_epoch=epoch, write_index=True))
+    assert agent.set_mode("teleop", client="op").ok and agent.start_recording("bag").ok
+    for seq in range(1, int(seconds / agent.config.dt) + 1):  # driven, so that the VIO pose moves
+        agent.offer_teleop(teleop_message(seq=seq, client="op", speed=1.0, steering=0.2, t=driver.time))
+        agent.step()
+    assert agent.stop_recording().ok
+    agent.close()
+    return Path(agent.episodes[0].file)
+
+
+def test_channels_carry_rosbag2_qos_and_type_hashes(tmp_path):
+    from rosbags.interfaces import QosDurability, QosReliability
+    from rosbags.rosbag2.metadata import parse_qos
+    from rosbags.typesys import Stores, get_typestore
+
+    path = tmp_path / "ep.mcap"
+    with Recorder(path, metadata=EpisodeMetadata(mode="teleop")) as rec:
+        for topic, msg in reading_messages([frame(), imu(), vio()], camera()):
+            rec.write(topic, msg, log_time=1.5)
+    jazzy = get_typestore(Stores.ROS2_JAZZY)  # an independent typestore: the released definitions
+    with open(path, "rb") as fh:
+        channels = {ch.topic: ch for ch in make_reader(fh).get_summary().channels.values()}
+    assert set(channels) == {"/raicart/" + t.name for t in TOPICS.sensors()}
+    for topic in TOPICS.sensors():
+        ch = channels["/raicart/" + topic.name]
+        (qos,) = parse_qos(ch.metadata["offered_qos_profiles"])  # rosbags' own parser of rosbag2's YAML
+        assert qos.reliability == QosReliability.RELIABLE
+        want = QosDurability.TRANSIENT_LOCAL if topic is TOPICS.TF_STATIC else QosDurability.VOLATILE
+        assert qos.durability == want and qos.depth == (1 if topic is TOPICS.TF_STATIC else 10)
+        assert ch.metadata["topic_type_hash"] == jazzy.hash_rihs01(topic.typename)
+        assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
+
+
+def test_agent_log_has_tf_from_the_vio_and_stamps_from_the_runs_start(tmp_path):
+    epoch = 1_700_000_000.0
+    path = _recorded_folder(tmp_path, epoch=epoch)
+    r = LogReader(path)
+    assert r.topics["/raicart/tf"] == "tf2_msgs/msg/TFMessage"
+    odom = [m.decode() for m in r.messages(topics=["/raicart/odom"])]
+    tf = [m.decode() for m in r.messages(topics=["/raicart/tf"])]
+    assert len(tf) == len(odom) > 30  # one transform per VIO pose (30 Hz)
+    for o, t in zip(odom, tf, strict=True):
+        (tr,) = t.transforms
+        assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+        assert (tr.header.stamp.sec, tr.header.stamp.nanosec) == (o.header.stamp.sec, o.header.stamp.nanosec)
+        p = o.pose.pose.position
+        assert (tr.transform.translation.x, tr.transform.translation.y) == (p.x, p.y)
+        assert tr.transform.rotation.w == o.pose.pose.orientation.w
+    assert odom[-1].pose.pose.position.x > 0  # the car moved: a real pose, not the identity
+    # header stamps and log times start at the run's start, not in 1970, and the file says the offset
+    assert epoch <= odom[0].header.stamp.sec <= epoch + 5 and epoch <= r.start_time <= epoch + 5
+    assert float(r.end_metadata["stamp_epoch_s"]) == epoch
+
+
+def test_recording_folder_is_a_rosbag2_bag_rosbags_opens(tmp_path):
+    from rosbags.interfaces import QosDurability
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from cropnav.robot_agent.wire import typestore
+
+    path = _recorded_folder(tmp_path)
+    import yaml
+
+    info = yaml.safe_load((tmp_path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["relative_file_paths"] == [path.name] and info["version"] == 9
+    ours = LogReader(path)
+    with Reader(tmp_path) as bag:
+        assert bag.duration == ours._end_ns - ours._start_ns + 1  # rosbags' end is exclusive
+        assert bag.message_count == ours.message_count
+        assert bag.start_time == ours._start_ns and bag.end_time == ours._end_ns + 1  # rosbags' end is exclusive
+        by_topic = {c.topic: c for c in bag.connections}
+        assert set(by_topic) == set(ours.topics)
+        for name, c in by_topic.items():
+            assert c.msgtype == ours.topics[name] and c.msgcount == len(ours.index[name])
+        (static_qos,) = by_topic["/raicart/tf_static"].ext.offered_qos_profiles
+        assert static_qos.durability == QosDurability.TRANSIENT_LOCAL and static_qos.depth == 1
+        jazzy = get_typestore(Stores.ROS2_JAZZY)
+        assert by_topic["/raicart/imu"].digest == jazzy.hash_rihs01("sensor_msgs/msg/Imu")
+        # every message decodes with rosbags (our .msg types registered for the cropnav ones)
+        store = typestore()
+        counts: dict[str, int] = {}
+        for conn, _, raw in bag.messages():
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if hasattr(msg, "header") and not conn.topic.endswith("/cmd/teleop"):  # teleop: the sender's stamp
+                assert msg.header.stamp.sec >= 1_700_000_000
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+        assert counts == {name: len(ti) for name, ti in ours.index.items()}

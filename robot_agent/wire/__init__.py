@@ -16,9 +16,11 @@ from ._log import (
     LogReader,
     Recorder,
     TopicIndex,
+    file_summary,
     normalise_type,
     read_head,
     software_version,
+    write_folder_metadata,
 )
 from ._messages import (
     BASE_FRAME,
@@ -37,6 +39,7 @@ from ._messages import (
     header,
     imu_message,
     odom_message,
+    odom_tf_message,
     plan_message,
     plan_view,
     reading_messages,
@@ -48,6 +51,7 @@ from ._messages import (
     teleop_message,
     tf_static_message,
 )
+from ._rosbag import TF, channel_metadata, offered_qos, qos_yaml, type_hash
 from ._topics import DEFAULT_ROBOT, SERVICES, TOPICS, Service, Topic
 from ._types import deserialize, msg_type, msgdef, serialize, typestore
 
@@ -71,6 +75,14 @@ __all__ = [
     "Recorder",
     "TopicIndex",
     "normalise_type",
+    "file_summary",
+    "write_folder_metadata",
+    "odom_tf_message",
+    "TF",
+    "channel_metadata",
+    "offered_qos",
+    "qos_yaml",
+    "type_hash",
     "read_head",
     "software_version",
     "BASE_FRAME",

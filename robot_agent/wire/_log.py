@@ -29,6 +29,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from ._bus import Bus
+from ._rosbag import channel_metadata, write_bag_metadata
 from ._topics import DEFAULT_ROBOT, Topic
 from ._types import deserialize, msgdef, serialize
 
@@ -41,9 +42,11 @@ __all__ = [
     "LogReader",
     "Recorder",
     "TopicIndex",
+    "file_summary",
     "normalise_type",
     "read_head",
     "software_version",
+    "write_folder_metadata",
 ]
 
 log = logging.getLogger(__name__)
@@ -141,7 +144,10 @@ class Recorder:
                     name=topic.typename, encoding="ros2msg", data=msgdef(topic.typename).encode()
                 )
                 self._schemas[topic.typename] = schema
-            channel = self._writer.register_channel(topic=key, message_encoding="cdr", schema_id=schema)
+            # QoS and type hash as rosbag2's MCAP storage writes them (tf_static latched on play)
+            channel = self._writer.register_channel(
+                topic=key, message_encoding="cdr", schema_id=schema, metadata=channel_metadata(topic)
+            )
             self._channels[key] = channel
         return channel
 
@@ -215,6 +221,52 @@ class BusRecorder:
             except Exception:  # noqa: BLE001 - the bus may be closed already
                 pass
         self.recorder.close(**kw)
+
+
+def file_summary(path: str | os.PathLike) -> dict[str, Any] | None:
+    """Counts and times of one MCAP file from its summary alone, per topic with the
+    channel's QoS and type hash: what a rosbag2 metadata.yaml lists for a storage
+    file. None for a file without a summary (a recorder that was killed)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - truncated or not MCAP: no summary
+        return None
+    if summary is None or summary.statistics is None:
+        return None
+    st = summary.statistics
+    topics = {}
+    for cid, ch in summary.channels.items():
+        schema = summary.schemas.get(ch.schema_id)
+        topics[ch.topic] = {
+            "type": normalise_type(schema.name) if schema else "",
+            "count": int(st.channel_message_counts.get(cid, 0)),
+            "qos": ch.metadata.get("offered_qos_profiles", ""),
+            "hash": ch.metadata.get("topic_type_hash", ""),
+        }
+    count = int(st.message_count)
+    start = int(st.message_start_time) if count else 0
+    return {
+        "path": path.name,
+        "start": start,
+        "duration": max(0, int(st.message_end_time) - start) if count else 0,
+        "count": count,
+        "topics": topics,
+    }
+
+
+def write_folder_metadata(folder: str | os.PathLike, files: Iterable[str | os.PathLike] | None = None) -> Path | None:
+    """Make ``folder`` a rosbag2 bag: its ``metadata.yaml`` lists ``files`` (default:
+    every ``*.mcap`` in it, by name), each episode one storage file. None when
+    no file has a summary."""
+    folder = Path(folder)
+    names = sorted(p.name for p in folder.glob("*.mcap")) if files is None else [Path(f).name for f in files]
+    infos, skipped = [], []
+    for name in names:
+        info = file_summary(folder / name)
+        (infos.append(info) if info is not None else skipped.append(name))
+    return write_bag_metadata(folder, infos, skipped=skipped)
 
 
 # --- reading ---------------------------------------------------------------------------

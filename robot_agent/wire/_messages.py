@@ -435,3 +435,21 @@ def plan_view(message: Any) -> PlanView:
         )
     except ValueError as exc:
         raise ValueError(f"inconsistent Plan message (K={k}, H={h}, C={c}): {exc}") from None
+
+
+# --- transforms -----------------------------------------------------------------
+
+
+def odom_tf_message(odom: Any) -> Any:
+    """/tf's odom -> base_link from an Odometry (the VIO), stamped as it is: what
+    tf listeners, Foxglove and ``ros2 bag play`` need to place the robot."""
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    transform = _m("geometry_msgs/msg/Transform")(
+        translation=_vec3((p.x, p.y, p.z)), rotation=_quat((q.x, q.y, q.z, q.w))
+    )
+    stamped = _m("geometry_msgs/msg/TransformStamped")(
+        header=_m("std_msgs/msg/Header")(stamp=odom.header.stamp, frame_id=odom.header.frame_id or ODOM_FRAME),
+        child_frame_id=odom.child_frame_id or BASE_FRAME,
+        transform=transform,
+    )
+    return _m("tf2_msgs/msg/TFMessage")(transforms=[stamped])
