@@ -31,7 +31,7 @@ DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "cropnav.robot_agent.synthetic_dr
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cropnav.planner.cli_args import ArgumentParser, endpoint, nonnegative_int, positive_float, positive_int
+    from cropnav.planner.cli_args import ArgumentParser, endpoint, nonnegative_int, port, positive_float, positive_int
 
     p = ArgumentParser(prog="cropnav agent", description=__doc__.split("\n\n")[0])
     p.add_argument("--world-seed", type=nonnegative_int, default=0, help="the simulated world (default 0)")
@@ -115,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="the robot: sim (MuJoCo, the default), synthetic (a flat course drawn without a simulator, "
         "robot_agent.synthetic_driver: light, for the dashboard), or a Driver class",
     )
+    p.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="also serve the Foxglove WebSocket protocol (camera, depth, IMU, odometry, tf, the plan drawn)",
+    )
+    p.add_argument("--foxglove-host", default="127.0.0.1", help="Foxglove: address to bind (default 127.0.0.1)")
+    p.add_argument("--foxglove-port", type=port, default=8765, help="Foxglove: port (default 8765)")
+    p.add_argument(
+        "--foxglove-token",
+        default=None,
+        help="Foxglove: the token a client must give (?token=) beyond loopback (default $CROPNAV_TOKEN)",
+    )
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -128,6 +140,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         CostWeights.parse(args.cost_weights)
     except (TypeError, ValueError) as exc:
         return usage_error("cropnav agent", f"--cost-weights {args.cost_weights!r}: {exc}")
+    from .foxglove_bridge import is_loopback
+
+    foxglove_token = args.foxglove_token or os.environ.get("CROPNAV_TOKEN") or None
+    if args.foxglove and not is_loopback(args.foxglove_host) and not foxglove_token:
+        return usage_error(
+            "cropnav agent", f"--foxglove-host {args.foxglove_host} is beyond loopback: give --foxglove-token"
+        )
     logging.basicConfig(
         level=getattr(logging, args.log_level.upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -185,6 +204,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 write_index=True,
             )
             agent = Agent(driver, bus=bus, config=config, clock=time.monotonic, planner=planner)
+            bridge = None
+            if args.foxglove:  # reads the agent's own topics from its bus
+                from .foxglove_bridge import FoxgloveBridge
+
+                bridge = FoxgloveBridge(bus, host=args.foxglove_host, port=args.foxglove_port, token=foxglove_token)
+                print(f"cropnav agent: Foxglove on ws://{args.foxglove_host}:{bridge.port}", flush=True)
             if args.mode != "idle":
                 reply = agent.set_mode(args.mode)
                 if not reply.ok:
@@ -200,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 agent.run(seconds=args.seconds, realtime=not args.lockstep, stop=stop)
             finally:
                 agent.close()
+                if bridge is not None:
+                    bridge.close()
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
