@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("cropnav.robot_agent.dataset", "build a labelled dataset from recorded episodes"),
     "train": ("cropnav.planner.train", "train Crop-LSTM or a baseline"),
     "replay": ("cropnav.dashboard.replay", "open a log in the dashboard's replay view"),
+    "logs": ("cropnav.robot_agent.logs_recover", "logs recover FILE: make a log cut short by a kill readable"),
 }
 
 # cropnav eval NAME -> module

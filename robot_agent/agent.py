@@ -39,6 +39,7 @@ directly, without any thread.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -169,6 +170,7 @@ class Agent:
         self._status_due = driver.time
         self.watchdog.reset(driver.time)
         self._inbox: collections.deque[tuple[float, Any]] = collections.deque()  # (arrival, teleop message)
+        self.record_fault: str | None = None  # why the last recording stopped on its own, until the next one
         self._closed = False
         self._bus: BusAdapter | None = None
         if bus is not None:
@@ -265,7 +267,33 @@ class Agent:
     def _emit(self, topic: Any, message: Any, stamp: float) -> None:
         if self._bus is not None:
             self._bus.publish(topic, message)
-        self.files.write(topic, message, stamp)
+        self._write(topic, message, stamp)
+
+    def _write(self, topic: Any, message: Any, stamp: float) -> None:
+        try:
+            self.files.write(topic, message, stamp)
+        except OSError as exc:  # a full disk (ENOSPC), a removed drive: stop recording, keep driving
+            self._recording_failed(exc)
+
+    def _recording_failed(self, exc: OSError) -> None:
+        """The episode file cannot be written: close what can be closed (the chunks
+        already written stay readable, `cropnav logs recover` completes them), say
+        why in the faults until the next recording, and leave collect mode, which
+        exists to record."""
+        rec = self.files.recorder
+        self.record_fault = f"recording_failed:{exc.strerror or type(exc).__name__}"
+        log.error("recording stopped: cannot write %s: %s", getattr(rec, "path", "?"), exc)
+        try:
+            self._end_episode("write_error")
+        except Exception:  # noqa: BLE001 - its end record may not fit either
+            log.exception("could not close the episode file")
+            with contextlib.suppress(Exception):
+                rec._file.close()  # type: ignore[union-attr]  # release the handle whatever the writer's state
+        if self.modes.mode is Mode.COLLECT:
+            self.collector.stop()
+            self.modes.force(Mode.IDLE)
+            self.applied = self.shaper.stop()
+            self.driver.send(self.applied)
 
     def _stamp(self, t: float) -> float:
         return max(0.0, t + self._offset)
@@ -316,8 +344,10 @@ class Agent:
         if old is Mode.COLLECT and new is not Mode.COLLECT:
             self._end_episode("estop" if new is Mode.ESTOP else "mode_change")
             self.collector.stop()
-        if new is Mode.COLLECT and old is not Mode.COLLECT and self.recording:
-            self._end_episode("collect_started")
+        if new is Mode.COLLECT and old is not Mode.COLLECT:
+            self.record_fault = None
+            if self.recording:
+                self._end_episode("collect_started")
         if new is Mode.NAVIGATE and old is not Mode.NAVIGATE:
             self.navigator.begin(self.driver.time)
         if old is Mode.NAVIGATE and new is not Mode.NAVIGATE and self.navigation is None:
@@ -366,6 +396,7 @@ class Agent:
             return Reply.error("no record directory is configured (--record-dir)")
         if self.recorder is not None:
             return Reply.error(f"already recording to {self.recorder.path}")
+        self.record_fault = None
         try:
             path = self._open_recording(kind="recording", label=label)
         except OSError as exc:
@@ -450,9 +481,12 @@ class Agent:
             arrived, message = self._inbox.popleft()
             self.gate.offer(message, now=arrived)
             if getattr(message, "__msgtype__", None) == TOPICS.CMD_TELEOP.typename:
-                self.files.write(TOPICS.CMD_TELEOP, message, self._stamp(self.driver.time))
+                self._write(TOPICS.CMD_TELEOP, message, self._stamp(self.driver.time))
         if self.modes.mode is Mode.COLLECT and self.files.episode is None:
-            self._begin_collect_episode()
+            try:
+                self._begin_collect_episode()
+            except OSError as exc:  # no room for a new file
+                self._recording_failed(exc)
         t = self.driver.time
         faults: list[str] = []
         target = self._target(now, t, faults)
@@ -468,9 +502,9 @@ class Agent:
         faults.extend(f"stale_{name}" for name in self.watchdog.stale(t, ahead=cfg.dt))
         self.faults = faults
         self._after_advance(t)
-        fault = self.navigator.fault
-        if fault is not None and fault not in faults:
-            faults.append(fault)
+        for fault in (self.navigator.fault, self.record_fault):
+            if fault is not None and fault not in faults:
+                faults.append(fault)
         t = self.driver.time  # a new collect episode may have reset the world
         if t >= self._status_due - EPS:
             self._status_due = t + cfg.status_period

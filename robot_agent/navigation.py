@@ -67,6 +67,7 @@ from .wire import as_logged, plan_message
 __all__ = [
     "NavigationConfig",
     "NavigationPlanner",
+    "PlanError",
     "goal_in_base",
     "weights_path",
     "load_dynamics_model",
@@ -108,6 +109,14 @@ def goal_in_base(
     if on_ground:
         out[2] = 0.0
     return out
+
+
+class PlanError(RuntimeError):
+    """A plan refused; ``fault`` is the name the agent shows (navigator: the car stops)."""
+
+    def __init__(self, fault: str, message: str):
+        super().__init__(message)
+        self.fault = fault
 
 
 class NavigationPlanner:
@@ -198,6 +207,10 @@ class NavigationPlanner:
             clock=self.clock,
             budget=self.budget,
         )
+        chosen = out.chosen
+        if not (np.isfinite(float(out.total[chosen])) and bool(np.isfinite(out.positions[chosen].numpy()).all())):
+            # NaN/inf predictions make every cost NaN and argmin meaningless: drive on none of it
+            raise PlanError("model_non_finite", "the model predicted NaN or infinite motion: no plan")
         seq = out.chosen_commands  # (H, 2)
         repeat = max(1, int(round(out.dt / self.config.command_dt)))
         commands = [Command(speed=float(s), steering=float(d)) for s, d in np.repeat(seq, repeat, axis=0)]
