@@ -17,6 +17,13 @@ episode's data does not depend on ``--jobs``. An episode ends when the car is
 stuck, flipped, collided or off the map (``driver.termination()``), or after
 ``--seconds``; the next one starts from a reset. The random commands are
 described in :mod:`robot_agent.random_commands`.
+
+With ``--ray ADDRESS`` each world's episodes are one Ray task instead
+(:mod:`robot_agent.ray_tasks`: one CPU and ``--task-memory`` each, retried
+once); workers write the episodes into ``OUT`` themselves, so ``OUT`` must
+be on storage every worker sees, and the index is rewritten here as each
+episode is reported. A world that fails twice is listed under ``failed`` in
+the index (``complete`` false) and the command exits 1 after the others.
 """
 
 from __future__ import annotations
@@ -43,7 +50,8 @@ __all__ = ["collect", "main", "DEFAULT_DRIVER"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_DRIVER = "robot_agent.sim:SimDriver"
+DEFAULT_DRIVER = "cropnav.robot_agent.sim:SimDriver"  # the installed name: found from any folder
+TASK_MEMORY_MB = 1024  # what a Ray task reserves: one simulator and its renderer (measured ~0.5 GB, docs/SCALE.md)
 
 
 def _resolve(factory: str | Callable[..., Any]) -> Callable[..., Any]:
@@ -120,6 +128,29 @@ class CollectResult:
         return self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else float("inf")
 
 
+def _ray_world(factory: Any, world_seed: int, config: AgentConfig, indices: list[int], *, emit: Any) -> dict:
+    """A Ray task: one world's episodes, in order, each emitted as its file is closed."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # built for its own world at once (the collector would rebuild a base-seed world for it: the same data)
+    driver = _make_driver(factory, world_seed + indices[0] // config.episodes_per_world)
+    agent = None
+    try:
+        agent = Agent(driver, config=config)
+        limits = {"limits": dataclasses.asdict(driver.limits), "driver_name": driver.name}
+        episodes = []
+        for index in indices:
+            d = _run_episode(agent, index, lambda s, c: None).to_dict()
+            emit({"episode": d, **limits})
+            episodes.append(d)
+        return {"episodes": episodes, **limits}
+    finally:
+        try:
+            if agent is not None:
+                agent.close()
+        finally:
+            driver.close()
+
+
 def collect(
     out: str | os.PathLike,
     *,
@@ -132,11 +163,20 @@ def collect(
     commands: RandomCommandConfig | None = None,
     command_seed: int | None = None,
     progress: bool = True,
+    ray: str | None = None,
+    task_memory_mb: int | None = None,
+    stamp_epoch: float | None = None,
 ) -> CollectResult:
-    """Collect ``episodes`` episodes of at most ``seconds`` each into ``out``."""
+    """Collect ``episodes`` episodes of at most ``seconds`` each into ``out``.
+
+    ``ray``: run each world as a Ray task on that cluster (``local``, ``auto``
+    or an address; see :mod:`robot_agent.ray_tasks`), ``jobs`` then sizes a
+    ``local`` cluster. ``stamp_epoch``: where the stamps count from (default:
+    the run's start, in whole seconds); two runs given the same one write the
+    same messages."""
     if episodes < 1 or seconds <= 0:
         raise ValueError("need at least one episode of positive length")
-    out = Path(out)
+    out = Path(out).resolve() if ray else Path(out)  # a Ray worker's cwd is not ours
     ep_dir = out / "episodes"
     config = AgentConfig(
         world_seed=world_seed,
@@ -146,7 +186,8 @@ def collect(
         commands=commands or RandomCommandConfig(),
         command_seed=command_seed,
         wall_stamps=False,
-        stamp_epoch=float(int(time.time())),  # lockstep stamps from the run's start (rosbag2 tools), not 1970
+        # lockstep stamps from the run's start (rosbag2 tools), not 1970
+        stamp_epoch=float(int(time.time())) if stamp_epoch is None else float(stamp_epoch),
     )
     k = config.episodes_per_world
     worlds = [list(range(w, min(w + k, episodes))) for w in range(0, episodes, k)]
@@ -165,6 +206,8 @@ def collect(
         "commands": dataclasses.asdict(config.commands),
         "complete": False,
     }
+    if ray:
+        info["ray"] = ray
     summaries: list[dict] = []
     t0 = time.perf_counter()
 
@@ -201,7 +244,9 @@ def collect(
         bar.update(stepped + credit)
 
     try:
-        if jobs == 1:
+        if ray:
+            _on_ray(ray, driver, world_seed, config, worlds, jobs, task_memory_mb, bar, info, advance, on_episode, out)
+        elif jobs == 1:
             drv = _make_driver(driver, world_seed)
             agent = Agent(drv, config=config)
             limits = dataclasses.asdict(drv.limits)
@@ -223,6 +268,52 @@ def collect(
         info["realtime_factor"] = round(sim / wall, 2) if wall > 0 else None
         index = write_index(out, summaries, info=info)
     return CollectResult(out=out, index=index, wall_seconds=wall, sim_seconds=sim)
+
+
+def _on_ray(address, driver, world_seed, config, worlds, jobs, memory_mb, bar, info, advance, on_episode, out) -> None:
+    from . import ray_tasks
+
+    seen: set[int] = set()  # a retried world reports its episodes again: count each once
+
+    def episode(key: str, item: dict) -> None:
+        d = item["episode"]
+        if d["index"] in seen:
+            return
+        seen.add(d["index"])
+        sim = float(d["sim_seconds"])
+        advance(sim, max(0.0, config.episode_seconds - sim))  # the budget, as the other paths count it
+        on_episode(d, item["limits"], item["driver_name"])
+
+    def result(key: str, value: dict) -> None:
+        for d in value["episodes"]:
+            episode(key, {"episode": d, "limits": value["limits"], "driver_name": value["driver_name"]})
+
+    def show(s: ray_tasks.Status) -> None:
+        bar.set_description_str(f"collect on Ray, worlds: {s}")
+
+    k = config.episodes_per_world
+    items = [(f"world {world_seed + w[0] // k}", (driver, world_seed, config, w)) for w in worlds]
+    with ray_tasks.cluster(address, local_cpus=jobs):
+        failures = ray_tasks.run(
+            _ray_world,
+            items,
+            resources=ray_tasks.Resources(cpus=1, memory_mb=memory_mb),
+            on_result=result,
+            on_emit=episode,
+            on_status=show,
+            shared_dir=out,
+        )
+    if failures:
+        info["failed"] = [
+            {"task": f.key, "episodes": list(w), "attempts": f.attempts, "error": f.error}
+            for f in failures
+            for key, (*_, w) in items
+            if key == f.key
+        ]
+        raise RuntimeError(
+            f"{len(failures)} of {len(items)} worlds failed twice (listed in index.json under failed): "
+            + "; ".join(f"{f.key}: {f.error}" for f in failures)
+        )
 
 
 def _parallel(driver, world_seed, config, worlds, jobs, advance, on_episode) -> None:
@@ -320,6 +411,9 @@ def build_parser():
         default=min(2, os.cpu_count() or 1),
         help="worker processes, one simulator each (default: min(2, CPUs))",
     )
+    from . import ray_tasks
+
+    ray_tasks.add_arguments(parser, memory_mb=TASK_MEMORY_MB)
     parser.add_argument(
         "--overwrite", action="store_true", help="write into an output folder that already holds episodes"
     )
@@ -385,6 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             commands=commands,
             command_seed=args.command_seed,
             progress=not args.no_progress,
+            ray=args.ray,
+            task_memory_mb=args.task_memory,
         )
     except KeyboardInterrupt:
         print(f"cropnav collect: interrupted; {out / 'index.json'} lists the episodes finished so far", file=sys.stderr)

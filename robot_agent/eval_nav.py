@@ -29,6 +29,12 @@ acceleration in consecutive 1 s windows, (m/s^2)^2) and the distance driven
 until termination (Table 3), the termination reasons, plan latency; and
 every trial. The markdown goes to ``--out``, the rows to the same name
 .json.
+
+With ``--ray ADDRESS`` every trial is one Ray task (:mod:`robot_agent.ray_tasks`:
+``--threads`` CPUs and ``--task-memory`` each, retried once), its row added
+to the journal here as it returns; ``--record-dir`` must then be on storage
+every worker sees. Trials that fail twice are named on stderr and left out
+of the journal (``--resume`` runs them again); the command then exits 1.
 """
 
 from __future__ import annotations
@@ -56,6 +62,9 @@ import numpy as np
 __all__ = ["DelayedDriver", "DelayedPlanner", "TrialResult", "run_trial", "bumpiness_experienced", "summarize", "main"]
 
 PLANNERS = ("crop_lstm", "badgr_modified", "oracle", "bicycle")
+TASK_MEMORY_MB = (
+    2048  # what a Ray trial reserves: a simulator, its renderer and a model (~1 GB measured, docs/SCALE.md)
+)
 EPS = 1e-9
 
 
@@ -438,6 +447,43 @@ def run_seed(task: tuple[int, list[tuple[str, float, int]], dict], progress=None
     return rows
 
 
+def _ray_trial(task: tuple[int, list[tuple[str, float, int]], dict], *, emit: Any) -> list[dict]:
+    """A Ray task: one trial (its worker keeps the simulator and the models for the next one)."""
+    return run_seed(task)
+
+
+def _ray_opts(opts: dict) -> dict:
+    """The options with every path absolute: a Ray worker's cwd is not ours."""
+    out = dict(opts)
+    out["weights"] = {k: str(Path(v).resolve()) for k, v in opts["weights"].items()}
+    for key in ("weights_dir", "record_dir"):
+        if out[key]:
+            out[key] = str(Path(out[key]).resolve())
+    return out
+
+
+def _run_on_ray(args: argparse.Namespace, tasks: list, bar: Any, add: Any) -> list:
+    """Every task on Ray; ``add(rows)`` as each returns. Returns the tasks that failed twice."""
+    from . import ray_tasks
+
+    def show(s: ray_tasks.Status) -> None:
+        bar.set_description_str(f"on Ray: {s}")
+
+    items = []
+    for task in tasks:
+        seed, ((name, distance, _),), _ = task  # one trial per task
+        items.append((f"{name} {distance:g} m seed {seed}", (task,)))
+    with ray_tasks.cluster(args.ray, local_cpus=args.jobs):
+        return ray_tasks.run(
+            _ray_trial,
+            items,
+            resources=ray_tasks.Resources(cpus=max(1, args.threads), memory_mb=args.task_memory),
+            on_result=lambda key, rows: add(rows),
+            on_status=show,
+            shared_dir=args.record_dir,
+        )
+
+
 # --- the report --------------------------------------------------------------------------------
 
 
@@ -664,7 +710,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-margin", type=nonnegative_float, default=20.0, help="s")
     p.add_argument("--weights-dir", default=None, help="where shipped names resolve (default planner/weights)")
     p.add_argument("--threads", type=nonnegative_int, default=2, help="torch threads per process (default 2)")
-    p.add_argument("--jobs", type=positive_int, default=1, help="processes, one world seed at a time each (default 1)")
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        help="processes, one world seed at a time each (with --ray local: the cluster's CPUs; default 1)",
+    )
+    from . import ray_tasks
+
+    ray_tasks.add_arguments(p, memory_mb=TASK_MEMORY_MB)
     p.add_argument("--record-dir", default=None, help="record every trial (MCAP, plans included) under this folder")
     p.add_argument(
         "--out",
@@ -774,9 +828,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in planners:
                 if (name, float(d), args.world_seed + i) not in finished:
                     per_seed[args.world_seed + i].append((name, float(d), i))
-    if args.jobs <= 1:  # one process: one world at a time keeps its simulator
+    if args.jobs <= 1 and not args.ray:  # one process: one world at a time keeps its simulator
         tasks = [(seed, jobs, opts) for seed, jobs in sorted(per_seed.items())]
-    else:  # a pool: one trial per task, so the journal gains every trial as it ends (nothing lost to a stop)
+    else:  # a pool or Ray: one trial per task, so the journal gains every trial as it ends (nothing lost to a stop)
         tasks = [(seed, [job], opts) for seed, jobs in sorted(per_seed.items()) for job in jobs]
     total = sum(len(j) for _, j, _ in tasks)
     rows: list[dict] = [r for r in done if r["planner"] in planners]
@@ -792,8 +846,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             with journal.open("a") as f:
                 f.write(json.dumps(r.to_dict(), default=str) + "\n")
 
+    failed: list = []
     try:
-        if args.jobs <= 1:
+        if args.ray:
+
+            def add(part: list[dict]) -> None:
+                rows.extend(part)
+                for r in part:
+                    show(TrialResult(**r))
+
+            opts_abs = _ray_opts(opts)
+            failed = _run_on_ray(args, [(seed, jobs, opts_abs) for seed, jobs, _ in tasks], bar, add)
+        elif args.jobs <= 1:
             for task in tasks:
                 rows += run_seed(task, progress=show)
         else:
@@ -817,7 +881,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"- command: `cropnav eval nav {' '.join(argv if argv is not None else sys.argv[1:])}`",
             f"- date: {datetime.datetime.now(datetime.UTC).strftime('%Y-%m-%d %H:%M UTC')}; "
             f"wall {wall:.0f} s on {os.cpu_count()} CPU(s) ({platform.processor() or platform.machine()}), "
-            f"torch {torch.__version__}, {args.threads} thread(s) x {args.jobs} job(s)",
+            f"torch {torch.__version__}, {args.threads} thread(s) x "
+            + (f"{args.jobs} job(s)" if not args.ray else f"Ray tasks (--ray {args.ray})"),
             f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
             f"course family {args.course}, appearance {args.appearance}, protocol {args.protocol} "
             f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
@@ -837,6 +902,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         out_path.write_text(report)
         out_path.with_suffix(".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1, default=str))
         print(f"wrote {out_path} and {out_path.with_suffix('.json')}", file=sys.stderr)
+    if failed:
+        for f in failed:
+            print(f"cropnav eval nav: {f.key} failed {f.attempts} time(s): {f.error}", file=sys.stderr)
+        print(
+            f"cropnav eval nav: error: {len(failed)} trial(s) failed twice; --resume runs them again",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
