@@ -39,8 +39,10 @@ from cropnav.robot_agent.wire import (
     stamp_seconds,
 )
 
+from .events import StatusEvents
 from .frames import decode_frame_header, encode_frame, frame_header
 from .overlay import camera_json, frame_overlay, goal_pixel, motion_between, plan_payload
+from .topics import TopicMonitor
 
 __all__ = [
     "Hub",
@@ -52,6 +54,7 @@ __all__ = [
     "decode_frame_header",
     "status_payload",
     "depth_view_jpeg",
+    "health_of",
 ]
 
 log = logging.getLogger(__name__)
@@ -62,6 +65,8 @@ PATH_MAX = 20000
 PATH_STEP = 0.05  # m between path points
 ODOM_HISTORY = 300  # odometry samples kept (10 s at 30 Hz) to find the pose at a plan's time
 DEPTH_VIEW_MAX = 12.0  # m at the end of the depth colour map
+LOG_MAX = 300  # events kept for the log panel of a page that opens later
+GOAL_ARROW_M = 1.5  # length of the drawn goal heading, m
 
 
 # --- fan-out to browsers ------------------------------------------------------------
@@ -71,7 +76,7 @@ class ClientSlot:
     """One browser's mailbox: the latest message per kind (plus bounded lists for
     incremental kinds such as series and notices)."""
 
-    APPEND_KINDS = ("series", "notice")
+    APPEND_KINDS = ("series", "notice", "event")
     APPEND_MAX = 64
 
     def __init__(self, client: str):
@@ -256,6 +261,14 @@ class LiveState:
         self.status: Any = None
         self.status_json: dict[str, Any] | None = None
         self.status_time: float | None = None  # monotonic receive time
+        self.plan_time: float | None = None  # monotonic receive time of the last plan
+        self.events = StatusEvents()
+        self.log: collections.deque = collections.deque(maxlen=LOG_MAX)  # events, for the log panel
+        self.event_listeners: list[Any] = []  # callables(event, status payload), e.g. the waypoint queue
+        # the dashboard's own knowledge of the goal it sent (the wire's goal is a point):
+        # (odom point, heading in odom or None); and the waypoints still to visit, in odom
+        self.goal_heading: tuple[np.ndarray, float | None] | None = None
+        self.waypoints: list[np.ndarray] = []
         self.frame_time: float | None = None
         # (stamp, R, p) of recent odometry: the poses at a plan's and a frame's time
         self._odom_hist: collections.deque = collections.deque(maxlen=ODOM_HISTORY)
@@ -287,6 +300,7 @@ class LiveState:
             "odom": sub(TOPICS.ODOM, self._on_odom),
             "imu": sub(TOPICS.IMU, self._on_imu),
         }
+        self.topics = TopicMonitor(self.bus.subscribe_raw)
 
     def close(self) -> None:
         self.bus.close()
@@ -407,6 +421,7 @@ class LiveState:
         with self.lock:
             self.plan = view
             self.plan_pose = self._pose_at(view.stamp)
+            self.plan_time = time.monotonic()
             self.counts["plan"] += 1
             if 0 <= view.chosen < len(view.total_cost):
                 self.series["cost"].add(view.stamp, float(view.total_cost[view.chosen]))
@@ -430,7 +445,22 @@ class LiveState:
             self._update_collection(msg, t)
             payload = self.status_dict()
             self.status_json = payload
+            events = self.events.feed(payload)
+            for ev in events:
+                self.log.append(ev.as_dict())
         self.hub.post("status", payload)
+        for ev in events:
+            self.hub.post("event", ev.as_dict())
+            for f in list(self.event_listeners):
+                try:
+                    f(ev, payload)
+                except Exception:  # noqa: BLE001
+                    log.exception("event listener failed")
+        for f in list(self.event_listeners):
+            try:
+                f(None, payload)
+            except Exception:  # noqa: BLE001
+                log.exception("status listener failed")
         self._notify("status")
 
     def _update_collection(self, msg: Any, t: float) -> None:
@@ -462,10 +492,28 @@ class LiveState:
             else:
                 c.disk_bytes = (c._others_bytes or 0) + c.episode_bytes
 
+    def post_event(self, event: dict[str, Any]) -> None:
+        """An event the dashboard itself knows of (the waypoint queue's), to the log and the pages."""
+        with self.lock:
+            self.log.append(event)
+        self.hub.post("event", event)
+
     def status_dict(self) -> dict[str, Any]:
         if self.status is None:
             return {"type": "status", "connected": False}
-        return status_payload(self.status, collection=self.collection.as_dict())
+        out = status_payload(self.status, collection=self.collection.as_dict())
+        out["goal_yaw"] = self.goal_yaw()
+        return out
+
+    def goal_yaw(self) -> float | None:
+        """The heading (rad, odom) the operator gave the agent's current goal, if this
+        dashboard sent that goal (the wire's goal is a point: the heading stays here)."""
+        s, gh = self.status, self.goal_heading
+        if s is None or gh is None or gh[1] is None or not s.has_goal:
+            return None
+        if np.hypot(s.goal.x - gh[0][0], s.goal.y - gh[0][1]) > 0.05:
+            return None
+        return round(float(gh[1]), 4)
 
     def _on_odom(self, msg: Any) -> None:
         p = msg.pose.pose.position
@@ -510,7 +558,7 @@ class LiveState:
     ) -> dict[str, Any]:
         """A frame's header, with the plan re-projected from the car's pose at ``stamp`` (lock held)."""
         motion = None if self.plan is None or stamp is None else motion_between(self.plan_pose, self._pose_at(stamp))
-        return frame_header(
+        header = frame_header(
             kind=kind,
             seq=self.seq,
             stamp=stamp,
@@ -521,6 +569,26 @@ class LiveState:
             overlay=frame_overlay(self.plan, self.camera, motion),
             depth_max=depth_max,
         )
+        header.update(self._goal_extras())
+        return header
+
+    def _goal_extras(self) -> dict[str, Any]:
+        """The goal's heading and the queued waypoints, as pixels from the latest pose
+        (like goal_px): ``goal_dir_px`` the tip of a GOAL_ARROW_M arrow along the
+        heading, ``waypoints_px`` one [u, v] or null per waypoint still to visit."""
+        out: dict[str, Any] = {}
+        cam, pose, s = self.camera, None, self.status
+        yaw = self.goal_yaw()
+        if yaw is not None and cam is not None:
+            pose = self.pose()
+            tip = np.array([s.goal.x, s.goal.y, s.goal.z]) + GOAL_ARROW_M * np.array(
+                [math.cos(yaw), math.sin(yaw), 0.0]
+            )
+            out["goal_dir_px"] = goal_pixel(cam, tip, pose)
+        if self.waypoints and cam is not None:
+            pose = pose or self.pose()
+            out["waypoints_px"] = [goal_pixel(cam, w[:3], pose) for w in self.waypoints]
+        return out
 
     def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
         """base_link in odom: (R 3x3, t 3), from odometry, else the status."""
@@ -573,6 +641,36 @@ class LiveState:
         p_odom = self.base_to_odom(p_base)
         return p_odom, p_base, d
 
+    def pixel_heading(self, p_base: np.ndarray, u2: float, v2: float) -> float | None:
+        """The heading (rad, in odom) from the goal at ``p_base`` towards where pixel
+        (u2, v2) meets the ground plane through the goal (rviz's 2D Goal Pose drag);
+        above the horizon, along that pixel's ray. None for a drag under 5 cm."""
+        cam = self.camera
+        if cam is None:
+            raise GoalError(503, "no camera model yet (camera_info and tf_static not received)")
+        origin = cam.unproject(u2, v2, 0.0)
+        ray = cam.unproject(u2, v2, 1.0) - origin
+        p_base = np.asarray(p_base, float)
+        if ray[2] < -1e-6:
+            end = origin + ray * (p_base[2] - origin[2]) / ray[2]
+            vec = end[:2] - p_base[:2]
+        else:
+            vec = ray[:2]
+        if float(np.hypot(*vec)) < 0.05:
+            return None
+        pose = self.pose()
+        if pose is None:
+            raise GoalError(503, "no odometry from the agent yet: cannot place a heading")
+        d = pose[0] @ np.array([vec[0], vec[1], 0.0])
+        return float(math.atan2(d[1], d[0]))
+
+    def base_yaw_to_odom(self, yaw: float) -> float:
+        pose = self.pose()
+        if pose is None:
+            raise GoalError(503, "no odometry from the agent yet: cannot place a base_link heading")
+        d = pose[0] @ np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        return float(math.atan2(d[1], d[0]))
+
     # --- snapshots -----------------------------------------------------------------
 
     def agent_age(self) -> float:
@@ -582,6 +680,23 @@ class LiveState:
     def frame_age(self) -> float:
         t = self.frame_time
         return math.inf if t is None else time.monotonic() - t
+
+    def plan_age(self) -> float:
+        t = self.plan_time
+        return math.inf if t is None else time.monotonic() - t
+
+    def health(self) -> dict[str, Any]:
+        """The pill's level and reasons (see :func:`health_of`), with what it read."""
+        with self.lock:
+            s = self.status_json
+        return health_of(
+            agent_age=self.agent_age(),
+            camera_hz=self.topics.rate(TOPICS.COLOR.name),
+            camera_nominal=TOPICS.COLOR.rate_hz,
+            mode=None if not s or not s.get("connected") else s.get("mode"),
+            plan_age=self.plan_age(),
+            faults=[] if not s else list(s.get("faults") or ()),
+        )
 
     def flush_series(self) -> dict[str, list[list[float]]]:
         with self.lock:
@@ -605,6 +720,7 @@ class LiveState:
                 "has_plan": self.plan is not None,
                 "path_points": len(self.path),
                 "clients": self.hub.clients(),
+                "log": list(self.log)[-20:],
             }
 
 
@@ -617,6 +733,55 @@ def depth_view_jpeg(depth: np.ndarray) -> bytes | None:
     bgr[~valid] = (40, 20, 20)
     ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
     return jpeg.tobytes() if ok else None
+
+
+AGENT_SILENT_S = 2.5  # no status (2 Hz) for this long: the agent is silent
+PLAN_LATE_S = 2.0  # navigating with no plan for this long (plans come at 2 Hz): amber
+CAMERA_LOW = 0.5  # of the nominal rate: below it, amber
+RED_FAULTS = ("stale_", "termination:", "planner_error")
+
+
+def health_of(
+    *,
+    agent_age: float,
+    camera_hz: float | None,
+    camera_nominal: float | None,
+    mode: str | None,
+    plan_age: float,
+    faults: list[str],
+) -> dict[str, Any]:
+    """One health verdict from the agent's liveness, the camera's rate (from its
+    stamps), the plan's age while navigating and the faults: ``level`` ok, warn or
+    bad (the worst reason), ``text`` the pill's words, ``reasons`` for its hover."""
+    reasons: list[tuple[str, str]] = []
+    if math.isinf(agent_age):
+        reasons.append(("bad", "no status from the agent yet"))
+    elif agent_age > AGENT_SILENT_S:
+        reasons.append(("bad", f"agent silent for {agent_age:.0f} s"))
+    if camera_hz is None or camera_hz == 0:
+        reasons.append(("bad", "no camera frames" + ("" if camera_hz is None else " for over a second")))
+    elif camera_nominal and camera_hz < CAMERA_LOW * camera_nominal:
+        reasons.append(("warn", f"camera at {camera_hz:.1f} Hz (expected {camera_nominal:g} Hz)"))
+    if mode == "navigate" and plan_age > PLAN_LATE_S:
+        reasons.append(
+            ("warn", "navigating without a plan yet" if math.isinf(plan_age) else f"last plan {plan_age:.1f} s old")
+        )
+    if mode == "estop":
+        reasons.append(("bad", "e-stop latched"))
+    for f in faults:
+        reasons.append(("bad" if f.startswith(RED_FAULTS) else "warn", f"fault {f}"))
+    level = "ok"
+    for lv, _ in reasons:
+        if lv == "bad" or (lv == "warn" and level == "ok"):
+            level = lv
+    if level == "ok":
+        text = "agent: live"
+    elif math.isinf(agent_age) or agent_age > AGENT_SILENT_S:
+        text = "agent: no status yet" if math.isinf(agent_age) else f"agent: silent {agent_age:.0f} s"
+    else:
+        text = "agent: " + next(r for lv, r in reasons if lv == level)
+    hz = None if camera_hz is None else round(camera_hz, 2)
+    return {"level": level, "text": text, "reasons": [r for _, r in reasons], "camera_hz": hz}
 
 
 def status_payload(s: Any, *, collection: dict[str, Any]) -> dict[str, Any]:

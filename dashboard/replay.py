@@ -41,6 +41,7 @@ from cropnav.planner.geometry import CameraModel
 from cropnav.planner.shipped import weights_dir
 from cropnav.robot_agent.wire import camera_model_from_info, decode_color, decode_depth, plan_view, stamp_seconds
 
+from .events import events_of
 from .frames import encode_frame, frame_header
 from .http_guard import (
     ConnectionLimits,
@@ -68,6 +69,7 @@ from .overlay import (
 )
 from .requests import valid_client
 from .server import STATIC_DIR
+from .topics import RATE_WINDOW_S, cdr_stamp, field_value, message_stamp, message_tree, numeric_paths
 
 __all__ = ["create_replay_app", "main", "ModelStore", "FUTURE_SECONDS"]
 
@@ -77,6 +79,42 @@ MAX_SAMPLES = 1024
 MAX_SESSIONS = 8  # open logs (one per page) kept at once
 CLIP_QUEUE = 2  # clip exports waiting behind the one running; more get 503
 CLIP_MEMORY = 256 << 20  # bytes a clip's frames may take while it is encoded
+FIELD_MESSAGES = 6000  # messages a field plot decodes at most (evenly spread over the log)
+SIZE_SAMPLES = 8  # messages read per topic to estimate its bytes/s
+
+
+class Cancelled(Exception):
+    """A long action (a clip export) cancelled from the page."""
+
+
+class ClipJobs:
+    """Progress and cancellation of clip exports, by the page's job id."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.jobs: collections.OrderedDict[str, dict[str, Any]] = collections.OrderedDict()
+
+    def start(self, job: str) -> dict[str, Any]:
+        with self.lock:
+            entry = self.jobs[job] = {"done": 0, "total": 0, "state": "waiting", "cancel": False}
+            while len(self.jobs) > 32:
+                self.jobs.popitem(last=False)
+            return entry
+
+    def get(self, job: str) -> dict[str, Any] | None:
+        with self.lock:
+            e = self.jobs.get(job)
+            return None if e is None else {k: v for k, v in e.items() if k != "cancel"}
+
+    def cancel(self, job: str) -> bool:
+        with self.lock:
+            e = self.jobs.get(job)
+            if e is None or e["state"] in ("done", "cancelled", "failed"):
+                return False
+            e["cancel"] = True
+            return True
+
+
 SHIPPED_MODELS = ("crop_lstm", "badgr_modified")
 WEIGHTS_DIR = weights_dir()
 
@@ -87,6 +125,11 @@ WEIGHTS_DIR = weights_dir()
 class OpenBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(min_length=1, max_length=1000)
+
+
+class JobBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    job: str = Field(min_length=4, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
 
 
 class PredictBody(BaseModel):
@@ -205,6 +248,117 @@ class Replay:
         # what the 3D scene reads (the LiveState interface it uses), when there is one
         self.view = SceneView(self)
         self.scene_enabled = False
+        self._sizes: dict[str, float | None] = {}
+        self._events: list[dict[str, Any]] | None = None
+
+    # --- the inspector over the log's topics ---------------------------------------------
+
+    def topic_rows(self, t: float) -> list[dict[str, Any]]:
+        """The topic list at log time t: each topic's rate over the 2 s of log time
+        before t, bytes/s (its mean message size, from a few messages, times that
+        rate), the stamp of its latest message at t and how old that is."""
+        s = self.session
+        rows = []
+        for name, ti in sorted(s.topics.items()):
+            n = len(ti.times)
+            i = ti.at(t)
+            window = ti.between(t - RATE_WINDOW_S, t)
+            w = ti.times[window.start : window.stop]
+            rate = (len(w) - 1) / (w[-1] - w[0]) if len(w) >= 2 and w[-1] > w[0] else (0.0 if i >= 0 else None)
+            size = self._mean_size(name)
+            stamp = None
+            if i >= 0:
+                with contextlib.suppress(Exception):
+                    stamp = cdr_stamp(s.reader.read(name, i).data, ti.typename)
+            rows.append(
+                {
+                    "name": name,
+                    "type": ti.typename,
+                    "count": n,
+                    "hz": None if rate is None else round(rate, 2),
+                    "bytes_per_s": None if rate is None or size is None else round(rate * size),
+                    "last_stamp": None if stamp is None else round(stamp, 3),
+                    "age": None if i < 0 else round(t - float(ti.times[i]), 2),
+                    "mean_bytes": None if size is None else round(size),
+                }
+            )
+        return rows
+
+    def _mean_size(self, topic: str) -> float | None:
+        cached = self._sizes.get(topic)
+        if cached is not None or topic in self._sizes:
+            return cached
+        ti = self.session.topics[topic]
+        idx = np.unique(np.linspace(0, len(ti.times) - 1, min(SIZE_SAMPLES, len(ti.times))).astype(int))
+        sizes = []
+        for i in idx.tolist():
+            with contextlib.suppress(Exception):
+                sizes.append(len(self.session.reader.read(topic, i).data))
+        self._sizes[topic] = float(np.mean(sizes)) if sizes else None
+        return self._sizes[topic]
+
+    def topic_message(self, topic: str, t: float) -> dict[str, Any]:
+        s = self.session
+        ti = s.topics.get(topic)
+        if ti is None:
+            raise KeyError(f"no topic {topic!r} in this log: one of {', '.join(sorted(s.topics))}")
+        i = ti.at(t)
+        if i < 0:
+            return {"name": topic, "type": ti.typename, "message": None, "stamp": None, "bytes": 0, "numeric": []}
+        raw = s.reader.read(topic, i)
+        message = raw.decode()
+        return {
+            "name": topic,
+            "type": ti.typename,
+            "index": i,
+            "log_time": float(ti.times[i]),
+            "stamp": message_stamp(message),
+            "bytes": len(raw.data),
+            "message": message_tree(message),
+            "numeric": numeric_paths(message),
+        }
+
+    def field_series(self, topic: str, path: str) -> dict[str, Any]:
+        """One numeric field over the whole log: [stamp (else log time), value] per
+        message (at most FIELD_MESSAGES, evenly spread: the note says so)."""
+        s = self.session
+        ti = s.topics.get(topic)
+        if ti is None:
+            raise KeyError(f"no topic {topic!r} in this log")
+        n = len(ti.times)
+        idx = np.arange(n) if n <= FIELD_MESSAGES else np.unique(np.linspace(0, n - 1, FIELD_MESSAGES).astype(int))
+        points, skipped, first_error = [], 0, ""
+        for i in idx.tolist():
+            try:
+                m = s.reader.read(topic, i).decode()
+            except Exception:  # noqa: BLE001 - a damaged chunk costs its points
+                skipped += 1
+                continue
+            try:
+                v = field_value(m, path)
+            except ValueError as exc:
+                if not points:
+                    raise
+                first_error = first_error or str(exc)
+                continue
+            if math.isfinite(v):
+                st = message_stamp(m)
+                points.append([round(st if st is not None else float(ti.times[i]), 4), round(v, 6)])
+        note = "" if len(idx) == n else f"every {n / len(idx):.1f}th of {n} messages"
+        if skipped:
+            note += f"{'; ' if note else ''}{skipped} unreadable"
+        return {"ok": True, "name": f"{topic}:{path}", "points": points, "note": note}
+
+    def events(self) -> list[dict[str, Any]]:
+        """The agent's events over the log (arrival, failure, e-stop, modes, faults)."""
+        if self._events is None:
+            s = self.session
+            statuses = []
+            for i in range(s.count("status")):
+                with contextlib.suppress(Exception):
+                    statuses.append(_status_payload(s.decode("status", i)))
+            self._events = [e.as_dict() for e in events_of(statuses)]
+        return self._events
 
     def camera_at(self, t: float) -> CameraModel | None:
         s = self.session
@@ -512,15 +666,22 @@ class Replay:
         cv2.putText(img, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
         return img
 
-    def clip(self, start: float, end: float, fmt: str, *, fps: float = 10.0, scale: int = 2) -> tuple[bytes, int]:
+    def clip(
+        self, start: float, end: float, fmt: str, *, fps: float = 10.0, scale: int = 2, progress: Any = None
+    ) -> tuple[bytes, int]:
+        """The annotated frames between two log times as a GIF or MP4. ``progress(done,
+        total)`` is called after each frame; it may raise :class:`Cancelled`."""
         s = self.session
+        tick = progress or (lambda done, total: None)
         times = s.times("color")
         sel = times[(times >= start - 1e-9) & (times <= end + 1e-9)]
         if len(sel) == 0:
             raise ValueError(f"no frames between {start:.3f} and {end:.3f}")
         if len(sel) > MAX_CLIP_FRAMES:
             raise ValueError(f"{len(sel)} frames: a clip holds at most {MAX_CLIP_FRAMES}; choose a shorter span")
+        tick(0, len(sel))
         first = self.render(float(sel[0]), scale=scale)
+        tick(1, len(sel))
         h, w = first.shape[:2]
         need = len(sel) * h * w * (1 if fmt == "gif" else 0) + 8 * h * w * 3
         if need > CLIP_MEMORY:
@@ -534,9 +695,13 @@ class Replay:
                 writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
                 if not writer.isOpened():
                     raise RuntimeError("OpenCV cannot write MP4 here")
-                for i, t in enumerate(sel):
-                    writer.write(first if i == 0 else self.render(float(t), scale=scale))
-                writer.release()
+                try:
+                    for i, t in enumerate(sel):
+                        writer.write(first if i == 0 else self.render(float(t), scale=scale))
+                        if i:
+                            tick(i + 1, len(sel))
+                finally:
+                    writer.release()
             else:
                 from PIL import Image
 
@@ -546,8 +711,9 @@ class Replay:
                     )
 
                 images = [palette(first)]
-                for t in sel[1:]:
+                for i, t in enumerate(sel[1:], start=2):
                     images.append(palette(self.render(float(t), scale=scale)))
+                    tick(i, len(sel))
                 images[0].save(
                     path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False
                 )
@@ -726,6 +892,7 @@ def create_replay_app(
 
     mount_scene_proxy(app, lambda: holder["scene"], limits=ConnectionLimits(total=16, per_address=8))
     clip_gate = threading.BoundedSemaphore(1)
+    clip_jobs = ClipJobs()
     clip_waiting = {"n": 0}
     clip_lock = threading.Lock()
 
@@ -876,6 +1043,67 @@ def create_replay_app(
             {"ready": True, "progress": 1.0, "seconds": s.series_seconds, "error": s.series_error, "data": data}
         )
 
+    @app.get("/api/replay/topics")
+    def replay_topics(request: Request, t: float = Query(...)) -> dict[str, Any]:
+        """The inspector's topic list at log time t (every topic of the file)."""
+        r = current(request)
+        check_t(r, t)
+        with r.lock:
+            rows = r.topic_rows(t)
+        return {"t": t, "topics": rows, "note": f"{len(rows)} topics in {Path(r.name).name}"}
+
+    @app.get("/api/replay/message")
+    def replay_message(
+        request: Request, topic: str = Query(..., min_length=1, max_length=300), t: float = Query(...)
+    ) -> dict[str, Any]:
+        """The latest message of ``topic`` at log time t, as a tree."""
+        r = current(request)
+        check_t(r, t)
+        try:
+            with r.lock:
+                return r.topic_message(topic, t)
+        except KeyError as exc:
+            raise HTTPException(404, str(exc.args[0])) from None
+        except (LogError, ValueError) as exc:
+            raise HTTPException(422, f"cannot read {topic} at t = {t:.3f}: {exc}") from None
+
+    @app.get("/api/replay/field")
+    def replay_field(
+        request: Request,
+        topic: str = Query(..., min_length=1, max_length=300),
+        path: str = Query(..., min_length=1, max_length=300),
+    ) -> dict[str, Any]:
+        """A numeric field of a topic over the whole log, for the field plot."""
+        r = current(request)
+        try:
+            return r.field_series(topic, path)
+        except KeyError as exc:
+            raise HTTPException(404, str(exc.args[0])) from None
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+
+    @app.get("/api/replay/events")
+    def replay_events(request: Request) -> dict[str, Any]:
+        """The log panel: the agent's events over the log, from its statuses."""
+        r = current(request)
+        with r.lock:
+            return {"events": r.events()}
+
+    @app.get("/api/replay/clip/progress")
+    def clip_progress(
+        job: str = Query(..., min_length=4, max_length=64, pattern=r"^[A-Za-z0-9_-]+$"),
+    ) -> dict[str, Any]:
+        e = clip_jobs.get(job)
+        if e is None:
+            raise HTTPException(404, f"no clip export {job!r}")
+        return e
+
+    @app.post("/api/replay/clip/cancel")
+    def clip_cancel(body: JobBody) -> dict[str, Any]:
+        if not clip_jobs.cancel(body.job):
+            raise HTTPException(409, f"clip export {body.job!r} is not running")
+        return {"ok": True, "message": "cancelling the clip export"}
+
     @app.get("/api/replay/models")
     def models_list() -> dict[str, Any]:
         return {"models": store.entries()}
@@ -903,6 +1131,7 @@ def create_replay_app(
         end: float = Query(...),
         format: str = Query("gif", pattern="^(gif|mp4)$"),
         fps: float = Query(10.0, gt=0, le=60),
+        job: str | None = Query(None, min_length=4, max_length=64, pattern=r"^[A-Za-z0-9_-]+$"),
     ) -> Response:
         r = current(request)
         check_t(r, start, "start")
@@ -918,12 +1147,27 @@ def create_replay_app(
                     headers={"Retry-After": "10"},
                 )
             clip_waiting["n"] += 1
+        entry = clip_jobs.start(job) if job else {"cancel": False}
+
+        def progress(done: int, total: int) -> None:
+            entry.update(done=done, total=total, state="rendering")
+            if entry["cancel"]:
+                raise Cancelled(f"cancelled after {done} of {total} frames")
+
         try:
+            if entry["cancel"]:
+                raise Cancelled("cancelled before it started")
             with clip_gate:
-                data, n = r.clip(start, end, format, fps=fps)
+                data, n = r.clip(start, end, format, fps=fps, progress=progress)
+            entry["state"] = "done"
+        except Cancelled as exc:
+            entry["state"] = "cancelled"
+            raise HTTPException(409, f"clip export {exc}") from None
         except ValueError as exc:
+            entry["state"] = "failed"
             raise HTTPException(422, str(exc)) from None
         except RuntimeError as exc:
+            entry["state"] = "failed"
             raise HTTPException(422, str(exc)) from None
         finally:
             with clip_lock:

@@ -23,6 +23,9 @@ __all__ = [
     "RecordingBody",
     "CollectionBody",
     "ResetBody",
+    "WaypointIndexBody",
+    "EmptyBody",
+    "PlotBody",
     "valid_client",
 ]
 
@@ -72,11 +75,22 @@ class GoalBody(_Body):
     frame: Literal["odom", "base_link"] = "odom"
     u: Number | None = Field(default=None, ge=-1e5, le=1e5)
     v: Number | None = Field(default=None, ge=-1e5, le=1e5)
+    # the heading: yaw (rad, in ``frame``) with a point; with a pixel, the pixel the
+    # drag ended at (u2, v2), read on the ground plane through the goal
+    yaw: Number | None = Field(default=None, ge=-2 * math.pi, le=2 * math.pi)
+    u2: Number | None = Field(default=None, ge=-1e5, le=1e5)
+    v2: Number | None = Field(default=None, ge=-1e5, le=1e5)
 
     @model_validator(mode="after")
     def _one_form(self) -> GoalBody:
         point = self.x is not None or self.y is not None
         pixel = self.u is not None or self.v is not None
+        if (self.u2 is None) != (self.v2 is None):
+            raise ValueError("a dragged heading needs both u2 and v2")
+        if self.u2 is not None and not pixel:
+            raise ValueError("u2, v2 (a dragged heading) go with a pixel goal (u, v)")
+        if self.yaw is not None and pixel:
+            raise ValueError("yaw goes with a point goal (x, y); a pixel goal takes its heading as u2, v2")
         if point and pixel:
             raise ValueError("give either x and y, or u and v, not both")
         if point and (self.x is None or self.y is None):
@@ -90,6 +104,22 @@ class GoalBody(_Body):
     @property
     def is_pixel(self) -> bool:
         return self.u is not None
+
+
+class WaypointIndexBody(_Body):
+    index: Integer = Field(ge=0, le=10_000)
+
+
+class EmptyBody(_Body):
+    pass
+
+
+class PlotBody(_Body):
+    """A numeric field of a topic to plot (``remove``: stop plotting it)."""
+
+    topic: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_/]+$")
+    path: str = Field(min_length=1, max_length=300)
+    remove: StrictBool = False
 
 
 class TeleopBody(_Body):

@@ -62,13 +62,18 @@ from .live import GoalError, Hub, LiveState
 from .requests import (
     MAX_GOAL_COORD,
     CollectionBody,
+    EmptyBody,
     GoalBody,
     ModeRequest,
+    PlotBody,
     RecordingBody,
     ResetBody,
     TeleopBody,
+    WaypointIndexBody,
     valid_client,
 )
+from .topics import message_tree, numeric_paths
+from .waypoints import Waypoint, WaypointQueue
 
 __all__ = ["create_app", "main", "Control", "STATIC_DIR"]
 
@@ -195,6 +200,21 @@ def create_app(
         live = await asyncio.to_thread(LiveState, connect=connect, robot=robot, hub=hub)
         app.state.live = live
         app.state.teleop_pub = live.bus.publisher(TOPICS.CMD_TELEOP)
+
+        def waypoints_changed(message: dict[str, Any]) -> None:
+            queue = app.state.waypoints
+            with live.lock:
+                live.waypoints = [w.point for w in queue.items]
+            hub.post("waypoints", message)
+
+        app.state.waypoints = WaypointQueue(
+            send=lambda w: _send_waypoint(app, w),
+            changed=waypoints_changed,
+            notify=lambda level, text: hub.post("notice", {"type": "notice", "level": level, "text": text}),
+            may_continue=lambda: control.holder_alive() is not None,
+            event=lambda e: live.post_event(e),
+        )
+        live.event_listeners.append(app.state.waypoints.on_status)
         scene = None
         if viser_port is not None:
             from .scene import Scene
@@ -295,6 +315,9 @@ def create_app(
 
     def free_control(reason: str | None = None) -> None:
         """Control goes: a zero first, and the agent leaves teleop if it was ours."""
+        queue = getattr(app.state, "waypoints", None)
+        if queue is not None:
+            queue.stop("control was released")
         had_teleop = control.teleop
         if control.holder is not None and had_teleop:
             zero_teleop()
@@ -419,6 +442,7 @@ def create_app(
             zero_teleop()
         control.set(None)
         broadcast_control()
+        app.state.waypoints.stop("control was released")
         if not had_teleop:
             return JSONResponse({"ok": True, "message": "control released", "holder": None})
         reply = ask(SERVICES.SET_MODE, set_mode_request("idle", client=wire_client))
@@ -435,6 +459,11 @@ def create_app(
                     409, f"stale teleop command: seq {body.seq} after {last} (take control again to start afresh)"
                 )
             control.seq = body.seq
+        if not control.teleop and body.speed == 0 and body.steering == 0:
+            # a stop while the agent obeys nobody here (after an e-stop, in navigate):
+            # nothing to stop, and asking for teleop would be refused or take over
+            publish_teleop(0.0, 0.0)
+            return JSONResponse({"ok": True, "seq": body.seq, "message": "zero: the agent is not in teleop"})
         if not control.teleop:
             reply = await asyncio.to_thread(ask, SERVICES.SET_MODE, set_mode_request("teleop", client=wire_client))
             if not reply.ok:
@@ -461,22 +490,102 @@ def create_app(
     @app.post("/api/goal")
     def goal(body: GoalBody, x_control: str | None = Cap) -> JSONResponse:
         require_holder(x_control, "set a goal")
+        p_odom, yaw, source = _resolve_goal(live_of(), body)
+        app.state.waypoints.stop("a goal was set by hand")
+        return _send_goal(app, p_odom, source, yaw=yaw)
+
+    # --- the waypoint queue (dashboard/waypoints.py) ------------------------------------
+
+    @app.get("/api/waypoints")
+    def waypoints_list() -> dict[str, Any]:
+        return app.state.waypoints.as_dict()
+
+    @app.post("/api/waypoints")
+    def waypoint_add(body: GoalBody, x_control: str | None = Cap) -> JSONResponse:
+        """Add a waypoint (a goal body: a point or a pixel, with or without a heading)."""
+        require_holder(x_control, "queue waypoints")
+        p_odom, yaw, source = _resolve_goal(live_of(), body)
+        if not np.all(np.isfinite(p_odom)) or np.any(np.abs(p_odom) > MAX_GOAL_COORD):
+            raise HTTPException(422, "the waypoint is not a finite point within 10 km")
+        try:
+            out = app.state.waypoints.add(Waypoint(point=np.asarray(p_odom, float), yaw=yaw))
+        except ValueError as exc:
+            raise HTTPException(409, str(exc)) from None
+        return JSONResponse({"ok": True, "message": out["note"], "waypoints": out, "source": source})
+
+    @app.post("/api/waypoints/remove")
+    def waypoint_remove(body: WaypointIndexBody, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "change the waypoints")
+        try:
+            out = app.state.waypoints.remove(body.index)
+        except (IndexError, ValueError) as exc:
+            raise HTTPException(409, str(exc)) from None
+        return JSONResponse({"ok": True, "message": out["note"], "waypoints": out})
+
+    @app.post("/api/waypoints/clear")
+    def waypoint_clear(body: EmptyBody, x_control: str | None = Cap) -> JSONResponse:
+        require_holder(x_control, "change the waypoints")
+        out = app.state.waypoints.clear()
+        return JSONResponse({"ok": True, "message": out["note"], "waypoints": out})
+
+    @app.post("/api/waypoints/go")
+    def waypoint_go(body: EmptyBody, x_control: str | None = Cap) -> JSONResponse:
+        """Navigate to the waypoints in order, from the first one left."""
+        require_holder(x_control, "navigate")
+        require_agent()
+        reply = app.state.waypoints.go()
+        return _reply_response(reply, waypoints=app.state.waypoints.as_dict())
+
+    @app.post("/api/waypoints/stop")
+    def waypoint_stop(body: EmptyBody, x_control: str | None = Cap) -> JSONResponse:
+        """Pause the queue (the robot goes on to the goal it has; Idle stops it)."""
+        require_holder(x_control, "change the waypoints")
+        app.state.waypoints.stop("stopped by the operator")
+        return JSONResponse({"ok": True, "message": "waypoints paused", "waypoints": app.state.waypoints.as_dict()})
+
+    # --- the inspector (dashboard/topics.py): topics, the latest message, plots ------------
+
+    @app.get("/api/topics")
+    def topics() -> dict[str, Any]:
+        """Every topic of the wire: type, rate (from the stamps), bytes/s, last stamp."""
+        live = live_of()
+        return {"topics": live.topics.table(), "watches": sorted(live.topics.history())}
+
+    @app.get("/api/topics/message")
+    def topic_message(name: str = Query(..., min_length=1, max_length=200)) -> dict[str, Any]:
+        """The latest message of one topic as a tree (long arrays cut to their head),
+        with the paths of its numeric fields (what the plot takes)."""
         live = live_of()
         try:
-            if body.is_pixel:
-                p_odom, p_base, depth = live.pixel_to_goal(float(body.u), float(body.v))
-                source = {
-                    "pixel": [body.u, body.v],
-                    "depth": round(depth, 3),
-                    "base_link": [round(float(c), 3) for c in p_base],
-                }
-            else:
-                p = np.array([body.x, body.y, body.z if body.z is not None else 0.0], dtype=float)
-                p_odom = live.base_to_odom(p) if body.frame == "base_link" else p
-                source = {"frame": body.frame, "point": p.tolist()}
-        except GoalError as exc:
-            raise HTTPException(exc.status, exc.message) from None
-        return _send_goal(app, p_odom, source)
+            message, stamp, size = live.topics.latest(name)
+        except KeyError as exc:
+            raise HTTPException(404, str(exc.args[0])) from None
+        if message is None:
+            return {"name": name, "message": None, "stamp": None, "bytes": 0, "numeric": []}
+        return {
+            "name": name,
+            "type": live.topics.topic(name).topic.typename,
+            "stamp": stamp,
+            "bytes": size,
+            "message": message_tree(message),
+            "numeric": numeric_paths(message),
+        }
+
+    @app.post("/api/plot")
+    def plot(body: PlotBody) -> JSONResponse:
+        """Plot a numeric field of a topic from now on (or stop: ``remove``); every page
+        gets its points in the ``fields`` message. Read-only: no control needed."""
+        live = live_of()
+        try:
+            if body.remove:
+                live.topics.unwatch(body.topic, body.path)
+                return JSONResponse({"ok": True, "message": f"{body.topic}:{body.path} no longer plotted"})
+            name = live.topics.watch(body.topic, body.path)
+        except KeyError as exc:
+            raise HTTPException(404, str(exc.args[0])) from None
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        return JSONResponse({"ok": True, "message": f"plotting {name}", "series": name})
 
     @app.post("/api/recording")
     def recording(body: RecordingBody, x_control: str | None = Cap) -> JSONResponse:
@@ -539,6 +648,12 @@ def create_app(
                 if message is not None:
                     slot.put(message["type"], message)
             slot.put("series", {"type": "series", "reset": True, "data": live.series_history()})
+            with live.lock:
+                entries = list(live.log)
+            slot.put("log", {"type": "log", "entries": entries})
+            slot.put("waypoints", app.state.waypoints.as_dict())
+            slot.put("fields", {"type": "fields", "reset": True, "data": live.topics.history()})
+            slot.put("health", _health_message(app))
             with live.lock:
                 header, jpeg = live.frame_header, live.frame_jpeg
             if header is not None and jpeg is not None:
@@ -643,6 +758,9 @@ async def _periodic(app: FastAPI) -> None:
         data = live.flush_series()
         if any(data.values()):
             hub.post("series", {"type": "series", "data": data})
+        fields = live.topics.flush()
+        if fields:
+            hub.post("fields", {"type": "fields", "data": fields})
         if tick % 2 == 0:
             before = control.holder
             holder = control.holder_alive()
@@ -651,28 +769,89 @@ async def _periodic(app: FastAPI) -> None:
             if holder is not None and control.teleop and time.monotonic() - control.last_publish > HEARTBEAT_S:
                 with contextlib.suppress(Exception):
                     app.state.publish_teleop(0.0, 0.0)  # keeps this dashboard the agent's controller
-            agent_age, frame_age = live.agent_age(), live.frame_age()
-            hub.post(
-                "health",
-                {
-                    "type": "health",
-                    "agent_age": None if math.isinf(agent_age) else round(agent_age, 2),
-                    "frame_age": None if math.isinf(frame_age) else round(frame_age, 2),
-                    "clients": len(hub.slots),
-                    "holder": holder,
-                },
-            )
+            hub.post("health", _health_message(app, holder=holder))
 
 
-def _send_goal(app: FastAPI, p_odom: np.ndarray, source: dict[str, Any]) -> JSONResponse:
-    p_odom = np.asarray(p_odom, dtype=float)
-    if not np.all(np.isfinite(p_odom)) or np.any(np.abs(p_odom) > MAX_GOAL_COORD):
-        raise HTTPException(422, "the goal is not a finite point within 10 km")
+def _health_message(app: FastAPI, *, holder: str | None = None) -> dict[str, Any]:
+    """The pill: the agent's liveness, the camera's rate, the plan's age, the faults
+    (LiveState.health), with the ages the page showed before."""
+    live: LiveState = app.state.live
+    agent_age, frame_age = live.agent_age(), live.frame_age()
+    return {
+        "type": "health",
+        "agent_age": None if math.isinf(agent_age) else round(agent_age, 2),
+        "frame_age": None if math.isinf(frame_age) else round(frame_age, 2),
+        "clients": len(app.state.hub.slots),
+        "holder": holder if holder is not None else app.state.control.holder,
+        **live.health(),
+    }
+
+
+def _resolve_goal(live: LiveState, body: GoalBody) -> tuple[np.ndarray, float | None, dict[str, Any]]:
+    """A goal body as (odom point, heading in odom or None, where it came from)."""
+    yaw = None
+    try:
+        if body.is_pixel:
+            p_odom, p_base, depth = live.pixel_to_goal(float(body.u), float(body.v))
+            source = {
+                "pixel": [body.u, body.v],
+                "depth": round(depth, 3),
+                "base_link": [round(float(c), 3) for c in p_base],
+            }
+            if body.u2 is not None and body.v2 is not None:
+                yaw = live.pixel_heading(p_base, float(body.u2), float(body.v2))
+                source["drag"] = [body.u2, body.v2]
+        else:
+            p = np.array([body.x, body.y, body.z if body.z is not None else 0.0], dtype=float)
+            p_odom = live.base_to_odom(p) if body.frame == "base_link" else p
+            source = {"frame": body.frame, "point": p.tolist()}
+            if body.yaw is not None:
+                yaw = live.base_yaw_to_odom(float(body.yaw)) if body.frame == "base_link" else float(body.yaw)
+    except GoalError as exc:
+        raise HTTPException(exc.status, exc.message) from None
+    if yaw is not None:
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+    return p_odom, yaw, source
+
+
+def _request_goal(app: FastAPI, p_odom: np.ndarray, yaw: float | None) -> Reply:
     live: LiveState = app.state.live
     reply = live.bus.request(
         SERVICES.GOAL, goal_request(*p_odom.tolist(), frame_id="odom", t=time.time()), timeout=app.state.request_timeout
     )
-    return _reply_response(reply, goal={"x": p_odom[0], "y": p_odom[1], "z": p_odom[2], "frame": "odom"}, source=source)
+    if reply.ok:
+        with live.lock:
+            live.goal_heading = (p_odom.copy(), yaw)
+    return reply
+
+
+def _send_goal(app: FastAPI, p_odom: np.ndarray, source: dict[str, Any], *, yaw: float | None = None) -> JSONResponse:
+    p_odom = np.asarray(p_odom, dtype=float)
+    if not np.all(np.isfinite(p_odom)) or np.any(np.abs(p_odom) > MAX_GOAL_COORD):
+        raise HTTPException(422, "the goal is not a finite point within 10 km")
+    reply = _request_goal(app, p_odom, yaw)
+    goal = {"x": p_odom[0], "y": p_odom[1], "z": p_odom[2], "frame": "odom", "yaw": yaw}
+    return _reply_response(reply, goal=goal, source=source)
+
+
+def _send_waypoint(app: FastAPI, w: Waypoint) -> Reply:
+    """The queue's next waypoint: the agent's goal, then navigate (as this dashboard)."""
+    reply = _request_goal(app, np.asarray(w.point, float), w.yaw)
+    if not reply.ok:
+        return reply
+    control: Control = app.state.control
+    if control.teleop:
+        with contextlib.suppress(Exception):
+            app.state.publish_teleop(0.0, 0.0)
+    live: LiveState = app.state.live
+    reply = live.bus.request(
+        SERVICES.SET_MODE,
+        set_mode_request("navigate", client=app.state.wire_client),
+        timeout=app.state.request_timeout,
+    )
+    if reply.ok:
+        control.teleop = False
+    return reply
 
 
 def _scene_goal(app: FastAPI, p_odom: np.ndarray) -> None:

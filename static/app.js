@@ -60,7 +60,10 @@
     hover: -1,
     pinned: -1,
     depth: false,
-    showAll: true,
+    showAll: false, // "all": every sample; else the chosen one and the showN cheapest
+    showN: 20,
+    waypoints: { items: [], running: false, note: "" },
+    events: [], // the agent's events seen by this page (arrival, failure, e-stop, ...)
     series: { zacc: [], bumpiness: [], speed: [], cost: [], latency: [] },
     teleopSent: [],
     lastCommand: { speed: 0, steering: 0 },
@@ -68,15 +71,17 @@
     notices: [],
     replay: REPLAY,
     drawHooks: [], // extra overlay painters (ctx, SCALE), called after the plan and goal
+    logHooks: [], // (entries, reset): the log panel (static/inspector.js)
+    fieldHooks: [], // (data, reset): the inspector's field plots
   };
   const paints = []; // {seq, stamp, kind, t}: wall-clock ms of each paint, for tests and the bench
   window.__paints = paints;
   window.__dash = state;
 
   // --- notices ---------------------------------------------------------------------
-  function notify(level, text) {
+  function notify(level, text, { event = false } = {}) {
     const li = document.createElement("li");
-    li.className = level;
+    li.className = event ? `ev ev-${level}` : level;
     const t = document.createElement("span");
     t.className = "t";
     t.textContent = new Date().toLocaleTimeString();
@@ -180,10 +185,13 @@
         updateTrajInfo();
         requestDraw(false);
         break;
-      case "status":
+      case "status": {
+        const was = state.plan ? planApplies(state.plan) : null;
         state.status = m;
         updateStatus();
+        if (state.plan && planApplies(state.plan) !== was) { updateTrajInfo(); requestDraw(false); }
         break;
+      }
       case "control":
         state.control = m;
         if (m.holder !== CLIENT) CAP = null;
@@ -205,6 +213,39 @@
       case "notice":
         notify(m.level || "info", m.text);
         break;
+      case "event":
+        onEvent(m);
+        break;
+      case "log":
+        for (const f of state.logHooks) f(m.entries || [], true);
+        break;
+      case "waypoints":
+        state.waypoints = m;
+        updateWaypoints();
+        requestDraw(false);
+        break;
+      case "fields":
+        for (const f of state.fieldHooks) f(m.data || {}, !!m.reset);
+        break;
+    }
+  }
+
+  // --- the agent's events: arrival, failure (with its reason), e-stop --------------------
+  const BANNER_KINDS = { arrived: "ok", failed: "error", estop: "error", released: "info", cancelled: "info" };
+  let bannerTimer = 0;
+  function onEvent(m) {
+    state.events.push(m);
+    if (state.events.length > 200) state.events.shift();
+    for (const f of state.logHooks) f([m], false);
+    if (m.kind === "fault" || m.kind === "fault_cleared" || m.kind === "mode") return; // the log panel's
+    notify(m.level === "warn" ? "error" : m.level, m.text, { event: true });
+    if (BANNER_KINDS[m.kind]) {
+      const b = $("event-banner");
+      b.textContent = m.kind === "arrived" ? "✔ " + m.text : m.kind === "failed" || m.kind === "estop" ? "✖ " + m.text : m.text;
+      b.className = "ev-" + BANNER_KINDS[m.kind];
+      b.hidden = false;
+      clearTimeout(bannerTimer);
+      bannerTimer = setTimeout(() => { b.hidden = true; }, m.kind === "estop" ? 10000 : 6000);
     }
   }
 
@@ -321,20 +362,61 @@
     p.polylines = o && o.plan === p.stamp ? unpackRuns(o) : p.planPolylines;
   }
 
+  // A plan applies while the agent navigates. A status newer than the plan that
+  // says another mode (idle after arriving, teleop, e-stop) makes it history: it
+  // is drawn grey (the chosen trajectory only, dashed), and so is the goal.
+  function planApplies(p) {
+    const s = state.status;
+    if (!p) return false;
+    if (!s || !s.connected || s.stamp === undefined) return true;
+    return s.mode === "navigate" || s.stamp < p.stamp;
+  }
+  state.planApplies = () => planApplies(state.plan);
+  // which samples are drawn: all of them, or the showN cheapest (the chosen one always)
+  function drawnSamples(p) {
+    if (state.showAll || p.K <= state.showN + 1) return null; // null: all
+    const key = `${p.stamp}:${state.showN}`;
+    if (p._shownKey !== key) {
+      const order = [...Array(p.K).keys()].filter((k) => k !== p.chosen);
+      order.sort((a, b) => (p.total[a] ?? Infinity) - (p.total[b] ?? Infinity));
+      p._shown = new Set(order.slice(0, state.showN));
+      p._shownKey = key;
+    }
+    return p._shown;
+  }
+  function isShown(p, k) { const s = drawnSamples(p); return k === p.chosen || s === null || s.has(k); }
+  state.isShown = (k) => state.plan ? isShown(state.plan, k) : false;
+
   function drawPlan() {
     const p = state.plan;
     if (!p || !p.polylines) return;
+    const applies = planApplies(p);
+    const shown = drawnSamples(p);
     // what was drawn, for tests: the frame it was drawn on and every trajectory's runs
-    state.drawn = { seq: state.header ? state.header.seq : null, plan: p.stamp, polylines: p.polylines };
+    state.drawn = {
+      seq: state.header ? state.header.seq : null, plan: p.stamp, polylines: p.polylines, stale: !applies,
+      samples: applies ? (shown === null ? p.K : shown.size + 1) : 1,
+    };
     const span = p.hi - p.lo || 1;
     ctx.lineJoin = "round";
     ctx.lineCap = "round";
-    if (state.showAll) {
+    if (!applies) {
+      if (p.polylines[p.chosen]) {
+        ctx.setLineDash([10, 8]);
+        ctx.strokeStyle = "rgba(0,0,0,0.6)"; ctx.lineWidth = 7;
+        ctx.beginPath(); strokeRuns(p.polylines[p.chosen]); ctx.stroke();
+        ctx.strokeStyle = "rgba(190,190,190,0.9)"; ctx.lineWidth = 3;
+        ctx.beginPath(); strokeRuns(p.polylines[p.chosen]); ctx.stroke();
+        ctx.setLineDash([]);
+      }
+      return;
+    }
+    {
       // one path per colour bin: thousands of samples stay cheap
       const BINS = 32;
       const bins = Array.from({ length: BINS }, () => []);
       for (let k = 0; k < p.K; k++) {
-        if (k === p.chosen) continue;
+        if (k === p.chosen || (shown !== null && !shown.has(k))) continue;
         const t = p.total[k] === null ? 1 : (p.total[k] - p.lo) / span;
         bins[Math.max(0, Math.min(BINS - 1, Math.floor(t * BINS)))].push(k);
       }
@@ -342,7 +424,7 @@
       ctx.strokeStyle = "#000";
       ctx.lineWidth = 4;
       ctx.beginPath();
-      for (let k = 0; k < p.K; k++) if (k !== p.chosen) strokeRuns(p.polylines[k]);
+      for (let k = 0; k < p.K; k++) if (k !== p.chosen && (shown === null || shown.has(k))) strokeRuns(p.polylines[k]);
       ctx.stroke();
       ctx.globalAlpha = 1;
       ctx.lineWidth = 2;
@@ -383,16 +465,50 @@
     }
   }
 
+  function drawArrow(x0, y0, x1, y1, color) {
+    const a = Math.atan2(y1 - y0, x1 - x0), L = Math.hypot(x1 - x0, y1 - y0);
+    if (!(L > 4)) return;
+    for (const [w, c] of [[8, "#000"], [4, color]]) {
+      ctx.lineWidth = w; ctx.strokeStyle = c; ctx.lineCap = "round";
+      ctx.beginPath(); ctx.moveTo(x0, y0); ctx.lineTo(x1, y1);
+      ctx.moveTo(x1, y1); ctx.lineTo(x1 - 16 * Math.cos(a - 0.45), y1 - 16 * Math.sin(a - 0.45));
+      ctx.moveTo(x1, y1); ctx.lineTo(x1 - 16 * Math.cos(a + 0.45), y1 - 16 * Math.sin(a + 0.45));
+      ctx.stroke();
+    }
+  }
+  function drawWaypoints() {
+    const h = state.header, items = state.waypoints.items || [];
+    const px = h && h.waypoints_px;
+    if (!px || !items.length) return;
+    ctx.font = "bold 18px system-ui, sans-serif";
+    for (let i = 0; i < px.length; i++) {
+      const g = px[i];
+      if (!g) continue;
+      const x = g[0] * SCALE, y = g[1] * SCALE;
+      if (x < -50 || y < -50 || x > canvas.width + 50 || y > canvas.height + 50) continue;
+      ctx.lineWidth = 4; ctx.strokeStyle = "#000";
+      ctx.beginPath(); ctx.arc(x, y, 11, 0, 2 * Math.PI); ctx.stroke();
+      ctx.fillStyle = i === 0 && state.waypoints.active ? GOAL : "#ffb020";
+      ctx.beginPath(); ctx.arc(x, y, 10, 0, 2 * Math.PI); ctx.fill();
+      ctx.fillStyle = "#000";
+      ctx.fillText(String(i + 1), x - 5, y + 6);
+    }
+  }
   function drawGoal() {
+    drawWaypoints();
     const g = (state.header && state.header.goal_px) || (state.plan && state.plan.goal_px);
     if (!g) return;
     const x = g[0] * SCALE, y = g[1] * SCALE;
     if (x < -50 || y < -50 || x > canvas.width + 50 || y > canvas.height + 50) return;
+    const s = state.status, applies = !s || !s.connected || s.mode === "navigate";
+    const color = applies ? GOAL : "rgb(170,170,170)";
+    const tip = state.header && state.header.goal_dir_px;
+    if (tip) drawArrow(x, y, tip[0] * SCALE, tip[1] * SCALE, color);
     ctx.lineWidth = 5;
     ctx.strokeStyle = "#fff";
     ctx.beginPath(); ctx.arc(x, y, 13, 0, 2 * Math.PI); ctx.stroke();
     ctx.lineWidth = 3;
-    ctx.strokeStyle = GOAL;
+    ctx.strokeStyle = color;
     ctx.beginPath(); ctx.arc(x, y, 13, 0, 2 * Math.PI); ctx.stroke();
     ctx.beginPath();
     ctx.moveTo(x - 20, y); ctx.lineTo(x - 6, y); ctx.moveTo(x + 6, y); ctx.lineTo(x + 20, y);
@@ -402,8 +518,9 @@
     ctx.fillStyle = "#fff";
     ctx.strokeStyle = "#000";
     ctx.lineWidth = 4;
-    ctx.strokeText("goal", x + 16, y - 14);
-    ctx.fillText("goal", x + 16, y - 14);
+    const label = applies ? "goal" : `goal (${s.mode === "estop" ? "e-stop" : s.mode})`;
+    ctx.strokeText(label, x + 16, y - 14);
+    ctx.fillText(label, x + 16, y - 14);
   }
 
   function drawPendingGoal() {
@@ -419,6 +536,7 @@
     ctx.setLineDash([]);
     ctx.fillStyle = GOAL;
     ctx.beginPath(); ctx.arc(x, y, 4, 0, 2 * Math.PI); ctx.fill();
+    if (g.u2 !== undefined) drawArrow(x, y, (g.u2 + 0.5) * SCALE, (g.v2 + 0.5) * SCALE, GOAL);
   }
 
   function drawColorbar() {
@@ -470,8 +588,9 @@
     const p = state.plan;
     if (!p || !p.polylines) return -1;
     let best = -1, bestD = maxDist * maxDist;
+    const applies = planApplies(p);
     for (let k = 0; k < p.K; k++) {
-      if (!state.showAll && k !== p.chosen) continue;
+      if (!isShown(p, k) || (!applies && k !== p.chosen)) continue;
       for (const run of p.polylines[k]) {
         for (let i = 1; i < run.length; i++) {
           const d = segDist2(u, v, run[i - 1][0], run[i - 1][1], run[i][0], run[i][1]);
@@ -506,7 +625,12 @@
   function updateTrajInfo() {
     const el = $("traj-info");
     if (state.pinned >= 0 && state.plan) { el.innerHTML = "Pinned (Esc to unpin): " + trajTable(state.pinned); el.classList.remove("muted"); }
-    else if (state.plan) { el.innerHTML = `Plan: ${esc(state.plan.model)}, K=${state.plan.K}, H=${state.plan.H}, latency ${fmt(state.plan.latency, 3)} s. Hover a trajectory for its costs; shift-click to pin it.`; el.classList.add("muted"); }
+    else if (state.plan) {
+      const p = state.plan, shown = drawnSamples(p);
+      const drawn = !planApplies(p) ? `the last plan, greyed: the agent is in ${esc(state.status.mode)}` : shown === null ? `all ${p.K} drawn` : `the chosen and the ${shown.size} cheapest of ${p.K} drawn`;
+      el.innerHTML = `Plan: ${esc(p.model)}, K=${p.K}, H=${p.H}, latency ${fmt(p.latency, 3)} s; ${drawn}. Hover a trajectory for its costs; shift-click to pin it.`;
+      el.classList.add("muted");
+    }
   }
 
   let touchedAt = -1e9; // a tap's compatibility mouse events show no hover tooltip (it would hide what was tapped)
@@ -553,14 +677,54 @@
     $("goal-confirm").hidden = true;
     requestDraw(false);
   }
-  async function sendPixelGoal(u, v) {
+  const r1 = (x) => Math.round(x * 10) / 10;
+  function headingText(yaw) { return yaw === null || yaw === undefined ? "" : `, heading ${fmt((yaw * 180) / Math.PI, 0)}°`; }
+  // a pixel goal; (u2, v2): where a drag ended, its heading (read on the ground by the server)
+  async function sendPixelGoal(u, v, u2, v2) {
     if (!(await ensureControl())) return;
-    const r = await api("/api/goal", { u: Math.round(u * 10) / 10, v: Math.round(v * 10) / 10 });
+    const body = { u: r1(u), v: r1(v) };
+    if (u2 !== undefined) { body.u2 = r1(u2); body.v2 = r1(v2); }
+    if ($("click-waypoint").checked) {
+      const r = await api("/api/waypoints", body);
+      if (r.ok) { state.waypoints = r.body.waypoints; updateWaypoints(); notify("ok", `${r.body.message}: (${fmt(r.body.waypoints.items.at(-1).x)}, ${fmt(r.body.waypoints.items.at(-1).y)})${headingText(r.body.waypoints.items.at(-1).yaw)}`); }
+      return;
+    }
+    const r = await api("/api/goal", body);
     if (r.ok) {
       const g = r.body.goal;
-      notify("ok", `goal at (${fmt(g.x)}, ${fmt(g.y)}) odom from pixel (${Math.round(u)}, ${Math.round(v)}), depth ${fmt(r.body.source.depth)} m: ${r.body.message}`);
+      notify("ok", `goal at (${fmt(g.x)}, ${fmt(g.y)}) odom${headingText(g.yaw)} from pixel (${Math.round(u)}, ${Math.round(v)}), depth ${fmt(r.body.source.depth)} m: ${r.body.message}`);
     }
   }
+  // rviz's 2D Goal Pose: press where the goal is, drag towards its heading, let go
+  let drag = null, dragged = 0;
+  canvas.addEventListener("pointerdown", (ev) => {
+    if (REPLAY || ev.pointerType !== "mouse" || ev.button !== 0 || ev.shiftKey || ev.altKey || !$("click-goal").checked) return;
+    const [u, v] = eventToImage(ev);
+    drag = { u, v, x: ev.clientX, y: ev.clientY, moved: false, id: ev.pointerId };
+  });
+  canvas.addEventListener("pointermove", (ev) => {
+    if (!drag || ev.pointerId !== drag.id) return;
+    if (!drag.moved && Math.hypot(ev.clientX - drag.x, ev.clientY - drag.y) < 10) return;
+    if (!drag.moved) { try { canvas.setPointerCapture(ev.pointerId); } catch (e) { /* */ } }
+    drag.moved = true;
+    const [u2, v2] = eventToImage(ev);
+    state.pendingGoal = { u: drag.u, v: drag.v, u2, v2 };
+    $("tooltip").hidden = true;
+    requestDraw(false);
+  });
+  const dragEnd = (ev) => {
+    if (!drag || ev.pointerId !== drag.id) return;
+    const d = drag;
+    drag = null;
+    if (!d.moved) return; // a click: the click handler sets the goal
+    dragged = performance.now();
+    const [u2, v2] = eventToImage(ev);
+    state.pendingGoal = null;
+    requestDraw(false);
+    if (ev.type === "pointerup") sendPixelGoal(d.u, d.v, u2, v2);
+  };
+  canvas.addEventListener("pointerup", dragEnd);
+  canvas.addEventListener("pointercancel", dragEnd);
   $("goal-confirm-yes").addEventListener("click", () => {
     const g = state.pendingGoal;
     cancelGoal();
@@ -577,6 +741,7 @@
     }
     if (REPLAY) { if (state.onReplayClick) state.onReplayClick(u, v, ev); return; }
     if (!$("click-goal").checked) return;
+    if (performance.now() - dragged < 400) return; // the end of a heading drag, sent already
     const type = ev.pointerType || canvasPointer;
     if (type === "touch" || type === "pen") { proposeGoal(u, v); return; }
     cancelGoal();
@@ -587,7 +752,13 @@
     state.depth = ev.target.checked;
     send({ type: "view", depth: state.depth });
   });
-  $("show-all").addEventListener("change", (ev) => { state.showAll = ev.target.checked; requestDraw(false); });
+  $("show-all").addEventListener("change", (ev) => { state.showAll = ev.target.checked; updateTrajInfo(); requestDraw(false); });
+  $("overlay-n").addEventListener("input", (ev) => {
+    const n = parseInt(ev.target.value, 10);
+    state.showN = isFinite(n) && n >= 0 ? Math.min(n, 100000) : 0;
+    updateTrajInfo();
+    requestDraw(false);
+  });
 
   // --- status / HUD ----------------------------------------------------------------
   function setPill(id, cls, text) {
@@ -629,13 +800,19 @@
     if (n < 1024 ** 3) return `${(n / 1024 ** 2).toFixed(1)} MiB`;
     return `${(n / 1024 ** 3).toFixed(2)} GiB`;
   }
+  // The server's verdict (dashboard/live.py health_of): the agent's liveness, the
+  // camera's rate from its stamps, the plan's age while navigating, the faults;
+  // the reasons on hover.
   function updateHealth() {
     const h = state.health;
     if (!h) return;
-    if (h.agent_age === null) setPill("agent-health", "bad", "agent: no status yet");
-    else if (h.agent_age > 2.5) setPill("agent-health", "bad", `agent: silent ${fmt(h.agent_age, 0)} s`);
-    else if (h.frame_age === null || h.frame_age > 1.0) setPill("agent-health", "warn", "agent: no camera");
-    else setPill("agent-health", "ok", "agent: live");
+    const cls = { ok: "ok", warn: "warn", bad: "bad" }[h.level];
+    if (cls) setPill("agent-health", cls, h.text);
+    else if (h.agent_age === null) setPill("agent-health", "bad", "agent: no status yet"); // an older server
+    else setPill("agent-health", h.agent_age > 2.5 ? "bad" : "ok", h.agent_age > 2.5 ? `agent: silent ${fmt(h.agent_age, 0)} s` : "agent: live");
+    const cam = h.camera_hz === null || h.camera_hz === undefined ? "no camera" : `camera ${fmt(h.camera_hz, 1)} Hz`;
+    $("agent-health").title = (h.reasons && h.reasons.length ? h.reasons.join("\n") : "all well") +
+      `\n(${cam}; status ${h.agent_age === null ? "never" : fmt(h.agent_age, 1) + " s ago"})`;
   }
   setInterval(() => {
     const hz = frameRate(performance.now());
@@ -693,14 +870,50 @@
   });
 
   // --- goals -------------------------------------------------------------------------
+  function typedGoal() {
+    const body = { x: parseFloat($("goal-x").value), y: parseFloat($("goal-y").value), frame: $("goal-frame").value };
+    const yaw = $("goal-yaw").value.trim();
+    if (yaw !== "") body.yaw = (parseFloat(yaw) * Math.PI) / 180; // degrees on the page, radians on the wire
+    return body; // NaN becomes null in JSON: the server says what is wrong
+  }
   $("goal-send").addEventListener("click", async () => {
-    const x = parseFloat($("goal-x").value), y = parseFloat($("goal-y").value);
-    const frame = $("goal-frame").value;
-    // NaN becomes null in JSON: the server says what is wrong
+    const body = typedGoal();
     if (!(await ensureControl())) return;
-    const r = await api("/api/goal", { x, y, frame });
-    if (r.ok) notify("ok", `goal (${fmt(r.body.goal.x)}, ${fmt(r.body.goal.y)}) odom: ${r.body.message}`);
+    const r = await api("/api/goal", body);
+    if (r.ok) notify("ok", `goal (${fmt(r.body.goal.x)}, ${fmt(r.body.goal.y)}) odom${headingText(r.body.goal.yaw)}: ${r.body.message}`);
   });
+
+  // --- the waypoint queue (dashboard/waypoints.py: the server visits them in order) ----
+  function updateWaypoints() {
+    const w = state.waypoints, ol = $("wp-list");
+    ol.innerHTML = "";
+    (w.items || []).forEach((it, i) => {
+      const li = document.createElement("li");
+      li.textContent = `(${fmt(it.x)}, ${fmt(it.y)})${it.yaw === null ? "" : " " + fmt((it.yaw * 180) / Math.PI, 0) + "°"}${i === 0 && w.active ? " ← driving" : ""}`;
+      const x = document.createElement("button");
+      x.className = "secondary small"; x.textContent = "×"; x.title = `remove waypoint ${i + 1}`;
+      x.addEventListener("click", async () => { if (await ensureControl()) { const r = await api("/api/waypoints/remove", { index: i }); if (r.ok) { state.waypoints = r.body.waypoints; updateWaypoints(); } } });
+      li.appendChild(x);
+      ol.appendChild(li);
+    });
+    $("wp-note").textContent = w.note || ((w.items || []).length ? "" : "none: tick “click adds waypoint” or use Add");
+    $("wp-go").disabled = !(w.items || []).length || (w.running && w.active);
+    $("wp-stop").disabled = !w.running;
+    $("wp-clear").disabled = !(w.items || []).length;
+  }
+  $("wp-add").addEventListener("click", async () => {
+    const body = typedGoal();
+    if (!(await ensureControl())) return;
+    const r = await api("/api/waypoints", body);
+    if (r.ok) { state.waypoints = r.body.waypoints; updateWaypoints(); notify("ok", r.body.message); }
+  });
+  for (const [id, path] of [["wp-go", "/api/waypoints/go"], ["wp-stop", "/api/waypoints/stop"], ["wp-clear", "/api/waypoints/clear"]]) {
+    $(id).addEventListener("click", async () => {
+      if (!(await ensureControl())) return;
+      const r = await api(path, {});
+      if (r.ok) { if (r.body.waypoints) { state.waypoints = r.body.waypoints; updateWaypoints(); } notify("ok", `waypoints: ${r.body.message}`); }
+    });
+  }
 
   // --- teleop -----------------------------------------------------------------------
   const keys = new Set();
@@ -1047,6 +1260,7 @@
   window.__cropnav = { onJson, onFrame, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene, fitCanvas };
 
   updateControl();
+  updateWaypoints();
   drawColorbar();
   if (!REPLAY) connect();
   setInterval(() => send({ type: "ping", t: Date.now() }), 2000);

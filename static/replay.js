@@ -64,13 +64,35 @@
     return `${(n / 1024 ** 3).toFixed(2)} GiB`;
   }
 
+  // Opening a log starts every view afresh: nothing of the last log (its frame,
+  // plan, plots, prediction, driven path, inspector, log panel) stays over the new one.
+  function resetViews(name) {
+    cancelPredict(); cancelClip();
+    R.planIndex = -2; R.prediction = null; R.series = null; R.frames = 0;
+    R.header = null; R.extras = null; R.future = null; R.truth = null; R.events = [];
+    D.plan = null; D.status = null; D.header = null; D.pinned = -1; D.hover = -1; D.pendingGoal = null;
+    if (D.bitmap) { D.bitmap.close(); D.bitmap = null; }
+    const cv = $("camera");
+    cv.getContext("2d").clearRect(0, 0, cv.width, cv.height);
+    $("no-frame").hidden = false;
+    $("no-frame").textContent = `opening ${name}…`;
+    $("tooltip").hidden = true;
+    $("traj-info").textContent = "";
+    $("rp-predict-info").textContent = "Runs the model on the frame shown, draws its trajectories coloured by error against the path driven (green: small, red: large; the best thick).";
+    $("rp-truth-info").textContent = "";
+    $("rp-clip-info").textContent = "";
+    C.addSeries({ zacc: [], bumpiness: [], speed: [], cost: [], latency: [] }, true);
+    drawBump();
+    window.__inspector.setSource(source);
+  }
   async function openLog(name) {
     pause();
     const r = await C.api("/api/replay/open", { name });
     if (!r.ok) return false;
     const s = r.body;
-    R.log = s; R.planIndex = -2; R.prediction = null; R.series = null; R.frames = 0;
-    D.plan = null; D.status = null;
+    resetViews(name);
+    R.log = s;
+    document.body.classList.remove("no-log");
     for (const tr of $("rp-logs").querySelectorAll("tbody tr")) tr.classList.toggle("open", tr.dataset.name === name);
     const tl = $("rp-timeline");
     tl.min = s.start; tl.max = s.end; tl.step = 0.001; tl.value = s.start; tl.disabled = false;
@@ -81,16 +103,43 @@
     $("rp-csv").href = `/api/replay/series?format=csv&client=${CLIENT}`;
     drawMarks();
     loadSeries(s.name);
+    loadEvents(s.name);
     await seek(s.start);
     return true;
   }
 
+  // --- the inspector and the log panel over the log's topics (static/inspector.js) ------
+  const offset = () => (R.header && R.extras ? R.header.stamp - R.extras.t_frame : 0); // stamp - log time
+  const source = {
+    kind: "replay",
+    ready: () => !!(R.log && R.extras),
+    topics: () => getJson(`/api/replay/topics?t=${R.t.toFixed(4)}&client=${CLIENT}`),
+    message: (name) => getJson(`/api/replay/message?topic=${encodeURIComponent(name)}&t=${R.t.toFixed(4)}&client=${CLIENT}`),
+    async plot(topic, path) {
+      const r = await getJson(`/api/replay/field?topic=${encodeURIComponent(topic)}&path=${encodeURIComponent(path)}&client=${CLIENT}`);
+      return r.ok ? r.body : { ok: false, detail: r.body.detail };
+    },
+    unplot: () => null,
+    now: () => (R.log ? R.headerStampT() : null),
+    seek: (stamp) => { pause(); return seek(stamp - offset()); },
+    get start() { return R.log ? R.log.start + offset() : 0; },
+  };
+  async function loadEvents(name) {
+    const r = await getJson(`/api/replay/events?client=${CLIENT}`);
+    if (!r.ok || !R.log || R.log.name !== name) return;
+    R.events = r.body.events;
+    window.__inspector.addLog(r.body.events, true);
+  }
+
   async function loadSeries(name) {
+    const note = $("series-progress");
     for (let i = 0; i < 120; i++) {
       if (!R.log || R.log.name !== name) return;
       const r = await getJson(`/api/replay/series?wait=1&client=${CLIENT}`);
-      if (!r.ok) return;
-      if (r.body.ready) { R.series = r.body.data; feedSeries(); return; }
+      if (!r.ok || !R.log || R.log.name !== name) { note.hidden = true; return; }
+      if (r.body.ready) { note.hidden = true; R.series = r.body.data; feedSeries(); return; }
+      note.hidden = false;
+      note.textContent = `reading the log for the plots: ${Math.round(100 * (r.body.progress || 0))}%`;
     }
   }
 
@@ -165,6 +214,7 @@
     updateReadout();
     feedSeries();
     drawBump();
+    if (window.__inspector.fields.size) window.__inspector.drawFieldPlots();
     return true;
   }
   function waitPainted(seq) {
@@ -364,9 +414,35 @@
     const body = { t: R.extras.t_frame, model: $("rp-model").value, samples: Math.max(0, parseInt($("rp-k").value || "0", 10)), logged: $("rp-logged").checked };
     const cmds = parseCommands($("rp-commands").value);
     if (cmds) body.commands = cmds;
-    $("rp-predict-info").textContent = "predicting…";
-    const r = await C.api("/api/replay/predict", body);
-    if (!r.ok) { $("rp-predict-info").textContent = r.body.detail || "prediction failed"; return null; }
+    cancelPredict();
+    const job = { abort: new AbortController(), t0: performance.now(), log: R.log.name, t: R.extras.t_frame };
+    R.predicting = job;
+    const info = $("rp-predict-info");
+    $("rp-predict-progress").hidden = false; $("rp-predict-cancel").hidden = false; $("rp-predict").disabled = true;
+    const timer = setInterval(() => { info.textContent = `predicting… ${fmt((performance.now() - job.t0) / 1000, 1)} s`; }, 200);
+    info.textContent = "predicting…";
+    let r;
+    try {
+      const resp = await fetch("/api/replay/predict", {
+        method: "POST", signal: job.abort.signal, credentials: "same-origin",
+        headers: { "Content-Type": "application/json", "X-Client-Id": D.client },
+        body: JSON.stringify(body),
+      });
+      let j = {};
+      try { j = await resp.json(); } catch (e) { j = {}; }
+      if (resp.status === 401) j.detail = NEEDS_TOKEN;
+      r = { ok: resp.ok, status: resp.status, body: j };
+    } catch (e) {
+      r = { ok: false, status: 0, body: { detail: job.abort.signal.aborted ? "prediction cancelled" : `predict: ${e}` } };
+    } finally {
+      clearInterval(timer);
+      if (R.predicting === job) { R.predicting = null; $("rp-predict-progress").hidden = true; $("rp-predict-cancel").hidden = true; $("rp-predict").disabled = false; }
+    }
+    if (job.abort.signal.aborted || !R.log || R.log.name !== job.log || !R.extras || Math.abs(R.extras.t_frame - job.t) > 1e-6) {
+      if (job.abort.signal.aborted && R.log && R.log.name === job.log) info.textContent = "prediction cancelled";
+      return null; // cancelled, or another log or frame since: its result no longer applies
+    }
+    if (!r.ok) { info.textContent = r.body.detail || "prediction failed"; C.notify("error", `predict: ${r.body.detail || r.status}`); return null; }
     const p = r.body;
     R.prediction = p;
     const b = p.best;
@@ -379,7 +455,17 @@
     C.requestDraw(false);
     return p;
   }
+  // The model runs in one piece on the server: "Cancel" drops its answer (the
+  // server finishes the forward pass, a fraction of a second to a few seconds).
+  function cancelPredict() {
+    const job = R.predicting;
+    if (!job) return;
+    R.predicting = null;
+    job.abort.abort();
+    $("rp-predict-progress").hidden = true; $("rp-predict-cancel").hidden = true; $("rp-predict").disabled = false;
+  }
   $("rp-predict").addEventListener("click", predict);
+  $("rp-predict-cancel").addEventListener("click", cancelPredict);
   $("rp-clear").addEventListener("click", () => { R.prediction = null; C.requestDraw(false); $("rp-predict-info").textContent = ""; });
 
   // --- export ------------------------------------------------------------------------
@@ -390,15 +476,35 @@
     if (!isFinite(a)) a = Math.max(0, rel - 2);
     if (!isFinite(b)) b = Math.min(R.log.duration, rel + 3);
     const fmtSel = $("rp-clip-format").value;
-    const url = `/api/replay/clip?start=${(R.log.start + a).toFixed(3)}&end=${(R.log.start + b).toFixed(3)}&format=${fmtSel}&client=${CLIENT}`;
+    cancelClip();
+    const id = "clip" + Math.random().toString(36).slice(2, 12);
+    const job = { id, abort: new AbortController(), log: R.log.name };
+    R.clipJob = job;
+    const url = `/api/replay/clip?start=${(R.log.start + a).toFixed(3)}&end=${(R.log.start + b).toFixed(3)}&format=${fmtSel}&job=${id}&client=${CLIENT}`;
     C.notify("info", `rendering the ${fmtSel.toUpperCase()} clip ${fmt(a, 1)}–${fmt(b, 1)} s…`);
-    const r = await fetch(url);
-    if (!r.ok) {
-      let j = {}; try { j = await r.json(); } catch (e) { /* */ }
-      if (r.status === 401) j.detail = NEEDS_TOKEN;
-      C.notify("error", `clip: ${j.detail || r.status}`); // 503: other exports are running or waiting
+    const bar = $("rp-clip-progress"), info = $("rp-clip-info");
+    bar.hidden = false; bar.value = 0; $("rp-clip-cancel").hidden = false; $("rp-clip").disabled = true;
+    info.textContent = "waiting for the export to start…";
+    const poll = setInterval(async () => {
+      const pr = await fetch(`/api/replay/clip/progress?job=${id}`).then((x) => (x.ok ? x.json() : null)).catch(() => null);
+      if (!pr || R.clipJob !== job) return;
+      if (pr.total) { bar.max = pr.total; bar.value = pr.done; info.textContent = `${pr.state}: frame ${pr.done} of ${pr.total}`; }
+      else info.textContent = pr.state === "waiting" ? "waiting behind another export…" : pr.state;
+    }, 300);
+    let r;
+    try { r = await fetch(url, { signal: job.abort.signal }); } catch (e) { r = null; }
+    clearInterval(poll);
+    const mine = R.clipJob === job;
+    if (mine) { R.clipJob = null; bar.hidden = true; $("rp-clip-cancel").hidden = true; $("rp-clip").disabled = false; }
+    if (!r || !r.ok) {
+      let j = {}; if (r) { try { j = await r.json(); } catch (e) { /* */ } }
+      if (r && r.status === 401) j.detail = NEEDS_TOKEN;
+      const text = job.cancelled ? "clip export cancelled" : `clip: ${j.detail || (r ? r.status : "failed")}`; // 503: other exports are running or waiting
+      if (mine || job.cancelled) info.textContent = text;
+      C.notify(job.cancelled ? "info" : "error", text);
       return;
     }
+    info.textContent = "";
     const blob = await r.blob();
     const link = document.createElement("a");
     link.href = URL.createObjectURL(blob);
@@ -407,11 +513,22 @@
     C.notify("ok", `clip: ${r.headers.get("X-Frames")} frames, ${bytes(blob.size)}`);
   });
 
+  // Cancel asks the server to stop rendering (it stops at the next frame), and drops the answer.
+  function cancelClip() {
+    const job = R.clipJob;
+    if (!job) return;
+    job.cancelled = true;
+    fetch("/api/replay/clip/cancel", { method: "POST", headers: { "Content-Type": "application/json", "X-Client-Id": D.client }, body: JSON.stringify({ job: job.id }) }).catch(() => null);
+    setTimeout(() => job.abort.abort(), 1500); // the 409 "cancelled" normally comes first
+  }
+  $("rp-clip-cancel").addEventListener("click", cancelClip);
+
   // test hooks
   R.open = openLog; R.seek = seek; R.play = play; R.pause = pause; R.step = step; R.predict = predict; R.loadLogs = loadLogs;
   R.setSpeed = (s) => { R.speed = s; };
 
   (async () => {
+    document.body.classList.add("no-log"); // the replay lands on the log list
     C.setPill("conn", "warn", "replay");
     $("hud-mode").textContent = "replay";
     const cfg = await getJson("/api/config");

@@ -5,6 +5,7 @@ says, goals by click, keys that drive and stop, e-stop, refusals shown."""
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -52,6 +53,35 @@ def env(stack):
     agent.clear()
 
 
+@contextmanager
+def navigating(agent):
+    """The agent navigates towards a goal 8 m ahead on one plan and makes no other
+    (its planner's period is made endless), so that the page draws that plan as
+    the one that applies while a test may move the car under it. Yields the plan."""
+    agent._halt()
+    period = agent.planner.period
+    try:
+        a, before = agent.agent, agent.last_plan
+        a.step()  # a pose first: the goal is given in base_link
+        assert a.set_goal((8.0, 0.0, 0.0), frame_id="base_link").ok
+        agent.planner.period = 1e6
+        assert a.set_mode("navigate").ok
+        a.step()
+        assert agent.last_plan is not before, "the agent published no plan"
+    finally:
+        agent._run()
+    try:
+        yield agent.last_plan
+    finally:
+        agent.planner.period = period
+
+
+def wait_plan_applies(page, view) -> None:
+    page.wait_for_function(
+        f"__dash.plan && Math.abs(__dash.plan.stamp - {view.stamp!r}) < 1e-6 && __dash.planApplies()", timeout=10000
+    )
+
+
 def _close(got: np.ndarray, expected: np.ndarray, tol: float) -> None:
     assert np.abs(got - expected).max() < tol, (got, expected)
 
@@ -89,7 +119,13 @@ def test_the_page_shows_frames_that_change(env):
 def test_the_overlay_is_drawn_where_the_plan_says(env):
     agent, open_page, _ = env
     page = open_page()
-    view = plan_view(agent.last_plan)
+    with navigating(agent) as plan:
+        view = plan_view(plan)
+        wait_plan_applies(page, view)
+        _the_overlay_is_drawn_where_the_plan_says(agent, page, view)
+
+
+def _the_overlay_is_drawn_where_the_plan_says(agent, page, view):
     cam = agent.camera
     k = view.chosen
     uv, ok = cam.project_base(view.positions[k])
@@ -326,29 +362,30 @@ def test_the_on_screen_stick_drives_and_its_release_stops(env):
 def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):
     agent, open_page, _ = env
     page = open_page()
-    try:
-        view = plan_view(agent.fresh_plan())  # then the agent idles: no new plan, the last one must move with the car
-        page.wait_for_function(f"Math.abs(__dash.plan.stamp - {view.stamp!r}) < 1e-6", timeout=10000)
-        k = view.chosen
-        before = page.evaluate(f"__dash.plan.polylines[{k}]")
-        x, y, yaw = agent.start_pose  # the car drives 0.8 m straight on
-        agent.driver.place(x=x + 0.8 * np.cos(yaw), y=y + 0.8 * np.sin(yaw), yaw=yaw)
-        # seen from 0.8 m further on, every planned point is 0.8 m nearer
-        expected, ok = agent.camera.project_base(view.positions[k] - np.array([0.8, 0.0, 0.0]))
-        assert ok[-3:].all() and ok[ok.argmax() :].all()  # the first points may now lie behind the camera
-        expected = expected[ok]
+    with navigating(agent) as plan:
+        try:
+            view = plan_view(plan)  # and no other plan: this one must move with the car
+            wait_plan_applies(page, view)
+            k = view.chosen
+            before = page.evaluate(f"__dash.plan.polylines[{k}]")
+            x, y, yaw = agent.start_pose  # the car drives 0.8 m straight on
+            agent.driver.place(x=x + 0.8 * np.cos(yaw), y=y + 0.8 * np.sin(yaw), yaw=yaw)
+            # seen from 0.8 m further on, every planned point is 0.8 m nearer
+            expected, ok = agent.camera.project_base(view.positions[k] - np.array([0.8, 0.0, 0.0]))
+            assert ok[-3:].all() and ok[ok.argmax() :].all()  # the first points may now lie behind the camera
+            expected = expected[ok]
 
-        def redrawn_from_the_new_pose():
-            (run,) = page.evaluate(f"__dash.plan.polylines[{k}]")
-            assert len(run) == len(expected), (run, expected)
-            seen = (expected[:, 1] < 188) & (expected[:, 0] > 0) & (expected[:, 0] < 336)  # (mm-rounded positions)
-            assert np.abs(np.array(run)[seen] - expected[seen]).max() < 0.6, (run, expected)
+            def redrawn_from_the_new_pose():
+                (run,) = page.evaluate(f"__dash.plan.polylines[{k}]")
+                assert len(run) == len(expected), (run, expected)
+                seen = (expected[:, 1] < 188) & (expected[:, 0] > 0) & (expected[:, 0] < 336)  # (mm-rounded positions)
+                assert np.abs(np.array(run)[seen] - expected[seen]).max() < 0.6, (run, expected)
 
-        eventually(redrawn_from_the_new_pose)
-        assert np.abs(np.array(before[0][-1]) - expected[-1]).max() > 5  # it did move on the image
-        inside = [i for i in range(len(expected)) if 5 < expected[i, 0] < 330 and 5 < expected[i, 1] < 182]
-        assert inside
-        eventually(lambda: _close(pixel(page, *expected[inside[len(inside) // 2]]), np.array([255, 0, 170]), 40))
-    finally:
-        x, y, yaw = agent.start_pose
-        agent.driver.place(x=x, y=y, yaw=yaw)
+            eventually(redrawn_from_the_new_pose)
+            assert np.abs(np.array(before[0][-1]) - expected[-1]).max() > 5  # it did move on the image
+            inside = [i for i in range(len(expected)) if 5 < expected[i, 0] < 330 and 5 < expected[i, 1] < 182]
+            assert inside
+            eventually(lambda: _close(pixel(page, *expected[inside[len(inside) // 2]]), np.array([255, 0, 170]), 40))
+        finally:
+            x, y, yaw = agent.start_pose
+            agent.driver.place(x=x, y=y, yaw=yaw)
