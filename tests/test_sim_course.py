@@ -17,6 +17,7 @@ from cropnav.robot_agent.sim.course import (
     _generate,
     generate_course,
     ground_texture,
+    texture_size,
 )
 
 SMALL = CourseParams(length=20.0)
@@ -126,3 +127,36 @@ def test_appearance_changes_the_look_not_the_physics():
         tj = np.clip((j * c.res / tex).astype(int), 0, a.shape[1] - 1)
         mean[code] = a[ti, tj].reshape(-1, 3).astype(float).mean(0)
     assert np.linalg.norm(mean[STRAW] - mean[DIRT]) < 0.4 * np.linalg.norm(mean[STRAW] - mean[DITCH])
+
+
+# Digests of worlds made by the implementation before the vectorised texture
+# and profile interpolation (issue 15 item 4): the faster code must paint and
+# shape the same worlds bit for bit. numpy's and OpenCV's float kernels may
+# round differently in other versions, so the check needs the versions the
+# digests were taken with.
+_DIGEST_VERSIONS = ("2.4.6", "5.1.0")
+_DIGESTS = {
+    ("train", 0): ("005269fc04182831", "5d329067c308111d", "4fde770d0457e373"),
+    ("test", 1): ("b9e2860256722108", "ceddf6b48804e02e", "86a00d15c02799ec"),
+}
+
+
+@pytest.mark.parametrize("family, seed", list(_DIGESTS))
+def test_worlds_are_the_same_bit_for_bit_as_before_the_speed_up(family, seed):
+    import hashlib
+
+    import cv2
+
+    from cropnav.robot_agent.sim.course import FAMILIES, _texture
+
+    if (np.__version__, cv2.__version__) != _DIGEST_VERSIONS:
+        pytest.skip(f"digests taken with numpy {_DIGEST_VERSIONS[0]}, OpenCV {_DIGEST_VERSIONS[1]}")
+
+    def digest(a):
+        return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()[:16]
+
+    c = _generate.__wrapped__(seed, FAMILIES[family])
+    ap = Appearance() if family == "train" else Appearance.two_months_later()
+    tex = _texture.__wrapped__(c, ap)
+    assert tex.shape == (*reversed(texture_size(c)), 3) and tex.dtype == np.uint8
+    assert (digest(c.heights), digest(c.types), digest(tex)) == _DIGESTS[(family, seed)]

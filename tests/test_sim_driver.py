@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -236,3 +237,44 @@ def test_realtime_waits_for_the_wall_clock():
     el = time.perf_counter() - t0
     assert 0.35 < el < 1.5
     d.close()
+
+
+def test_a_prepared_world_is_built_off_the_caller_and_is_the_same_world():
+    """prepare(seed) builds the next world on a background thread while the
+    caller keeps stepping the current one; reset(seed=...) then swaps it in
+    without building it again, and it drives exactly as a fresh driver's."""
+    d = SimDriver(world_seed=1, course_params=SMALL)
+    try:
+        builds = []
+        make = d._make_world
+        d._make_world = lambda seed: builds.append((seed, threading.current_thread().name)) or make(seed)
+        assert d.ready(1) and not d.ready(2)
+        d.prepare(2)
+        d.prepare(2)  # the same request again: one build
+        ticks = 0
+        while not d.ready(2):
+            d.send(Command(speed=1.0, steering=0.0))
+            d.advance(0.1)  # the current world goes on meanwhile
+            ticks += 1
+        assert d.world_seed == 1 and ticks >= 1
+        d.reset(seed=2)
+        assert d.world_seed == 2 and d.episode == 0
+        assert [s for s, _ in builds] == [2] and builds[0][1].startswith("cropnav-world")
+        fresh = SimDriver(world_seed=2, course_params=SMALL)
+        try:
+            a, b = script(d, 1.0), script(fresh, 1.0)
+            assert len(a) == len(b)
+            for x, y in zip(a, b):
+                assert type(x) is type(y) and x.stamp == y.stamp
+                if isinstance(x, CameraFrame):
+                    assert np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth, y.depth)
+                elif isinstance(x, ImuSample):
+                    assert np.array_equal(x.linear_acceleration, y.linear_acceleration)
+        finally:
+            fresh.close()
+        d.prepare(1)
+        d.prepare(3)  # the newer request replaces the older: resetting to 1 builds it here
+        d.reset(seed=1)
+        assert d.world_seed == 1 and (1, threading.main_thread().name) in builds
+    finally:
+        d.close()

@@ -37,6 +37,7 @@ __all__ = [
     "Tree",
     "generate_course",
     "ground_texture",
+    "texture_size",
 ]
 
 # Terrain codes, in priority order (a wheel or window that touches several
@@ -335,7 +336,8 @@ def _noise2d(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> 
         if sigma > 0:
             out = cv2.GaussianBlur(out, (0, 0), sigma)
     out = out - out.mean()
-    return (out / (out.std() + 1e-12)).astype(np.float32)
+    out /= out.std() + 1e-12  # in place: float32 already
+    return out
 
 
 def _noise1d(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
@@ -344,6 +346,43 @@ def _noise1d(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
     out = np.convolve(w, k / k.sum(), mode="same")[int(6 * sigma) : int(6 * sigma) + n]
     out -= out.mean()
     return out / (out.std() + 1e-12)
+
+
+class _Along:
+    """``np.interp(x, xp, fp)`` for many ``fp`` over the same ``x`` and ``xp``:
+    the search is done once. Each value is computed as numpy's interp computes
+    it (the same slope, the same operations in float64), so the results are
+    the same bit for bit. Called with two profiles, it reads the first where
+    ``left`` and the second elsewhere (the two sides of the road)."""
+
+    def __init__(self, x: np.ndarray, xp: np.ndarray, left: np.ndarray):
+        x = np.asarray(x, dtype=np.float64).ravel()
+        self.shape = np.shape(left)
+        n = len(xp)
+        j = np.searchsorted(xp, x, side="right") - 1
+        self.below = j < 0
+        self.above = j >= n - 1
+        self.j = np.clip(j, 0, n - 2)
+        self.exact = xp[self.j] == x
+        self.dx = x - xp[self.j]
+        self.right = ~np.asarray(left).ravel()
+        self.n = n
+        self.dxp = np.diff(xp)
+
+    def __call__(self, fp: np.ndarray, fp_right: np.ndarray | None = None) -> np.ndarray:
+        j = self.j
+        slope = (fp[1:] - fp[:-1]) / self.dxp  # numpy's interp's slopes
+        if fp_right is not None:  # both sides in one table, indexed per point
+            slope = np.concatenate([slope, [0.0], (fp_right[1:] - fp_right[:-1]) / self.dxp])
+            fp = np.concatenate([fp, fp_right])
+            j = j + self.n * self.right
+        lo = fp[j]
+        out = slope[j] * self.dx + lo
+        out = np.where(self.exact, lo, out)
+        first = fp[0] if fp_right is None else np.where(self.right, fp_right[0], fp[0])
+        last = fp[self.n - 1] if fp_right is None else np.where(self.right, fp[-1], fp[self.n - 1])
+        out = np.where(self.below, first, np.where(self.above, last, out))
+        return out.astype(np.float32).reshape(self.shape)
 
 
 def _smoothstep(t):
@@ -477,15 +516,14 @@ def _generate(seed: int, p: CourseParams) -> Course:
         depths.append(np.clip(0.5 * (dlo + dhi) + 0.35 * (dhi - dlo) * _noise1d(rng, n, 60), dlo, dhi))
         ditch_w.append(p.ditch_width * (1 + 0.2 * _noise1d(rng, n, 60)))
 
-    def along(arr):
-        return np.interp(S, s, arr).astype(np.float32)
-
     left = D >= 0
+    along = _Along(S, s, left)  # one search for the seven profiles below
     absd = np.abs(D)
     ph = along(path_half)
-    edge = np.where(left, along(path_half + margins[0]), along(path_half + margins[1]))
-    depth = np.where(left, along(depths[0]), along(depths[1]))
-    dw = np.where(left, along(ditch_w[0]), along(ditch_w[1]))
+    edge = along(path_half + margins[0], path_half + margins[1])
+    depth = along(depths[0], depths[1])
+    dw = along(ditch_w[0], ditch_w[1])
+    del along
     e = absd - edge  # distance beyond the road edge (< 0 on the road)
     e += 0.05 * _noise2d(rng, (ny, nx), 6.0)  # ragged edges
     sl, ol = p.edge_slope, p.outer_slope
@@ -513,10 +551,10 @@ def _generate(seed: int, p: CourseParams) -> Course:
     h += prof
     h += np.where(area == STRAW, 0.012, 0.0).astype(np.float32)  # the blanket's thickness
     h = cv2.GaussianBlur(h, (0, 0), 1.0)
-    amp = np.zeros((ny, nx, 3), np.float32)
+    rough_of = np.zeros((256, 3), np.float32)  # a lookup by area code: one pass, not one per type
     for code, rough in _ROUGHNESS.items():
-        amp[area == code] = rough
-    amp = cv2.GaussianBlur(amp, (0, 0), 1.5)
+        rough_of[code] = rough
+    amp = cv2.GaussianBlur(rough_of[area], (0, 0), 1.5)
     h += amp[..., 0] * _noise2d(rng, (ny, nx), 0.7)
     h += amp[..., 1] * _noise2d(rng, (ny, nx), 2.5)
     h += amp[..., 2] * _noise2d(rng, (ny, nx), 5.0)
@@ -758,18 +796,26 @@ def ground_texture(course: Course, appearance: Appearance | None = None) -> np.n
     return _texture(course, appearance or Appearance())
 
 
+def texture_size(course: Course) -> tuple[int, int]:
+    """(width, height) in texels of :func:`ground_texture` (known before it is painted)."""
+    ny, nx = course.shape
+    return int(round((nx - 1) * course.res / course.params.texel)), int(
+        round((ny - 1) * course.res / course.params.texel)
+    )
+
+
 @functools.lru_cache(maxsize=4)
 def _texture(course: Course, ap: Appearance) -> np.ndarray:
+    # Colours are painted channel by channel (col[c] is one plane of H * W
+    # texels): 1-D gathers and scatters are several times cheaper than rows of
+    # an (H * W, 3) array. Every texel goes through the same float32 (or, for
+    # the dirt, float64) operations in the same order as before, so the
+    # texture is the same bit for bit (tests/test_sim_course.py).
     p = course.params
     tex = p.texel
-    ny, nx = course.shape
-    W = int(round((nx - 1) * course.res / tex))
-    H = int(round((ny - 1) * course.res / tex))
+    W, H = texture_size(course)
     rng = np.random.default_rng(np.random.SeedSequence([course.seed, ap.texture_seed, 0x7E47]))
-    # texel centres in grid-vertex coordinates
-    mx1 = ((np.arange(W) + 0.5) * tex / course.res).astype(np.float32)
-    my1 = ((np.arange(H) + 0.5) * tex / course.res).astype(np.float32)
-    mx, my = np.meshgrid(mx1, my1)
+    mx, my = _texel_maps(W, H, tex / course.res)
     L = course.layers
     area = _remap(L["area"], mx, my, nearest=True).ravel()
     root_h = _remap(L["root_h"], mx, my).ravel()
@@ -784,62 +830,70 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
     n4 = _noise2d(rng, shape, 5.0).ravel()
     n8 = _noise2d(rng, shape, 14.0).ravel()
     white = rng.standard_normal(shape).astype(np.float32)
-    col = np.empty((H * W, 3), np.float32)
+    col = np.empty((3, H * W), np.float32)
 
-    def paint(idx, base, mod):
-        col[idx] = base[None, :] * (1.0 + mod)[:, None]
+    def paint(idx, base, f):
+        for c in range(3):
+            col[c, idx] = base[c] * f
 
     # straw blanket: fibrous strands along a few directions
     idx = np.flatnonzero(area == STRAW)
     strands = np.zeros(shape, np.float32)
-    for ang in (0.3, 1.3, 2.4):
-        k = np.zeros((9, 9), np.float32)
-        c, sn = math.cos(ang), math.sin(ang)
-        for t in np.linspace(-4, 4, 17):
-            k[int(round(4 + t * sn)), int(round(4 + t * c))] = 1.0
-        strands += cv2.filter2D(white, -1, k / k.sum())
+    for k in _STRAND_KERNELS:
+        strands += cv2.filter2D(white, -1, k)
+    del white
     strands = strands.ravel()[idx]
     strands /= strands.std() + 1e-9
-    paint(idx, _COLORS["straw"], 0.10 * strands + 0.05 * n4[idx] + 0.04 * n8[idx])
-    # dirt: like the straw, a little darker, speckled with pebbles
+    paint(idx, _COLORS["straw"], 1.0 + (0.10 * strands + 0.05 * n4[idx] + 0.04 * n8[idx]))
+    del strands
+    # dirt: like the straw, a little darker, speckled with pebbles (float64, as it always was)
     idx = np.flatnonzero(area == DIRT)
-    paint(idx, _COLORS["dirt"], 0.06 * n2[idx] + 0.07 * n8[idx] + 0.04 * n1[idx] - 0.25 * (n1[idx] > 2.3))
+    n1i = n1[idx]
+    paint(idx, _COLORS["dirt"], 1.0 + (0.06 * n2[idx] + 0.07 * n8[idx] + 0.04 * n1i - 0.25 * (n1i > 2.3)))
     # leaves: blotches of three browns
     idx = np.flatnonzero(area == DITCH)
     pick = n2[idx] + 0.5 * n8[idx]
-    base = np.where(
-        (pick > 0.45)[:, None],
-        _COLORS["leaf_b"],
-        np.where((pick < -0.45)[:, None], _COLORS["leaf_c"], _COLORS["leaf_a"]),
-    )
-    col[idx] = base * (1 + 0.12 * n1[idx] + 0.08 * n4[idx])[:, None]
-    leaf_idx = idx
+    f = 1 + 0.12 * n1[idx] + 0.08 * n4[idx]
+    hi, lo = pick > 0.45, pick < -0.45
+    a_, b_, c_ = _COLORS["leaf_a"], _COLORS["leaf_b"], _COLORS["leaf_c"]
+    for c in range(3):
+        col[c, idx] = np.where(hi, b_[c], np.where(lo, c_[c], a_[c])) * f
+    have_leaves = len(idx) > 0
     # the field: green and dry grass
     idx = np.flatnonzero(area == GRASS)
     field_green = 0.45 + 0.5 * ap.grass_amount
-    mix = np.clip(0.5 + 0.8 * (n8[idx] + 2.0 * (field_green - 0.5)), 0, 1)[:, None]
-    col[idx] = (mix * _COLORS["grass"] + (1 - mix) * _COLORS["dry_grass"]) * (1 + 0.15 * n1[idx] + 0.08 * n2[idx])[
-        :, None
-    ]
+    mix = np.clip(0.5 + 0.8 * (n8[idx] + 2.0 * (field_green - 0.5)), 0, 1)
+    rest = 1 - mix
+    f = 1 + 0.15 * n1[idx] + 0.08 * n2[idx]
+    g_, d_ = _COLORS["grass"], _COLORS["dry_grass"]
+    for c in range(3):
+        col[c, idx] = (mix * g_[c] + rest * d_[c]) * f
+    del mix, rest, f
 
     # green speckle on the road edges and ditch slopes (appearance only)
     near = np.flatnonzero((e > -1.2) & (e < p.edge_slope + 0.3) & (area != GRASS))
     cover = ap.grass_amount * np.exp(-np.maximum(-e[near], 0.0) / 0.35) * np.where(area[near] == STRAW, 0.3, 1.0)
     z = (n2[near] + 0.7 * n8[near]) / 1.22  # ~ N(0, 1): a fraction `cover` is green
     sp = near[0.5 * (1.0 + np.tanh(0.7978845608 * (z + 0.044715 * z**3))) < cover]
-    col[sp] = 0.35 * col[sp] + 0.65 * _COLORS["grass"] * (1 + 0.2 * n1[sp])[:, None]
+    f = 1 + 0.2 * n1[sp]
+    g65 = 0.65 * _COLORS["grass"]
+    for c in range(3):
+        col[c, sp] = 0.35 * col[c, sp] + g65[c] * f
     # a few leaves blown onto the road near the ditches
     bl = np.flatnonzero((n1 > 1.6) & (e > -0.25) & (area == DIRT))
-    if len(leaf_idx):
-        col[bl] = _COLORS["leaf_a"] * (1 + 0.12 * n1[bl])[:, None]
+    if have_leaves:
+        paint(bl, _COLORS["leaf_a"], 1 + 0.12 * n1[bl])
 
     # roots and rocks
-    idx = np.flatnonzero(root_h > 1e-3)
-    a = np.clip(root_h[idx] / 0.018, 0, 1)[:, None]
-    col[idx] = col[idx] * (1 - a) + a * _COLORS["root"] * (1 + 0.08 * n2[idx])[:, None]
-    idx = np.flatnonzero(rock_h > 1e-3)
-    a = np.clip(rock_h[idx] / 0.012, 0, 1)[:, None]
-    col[idx] = col[idx] * (1 - a) + a * _COLORS["rock"] * (1 + 0.06 * n4[idx] + 0.04 * n1[idx])[:, None]
+    for layer, depth, colour, f_of in (
+        (root_h, 0.018, _COLORS["root"], lambda i: 1 + 0.08 * n2[i]),
+        (rock_h, 0.012, _COLORS["rock"], lambda i: 1 + 0.06 * n4[i] + 0.04 * n1[i]),
+    ):
+        idx = np.flatnonzero(layer > 1e-3)
+        a = np.clip(layer[idx] / depth, 0, 1)
+        rest, f = 1 - a, f_of(idx)
+        for c in range(3):
+            col[c, idx] = col[c, idx] * rest + a * colour[c] * f
 
     # one light factor: hill shading of the physics height field for this
     # sun, tree shadows, brightness
@@ -870,6 +924,30 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
     shadow *= np.clip(0.8 + 0.35 * n8.reshape(shape), 0, 1)  # dappled: gaps in the crowns
     light *= 1 - 0.5 * np.clip(shadow, 0, 1)
     light *= ap.brightness * 255.0
-    col *= light.reshape(-1, 1)
+    col *= light.reshape(1, -1)
     np.clip(col, 0, 255, out=col)
-    return col.astype(np.uint8).reshape(H, W, 3)
+    return cv2.merge([plane.reshape(H, W) for plane in col.astype(np.uint8)])
+
+
+@functools.lru_cache(maxsize=4)
+def _texel_maps(W: int, H: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Texel centres in grid-vertex coordinates (the same for every course of a size)."""
+    mx1 = ((np.arange(W) + 0.5) * scale).astype(np.float32)
+    my1 = ((np.arange(H) + 0.5) * scale).astype(np.float32)
+    mx, my = np.meshgrid(mx1, my1)
+    mx.flags.writeable = my.flags.writeable = False
+    return mx, my
+
+
+def _strand_kernels() -> tuple[np.ndarray, ...]:
+    out = []
+    for ang in (0.3, 1.3, 2.4):
+        k = np.zeros((9, 9), np.float32)
+        c, sn = math.cos(ang), math.sin(ang)
+        for t in np.linspace(-4, 4, 17):
+            k[int(round(4 + t * sn)), int(round(4 + t * c))] = 1.0
+        out.append(k / k.sum())
+    return tuple(out)
+
+
+_STRAND_KERNELS = _strand_kernels()  # the straw's strands: short lines in three directions

@@ -11,9 +11,11 @@ samples every 3 steps (100 Hz), the VIO every 10 (30 Hz), the camera every 30
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import dataclasses
 import math
+import threading
 import time as _time
 
 import mujoco
@@ -117,6 +119,15 @@ class SimState:
     python: dict
 
 
+@dataclasses.dataclass(frozen=True)
+class _World:
+    seed: int
+    course: Course
+    physics: worldmod.PhysicsWorld
+    render: worldmod.RenderWorld | None
+    renderer: CameraRenderer | None = None  # made on the prepare thread, ready to draw
+
+
 class SimDriver(Driver):
     """The simulated Raicart on a generated course.
 
@@ -154,6 +165,8 @@ class SimDriver(Driver):
         self.episode = 0
         self._renderer: CameraRenderer | None = None
         self._render_world: worldmod.RenderWorld | None = None
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._pending: tuple[int, concurrent.futures.Future[_World]] | None = None
         self.course: Course
         self.timing = {"physics": 0.0, "sensors": 0.0, "sim_time": 0.0, "wall": 0.0}
         self.reset(seed=world_seed)
@@ -184,11 +197,51 @@ class SimDriver(Driver):
         self._vio = VioModel(np.random.default_rng(ss[1]), self.sensor_params, pos, R)
         self._trace: dict[str, list] = {k: [] for k in ("t", "x", "y", "z", "yaw", "speed", "acc_z", "terrain")}
 
+    def prepare(self, seed: int) -> None:
+        """Start building world ``seed`` (course, texture, both models) on a
+        background thread, so that a later ``reset(seed=seed)`` only swaps it
+        in instead of blocking its caller for the whole build. ``ready(seed)``
+        says when it is done; a reset to it before then waits for the rest.
+        Preparing another seed replaces the request (the older build finishes
+        unused); preparing the current world does nothing."""
+        seed = int(seed)
+        if seed == self.world_seed or (self._pending is not None and self._pending[0] == seed):
+            return
+        if self._pool is None:
+            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cropnav-world")
+        self._pending = (seed, self._pool.submit(self._make_world, seed))
+
+    def ready(self, seed: int) -> bool:
+        """True when ``reset(seed=seed)`` will not wait for a build: it is the
+        current world, or one that :meth:`prepare` has finished."""
+        seed = int(seed)
+        if seed == self.world_seed:
+            return True
+        return self._pending is not None and self._pending[0] == seed and self._pending[1].done()
+
+    def _make_world(self, seed: int) -> _World:
+        """Everything a world needs that depends only on its seed and the
+        parameters (no driver state: it may run on the prepare thread)."""
+        course = generate_course(seed, self.course_params)
+        physics = worldmod.build_physics(course, self.car_params)
+        render = worldmod.build_render(course, self.appearance, self.car_params) if self.render_enabled else None
+        renderer = None
+        if render is not None and threading.current_thread() is not threading.main_thread():
+            # the GL context and its upload of the meshes and the texture (a
+            # third of a second) off the loop too, where the backend allows
+            renderer = CameraRenderer(render, self.camera.width, self.camera.height, self._hfov)
+            if not renderer.detach():
+                renderer.close()
+                renderer = None
+        return _World(seed, course, physics, render, renderer)
+
     def _build(self, seed: int) -> None:
-        self.close()
+        pending, self._pending = self._pending, None
+        built = pending[1].result() if pending is not None and pending[0] == seed else self._make_world(seed)
+        self._close_renderer()
         self.world_seed = seed
-        self.course = generate_course(seed, self.course_params)
-        self.world = worldmod.build_physics(self.course, self.car_params)
+        self.course = built.course
+        self.world = built.physics
         self.model = self.world.model
         self.data = mujoco.MjData(self.model)
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -203,9 +256,8 @@ class SimDriver(Driver):
         self._wheel_off = np.array([[*wxy[w], self.car_params.wheel_radius] for w in carmod.WHEELS])
         self._zmin = float(self.course.heights.min())
         self._n0 = self.car_params.mass * 9.81 / 4
-        self._render_world = None
-        if self.render_enabled:
-            self._render_world = worldmod.build_render(self.course, self.appearance, self.car_params)
+        self._render_world = built.render
+        self._renderer = built.renderer
 
     def place(
         self,
@@ -594,6 +646,13 @@ class SimDriver(Driver):
         return self._renderer.render(self.data.qpos, camera=camera, size=size, lod=lod)
 
     def close(self) -> None:
+        self._close_renderer()
+        if self._pool is not None:  # a prepared world not swapped in is dropped
+            self._pending = None
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def _close_renderer(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

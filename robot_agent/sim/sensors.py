@@ -189,6 +189,14 @@ class CameraRenderer:
         # (before PyOpenGL is torn down), whichever comes first
         self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl)
 
+    def detach(self) -> bool:
+        """Release the GL context from the calling thread, so that the thread
+        that renders can take it (``render`` makes it current each frame): a
+        renderer made on a background thread (``SimDriver.prepare``) is then
+        ready to draw at once. False where the backend cannot (not EGL): the
+        caller then makes its renderer on the rendering thread."""
+        return _release_egl()
+
     def render(
         self,
         qpos: np.ndarray,
@@ -237,6 +245,17 @@ class CameraRenderer:
     def close(self) -> None:
         self._finalizer()
         self.con = None
+
+
+def _release_egl() -> bool:
+    """Let go of this thread's current EGL context (so that another thread can
+    make it current); False where the backend is not EGL."""
+    if os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        return False
+    from mujoco import egl
+
+    egl.EGL.eglMakeCurrent(egl.EGL_DISPLAY, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_CONTEXT)
+    return True
 
 
 def _free_gl(con, gl) -> None:

@@ -12,14 +12,16 @@ physics ``qpos`` drives the render model directly.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import math
 
 import mujoco
 import numpy as np
 
 from . import car as carmod
-from .course import Appearance, Course, ground_texture
+from .course import Appearance, Course, ground_texture, texture_size
 
 __all__ = ["PhysicsWorld", "RenderWorld", "build_physics", "build_render"]
 
@@ -154,9 +156,28 @@ def _rgb(v) -> str:
 def build_render(
     course: Course, appearance: Appearance, car: carmod.CarParams, *, max_width: int = 1280, max_height: int = 720
 ) -> RenderWorld:
-    p = course.params
     ap = appearance
-    tex = ground_texture(course, ap)
+    # the texture is painted on a worker thread while the model compiles here
+    # (numpy, OpenCV and MuJoCo's compiler release the GIL): the two take
+    # about as long, and a world is built in the time of the longer
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cropnav-texture") as pool:
+        painting = pool.submit(ground_texture, course, ap)
+        try:
+            return _build_render(course, ap, car, painting, max_width=max_width, max_height=max_height)
+        finally:
+            painting.cancel()
+
+
+def _build_render(
+    course: Course,
+    ap: Appearance,
+    car: carmod.CarParams,
+    painting: concurrent.futures.Future,
+    *,
+    max_width: int,
+    max_height: int,
+) -> RenderWorld:
+    p = course.params
     h = course.heights
     xmin, xmax, ymin, ymax = course.bounds
     T = p.tile
@@ -176,7 +197,7 @@ def build_render(
         c = c * (1.0 + 0.25 * (ap.grass_amount - 0.3))
         assets.append(f'<material name="crown{k}" rgba="{_rgb(c)} 1" specular="0" shininess="0"/>')
     geoms = []
-    ny_t, nx_t = tex.shape[:2]
+    nx_t, ny_t = texture_size(course)
     assets.append(
         f'<texture name="ground" type="2d" builtin="flat" width="{nx_t}" height="{ny_t}" rgb1="0.5 0.5 0.5"/>'
     )
@@ -228,11 +249,7 @@ def build_render(
 </mujoco>"""
     spec = mujoco.MjSpec.from_string(xml)
     # ground: mesh tiles (fine and coarse) with texture coordinates into the one ground texture
-    faces = {}
-    for lod, step in enumerate(LOD_STEPS):
-        n = cells // step + 1
-        a_ = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-        faces[lod] = np.stack([a_, a_ + 1, a_ + n + 1, a_, a_ + n + 1, a_ + n], axis=1).ravel().tolist()
+    faces = {lod: _tile_faces(cells // step + 1) for lod, step in enumerate(LOD_STEPS)}
     W_m, H_m = xmax - xmin, ymax - ymin
     centres, names = [], []
     for a in range(na):
@@ -247,10 +264,14 @@ def build_render(
                 gx = xmin + (j0 + np.arange(n) * step) * course.res
                 gy = ymin + (i0 + np.arange(n) * step) * course.res
                 X, Y = np.meshgrid(gx, gy)
+                vert = np.empty((n, n, 3))
+                vert[..., 0], vert[..., 1], vert[..., 2] = X - cx, Y - cy, sub
+                uv = np.empty((n, n, 2))
+                uv[..., 0], uv[..., 1] = (X - xmin) / W_m, (Y - ymin) / H_m
                 me = spec.add_mesh(name=f"tile{k}_{lod}")
-                me.uservert = np.stack([X - cx, Y - cy, sub], axis=-1).ravel().tolist()
+                me.uservert = vert.ravel().tolist()
                 me.userface = faces[lod]
-                me.usertexcoord = np.stack([(X - xmin) / W_m, (Y - ymin) / H_m], axis=-1).ravel().tolist()
+                me.usertexcoord = uv.ravel().tolist()
                 me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
                 g = spec.worldbody.add_geom()
                 g.name = f"tile{k}_{lod}"
@@ -263,6 +284,7 @@ def build_render(
                 g.group = HIDDEN_GROUP
             names.append(k)
     m = spec.compile()
+    tex = painting.result()
     G = mujoco.mjtObj.mjOBJ_GEOM
     tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "ground")
     adr = m.tex_adr[tid]
@@ -277,6 +299,13 @@ def build_render(
         tree_xy=np.array([(t.x, t.y) for t in course.trees], np.float64).reshape(-1, 2),
         tree_geoms=tree_geoms,
     )
+
+
+@functools.lru_cache(maxsize=len(LOD_STEPS))
+def _tile_faces(n: int) -> list[int]:
+    """The triangles of an n x n vertex tile (the same for every tile and course)."""
+    a_ = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    return np.stack([a_, a_ + 1, a_ + n + 1, a_, a_ + n + 1, a_ + n], axis=1).ravel().tolist()
 
 
 def lod_groups(
