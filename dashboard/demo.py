@@ -1,7 +1,7 @@
 """`cropnav demo`: the simulated agent and the dashboard, with one command.
 
 Starts the agent as a child process (``python -m robot_agent.agent_main``,
-the MuJoCo simulator, listening on tcp/127.0.0.1:7447, navigating with the
+the MuJoCo simulator, listening on tcp/127.0.0.1:7448, navigating with the
 shipped Crop-LSTM unless ``--agent-args`` names another ``--model``; or, with ``--agent
 synthetic``, the same agent on the light synthetic driver, ``--driver synthetic``: a flat
 course drawn without a simulator, navigating with the kinematic bicycle), then serves the

@@ -54,7 +54,7 @@ __all__ = [
 ]
 
 DEBUG_ENV = "CROPNAV_DEBUG"
-ENDPOINT_EXAMPLE = "tcp/127.0.0.1:7447"
+ENDPOINT_EXAMPLE = "tcp/127.0.0.1:7448"
 _debug = False
 
 
@@ -287,7 +287,7 @@ _HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
 
 
 def endpoint(text: str) -> str:
-    """A Zenoh endpoint, ``PROTOCOL/ADDRESS`` (e.g. tcp/127.0.0.1:7447; tcp, udp, tls, quic and
+    """A Zenoh endpoint, ``PROTOCOL/ADDRESS`` (e.g. tcp/127.0.0.1:7448; tcp, udp, tls, quic and
     ws need HOST:PORT)."""
     bad = argparse.ArgumentTypeError(f"{text!r} is not a Zenoh endpoint (PROTOCOL/HOST:PORT, e.g. {ENDPOINT_EXAMPLE})")
     proto, sep, address = str(text).partition("/")

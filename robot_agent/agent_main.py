@@ -1,6 +1,6 @@
 """`cropnav agent`: the onboard process, on the simulator by default.
 
-Listens on the wire interface (tcp/127.0.0.1:7447 unless told otherwise),
+Listens on the wire interface (tcp/127.0.0.1:7448 unless told otherwise),
 publishes every sensor topic and a 2 Hz status, answers mode, e-stop,
 release, goal, reset and recording requests, and drives at 10 Hz in real
 time (``--lockstep``: as fast as the CPU allows, for tests). SIGINT and

@@ -22,7 +22,7 @@ from cropnav.dashboard.server import build_parser
 def test_servers_bind_loopback_by_default():
     args = build_parser().parse_args([])
     assert args.host == "127.0.0.1" and args.port == 8080 and args.viser_port == 8081
-    assert args.connect is None  # -> DEFAULT_ENDPOINT, tcp/127.0.0.1:7447
+    assert args.connect is None  # -> DEFAULT_ENDPOINT, tcp/127.0.0.1:7448
     import inspect
 
     from cropnav.dashboard.scene import Scene
@@ -31,7 +31,7 @@ def test_servers_bind_loopback_by_default():
 
 
 def test_demo_starts_the_agent_command():
-    assert agent_command("sim", "tcp/127.0.0.1:7447", [])[1:] == [
+    assert agent_command("sim", "tcp/127.0.0.1:7448", [])[1:] == [
         "-m",
         "cropnav.robot_agent.agent_main",
         "--model",
@@ -48,7 +48,7 @@ def test_demo_starts_the_agent_command():
         "--world-seed",
         "3",
     ]
-    cmd = agent_command("sim", "tcp/127.0.0.1:7447", ["--model", "oracle"])  # the user's model wins
+    cmd = agent_command("sim", "tcp/127.0.0.1:7448", ["--model", "oracle"])  # the user's model wins
     assert cmd[1:] == ["-m", "cropnav.robot_agent.agent_main", "--model", "oracle"]
     # --agent synthetic: the same agent, on the synthetic driver, planning with the bicycle
     cmd = agent_command("synthetic", "tcp/127.0.0.1:9999", [])
@@ -63,7 +63,7 @@ def test_demo_starts_the_agent_command():
         "bicycle",
     ]
     assert cmd[9] == "--record-dir" and len(cmd) == 11
-    cmd = agent_command("synthetic", "tcp/127.0.0.1:7447", ["--model", "oracle", "--record-dir", "/tmp/x"])
+    cmd = agent_command("synthetic", "tcp/127.0.0.1:7448", ["--model", "oracle", "--record-dir", "/tmp/x"])
     assert cmd[1:] == [
         "-m",
         "cropnav.robot_agent.agent_main",

@@ -15,7 +15,8 @@ import zenoh
 __all__ = ["DEFAULT_ENDPOINT", "zenoh_config", "config_dict", "open_session"]
 
 # Where the agent listens and everything else connects, unless told otherwise.
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# Not 7447: that is rmw_zenohd's default port, so a ROS 2 graph and the agent can share a machine.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7448"
 
 
 def config_dict(
@@ -26,7 +27,7 @@ def config_dict(
     """The configuration as a plain dict (what tests inspect).
 
     ``listen`` and ``connect`` are Zenoh endpoints such as
-    ``tcp/127.0.0.1:7447``. Nothing is listened on or connected to that is not
+    ``tcp/127.0.0.1:7448``. Nothing is listened on or connected to that is not
     named; a session with neither is isolated (useful within one process).
     """
     for endpoint in (*listen, *connect):
