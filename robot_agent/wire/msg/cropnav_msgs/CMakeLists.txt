@@ -17,6 +17,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Reset.msg"
   "msg/SetMode.msg"
   "msg/TeleopCommand.msg"
+  "srv/Goal.srv"
+  "srv/Recording.srv"
+  "srv/Reset.srv"
+  "srv/SetMode.srv"
   DEPENDENCIES std_msgs geometry_msgs ackermann_msgs
 )
 

@@ -32,3 +32,26 @@ float32 latency
 # of them this message carries). An anytime planner lowers it under load; logs
 # recorded before this field existed read 0.
 uint32 samples_used
+# --- The compact layout (since issue 15): a plan fills the fields below and
+# leaves positions, orientations, bumpiness, commands and costs above empty
+# (total_cost stays float32); plan_view reads both layouts. K = 1024: ~57 kB
+# instead of ~390 kB. What the page draws is carried for every sample; the
+# rest of a sample's prediction only for the chosen one.
+# Metres per count of positions_q.
+float32 position_step
+# (K, H, 3) int8: each step's displacement from the one before (the first
+# from base_link's origin) in counts of position_step, rounded so that every
+# position lies within position_step / 2 of the predicted one; -128: the
+# position is not finite.
+int8[] positions_q
+# (K, H) uint8: bumpiness = (q * bumpiness_step)^2 (a negative prediction reads 0).
+float32 bumpiness_step
+uint8[] bumpiness_q
+# (K, C) sub-costs / cost_scale as IEEE float16 bit patterns.
+float32 cost_scale
+uint16[] costs_f16
+# (K, 2) every sample's first command (speed, steering), float16 bit patterns.
+uint16[] command0_f16
+# The chosen sample whole: (H, 2) commands and (H, 3) roll, pitch, yaw.
+float32[] chosen_commands
+float32[] chosen_orientations
