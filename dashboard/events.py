@@ -3,7 +3,9 @@ reason), e-stop, mode changes and faults, as events for the page's notices and
 its log panel (live), and for the replay's log panel (over a log's statuses).
 
 The agent says how a navigate run ended only through its status (2 Hz): on
-arrival it leaves navigate for idle and drops the goal; on a failure it goes
+arrival it leaves navigate for idle and drops the goal (nothing else drops it,
+so a goal gone while idle is an arrival too: a run shorter than one status
+period shows no navigate status); on a failure it goes
 idle, keeps the goal and raises the fault ``navigate_failed:<outcome>``; the
 driver's own end shows as ``termination:<what>``. :class:`StatusEvents` turns
 consecutive statuses into those events.
@@ -63,6 +65,7 @@ class StatusEvents:
         new_faults = [f for f in faults if f not in old_faults]
         failed = next((f for f in new_faults if f.startswith("navigate_failed:")), None)
         goal = _xy(prev.get("goal")) if prev.get("has_goal") else None
+        dropped = bool(prev.get("has_goal")) and not s.get("has_goal")
         pose = _xy(s.get("pose"))
         left = None if goal is None or pose is None else math.hypot(goal[0] - pose[0], goal[1] - pose[1])
         where = "" if goal is None else f" ({goal[0]:.2f}, {goal[1]:.2f})"
@@ -75,7 +78,7 @@ class StatusEvents:
                 outcome = failed.split(":", 1)[1]
                 dist = "" if left is None else f", {left:.1f} m from the goal"
                 out.append(Event(t, "failed", "error", f"navigation failed: {outcome}{dist}"))
-            elif old == "navigate" and mode == "idle" and not s.get("has_goal"):
+            elif mode == "idle" and failed is None and (old == "navigate" or dropped):
                 dist = "" if left is None else f" ({left:.2f} m from it)"
                 out.append(Event(t, "arrived", "ok", f"arrived at the goal{where}{dist}"))
             elif old == "navigate":
@@ -84,6 +87,10 @@ class StatusEvents:
                 out.append(Event(t, "mode", "info", f"mode {old} -> {mode}"))
         elif failed is not None:  # the failure seen without the navigate status before it
             out.append(Event(t, "failed", "error", f"navigation failed: {failed.split(':', 1)[1]}"))
+        elif mode == "idle" and dropped:
+            # only an arrival drops the goal: a run shorter than a status period ends unseen
+            dist = "" if left is None else f" ({left:.2f} m from it)"
+            out.append(Event(t, "arrived", "ok", f"arrived at the goal{where}{dist}"))
         for f in new_faults:
             if f == failed:
                 continue

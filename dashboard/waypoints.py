@@ -143,10 +143,10 @@ class WaypointQueue:
                 kind, unseen = "arrived", True
             else:
                 kind = event.kind
-                if kind not in ("arrived", "failed", "estop", "cancelled", "mode") or (
-                    kind == "arrived" and not settled
-                ):
+                if kind not in ("arrived", "failed", "estop", "cancelled", "mode"):
                     return
+                if kind in ("arrived", "cancelled", "mode") and not settled:
+                    return  # e.g. the idle -> teleop of taking control, seen late
         if kind == "arrived":
             self._arrived(status if unseen else None)
         elif kind == "mode" and status.get("mode") == "navigate":
@@ -191,6 +191,8 @@ class WaypointQueue:
         except Exception as exc:  # noqa: BLE001 - a failed request pauses the queue
             reply = Reply.error(f"{type(exc).__name__}: {exc}")
         with self.lock:
+            if reply.ok and not (self.running and self.active):
+                return reply  # stopped (an e-stop, another mode) while the request was out
             if reply.ok:
                 self.armed_at = time.monotonic()
                 self.note = f"driving to waypoint {self.visited + 1} of {self.visited + len(self.items)}"

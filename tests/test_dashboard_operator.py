@@ -133,6 +133,10 @@ def test_events_say_how_a_run_ended():
             _status("idle", goal=(10, 0, 0), stamp=7),
             _status("navigate", goal=(10, 0, 0), stamp=8),
             _status("teleop", goal=(10, 0, 0), faults=["deadman"], stamp=9),
+            _status("idle", goal=(1, 0, 0), stamp=10),
+            _status("idle", stamp=10.5),  # a run too short to be seen: the goal went
+            _status("teleop", goal=(1, 0, 0), stamp=11),
+            _status("idle", stamp=11.5),  # teleop -> navigate -> arrived, between two statuses
         ]
     )
     kinds = [(e.kind, e.level) for e in ev]
@@ -148,6 +152,11 @@ def test_events_say_how_a_run_ended():
         ("mode", "info"),
         ("cancelled", "info"),
         ("fault", "info"),
+        ("mode", "info"),
+        ("fault_cleared", "info"),
+        ("arrived", "ok"),
+        ("mode", "info"),
+        ("arrived", "ok"),
     ], kinds
     assert ev[1].text == "arrived at the goal (3.00, 4.00) (0.20 m from it)"
     assert ev[3].text == "navigation failed: stuck, 6.0 m from the goal" and ev[3].stamp == 4
