@@ -127,6 +127,31 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="Foxglove: the token a client must give (?token=) beyond loopback (default $CROPNAV_TOKEN)",
     )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="also be a ROS 2 node on rmw_zenoh (topics, teleop from Twist/Ackermann, services; docs/ROS2.md)",
+    )
+    p.add_argument(
+        "--ros2-connect",
+        action="append",
+        type=endpoint,
+        default=None,
+        metavar="ENDPOINT",
+        help="ROS 2: the rmw_zenohd router to connect to (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--ros-domain-id",
+        type=nonnegative_int,
+        default=None,
+        help="ROS 2: the domain (default $ROS_DOMAIN_ID, else 0)",
+    )
+    p.add_argument(
+        "--robot-config",
+        default=None,
+        metavar="FILE",
+        help="--driver ros2: the robot's topics, frames and command (a TOML file; docs/ROS2.md)",
+    )
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -210,6 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
                 bridge = FoxgloveBridge(bus, host=args.foxglove_host, port=args.foxglove_port, token=foxglove_token)
                 print(f"cropnav agent: Foxglove on ws://{args.foxglove_host}:{bridge.port}", flush=True)
+            ros2 = _ros2_bridge(args, bus, driver) if args.ros2 else None  # reads and writes the agent's bus
             if args.mode != "idle":
                 reply = agent.set_mode(args.mode)
                 if not reply.ok:
@@ -227,6 +253,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 agent.close()
                 if bridge is not None:
                     bridge.close()
+                if ros2 is not None:
+                    ros2.close()
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -237,6 +265,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     return 0
+
+
+def _ros2_bridge(args: argparse.Namespace, bus: Bus, driver: Any):
+    """The agent as a ROS 2 node on rmw_zenoh (robot_agent/ros2/bridge.py)."""
+    from .ros2.bridge import Ros2Bridge
+    from .ros2.node import ROUTER
+
+    domain = args.ros_domain_id if args.ros_domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID") or 0)
+    wheelbase = float(getattr(getattr(driver, "car_params", None), "wheelbase", getattr(driver, "wheelbase", 0.5)))
+    connect = args.ros2_connect or [ROUTER]
+    bridge = Ros2Bridge(bus, domain=domain, connect=connect, wheelbase=wheelbase)
+    print(
+        f"cropnav agent: ROS 2 node /{bridge.robot}/cropnav_agent, domain {domain}, via {', '.join(connect)}",
+        flush=True,
+    )
+    return bridge
 
 
 def _load_model(args: argparse.Namespace):
