@@ -146,12 +146,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="ROS 2: the domain (default $ROS_DOMAIN_ID, else 0)",
     )
-    p.add_argument(
-        "--robot-config",
-        default=None,
-        metavar="FILE",
-        help="--driver ros2: the robot's topics, frames and command (a TOML file; docs/ROS2.md)",
-    )
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
