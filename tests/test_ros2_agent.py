@@ -68,7 +68,7 @@ def test_ros2_node_drives_the_agent_with_twist_and_stops_it(tmp_path):
             "cropnav_msgs/srv/SetMode",
             bytes(store.serialize_cdr(mode, "cropnav_msgs/msg/SetMode")),
         )
-        assert store.deserialize_cdr(cdr, "cropnav_msgs/msg/Reply").ok
+        assert cdr[4] == 1  # SetMode_Response: bool ok first
 
         T = JAZZY.types
         v3 = T["geometry_msgs/msg/Vector3"]
@@ -99,7 +99,7 @@ def test_ros2_node_drives_the_agent_with_twist_and_stops_it(tmp_path):
         _wait(lambda: applied[-1][1] > 0.3, 15, "the car to drive again")
         empty = bytes(JAZZY.serialize_cdr(T["std_msgs/msg/Empty"](), "std_msgs/msg/Empty"))
         cdr, _att, _ = ros.call("/raicart/estop", "std_srvs/srv/Trigger", empty)
-        assert store.deserialize_cdr(cdr, "cropnav_msgs/msg/Reply").ok  # Trigger_Response: (bool, string)
+        assert cdr[4] == 1  # Trigger_Response: bool success first
         called = time.monotonic()
         _wait(lambda: applied[-1][1] == 0.0 and status[-1] == "estop", 5, "the e-stop")
         time.sleep(0.5)  # Twists keep coming: the car stays stopped

@@ -50,7 +50,7 @@ TWIST_CLIENT = "ros2"  # the teleop client name of commands from Twist and Acker
 TWIST_MIN_SPEED = 0.2  # m/s: below it, Twist steering is computed as if at this speed
 # The requests as ROS 2 services: name under the robot -> (bus request, service type). Each
 # request's fields are the bus request's (Trigger's empty one is std_msgs/Empty's), each
-# response is (bool, string) like the bus's Reply: the CDR is the same bytes.
+# response is (bool, string): ok (Trigger: success) and the Reply's message.
 ROS_SERVICES: dict[str, tuple[Service, str]] = {
     "set_mode": (SERVICES.SET_MODE, "cropnav_msgs/srv/SetMode"),
     "estop": (SERVICES.ESTOP, ros2_types.TRIGGER),
@@ -117,7 +117,9 @@ class Ros2Bridge:
                 )
             for name, (service, srv_type) in ROS_SERVICES.items():
                 self.node.serve(
-                    self._name(name), srv_type, lambda data, service=service: self._on_request(data, service)
+                    self._name(name),
+                    srv_type,
+                    lambda data, service=service, srv_type=srv_type: self._on_request(data, service, srv_type),
                 )
         except Exception:
             self.close()
@@ -146,9 +148,12 @@ class Ros2Bridge:
             teleop_message(seq=next(self._seq), client=TWIST_CLIENT, speed=speed, steering=steering, t=time.time())
         )
 
-    def _on_request(self, data: bytes, service: Service) -> bytes:
+    def _on_request(self, data: bytes, service: Service, srv_type: str) -> bytes:
         reply = self._bus.request(service, deserialize(data, service.typename), timeout=self._timeout)
-        return serialize(_reply_type()(ok=bool(reply.ok), message=str(reply.message)), "cropnav_msgs/msg/Reply")
+        _, response = ros2_types.service_parts(srv_type)
+        first = "success" if srv_type == ros2_types.TRIGGER else "ok"
+        fields = {first: bool(reply.ok), "message": str(reply.message)}
+        return ros2_types.serialize(ros2_types.msg_type(response)(**fields), response)
 
     def close(self) -> None:
         for sub in self._subs:
@@ -158,9 +163,3 @@ class Ros2Bridge:
                 pass
         self._subs.clear()
         self.node.close()
-
-
-def _reply_type() -> Any:
-    from ..wire import msg_type
-
-    return msg_type("cropnav_msgs/msg/Reply")
