@@ -45,6 +45,7 @@ __all__ = [
     "point_pixel",
     "goal_pixel",
     "plan_payload",
+    "plan_arrays",
     "frame_overlay",
     "draw_plan",
     "draw_runs",
@@ -156,15 +157,106 @@ class Pixels:
         return out
 
     def packed(self) -> dict[str, Any]:
-        """The wire form: {k, n, px}, px the counts as little-endian int16 in
-        base64 (k, n, u-v order). static/app.js ``unpackRuns`` reads it."""
+        """The wire form: {k, n, px}, px base64 of the points in (k, n) order,
+        each a point not drawn (one byte, 0) or u then v as steps in counts
+        from a reference point: after two drawn points, their straight
+        continuation (2 p[n-1] - p[n-2]); else the last drawn point before it
+        in its trajectory, else the previous trajectory's first drawn point,
+        else (0, 0). Each step is a varint: zigzag (0, -1, 1, -2, ... -> 0, 1, 2,
+        3, ...) plus one, 7 bits a byte, low bits first, the top bit set on
+        every byte but the last. Lossless; K = 1024 plans of 10 points take
+        ~27 kB instead of 40 kB. static/app.js ``unpackRuns`` reads it."""
         K, N = self.counts.shape[:2]
-        return {"k": K, "n": N, "px": base64.b64encode(self.counts.astype("<i2").tobytes()).decode("ascii")}
+        return {"k": K, "n": N, "px": base64.b64encode(_pack_counts(self.counts)).decode("ascii")}
 
     @classmethod
     def from_packed(cls, packed: dict[str, Any]) -> Pixels:
-        raw = np.frombuffer(base64.b64decode(packed["px"]), dtype="<i2")
-        return cls(raw.reshape(int(packed["k"]), int(packed["n"]), 2).astype(np.int16))
+        K, N = int(packed["k"]), int(packed["n"])
+        return cls(_unpack_counts(base64.b64decode(packed["px"]), K, N))
+
+
+def _pack_counts(counts: np.ndarray) -> bytes:
+    K, N = counts.shape[:2]
+    c = counts.reshape(K, N, 2).astype(np.int64)
+    drawn = c[..., 0] != _NOT_DRAWN
+    j = np.arange(N)
+    # the last drawn point before each point in its trajectory (-1: none)
+    last = np.maximum.accumulate(np.where(drawn, j, -1), axis=1)
+    before = np.concatenate([np.full((K, 1), -1), last[:, :-1]], axis=1)
+    first = np.where(drawn.any(axis=1), drawn.argmax(axis=1), -1)
+    firsts = np.where((first >= 0)[:, None], c[np.arange(K), np.maximum(first, 0)], 0)
+    anchor = np.zeros((K, 2), np.int64)
+    if K > 1:  # the previous trajectory's first drawn point, else the one before it ... else (0, 0)
+        has = first >= 0
+        src = np.maximum.accumulate(np.where(has, np.arange(K), -1))
+        anchor[1:] = np.where((src[:-1] >= 0)[:, None], firsts[np.maximum(src[:-1], 0)], 0)
+    ref = np.where(
+        (before >= 0)[..., None], np.take_along_axis(c, np.maximum(before, 0)[..., None], axis=1), anchor[:, None]
+    )
+    # after two drawn points in a row, the reference is their straight continuation (paths are smooth)
+    two = np.zeros((K, N), bool)
+    two[:, 2:] = drawn[:, 1:-1] & drawn[:, :-2]
+    if N > 2:
+        ref[:, 2:] = np.where(two[:, 2:, None], 2 * c[:, 1:-1] - c[:, :-2], ref[:, 2:])
+    step = c - ref
+    code = np.where(step >= 0, 2 * step, -2 * step - 1) + 1  # zigzag + 1: 0 is "not drawn"
+    code = np.where(drawn[..., None], code, 0).reshape(-1, 2)
+    keep = np.stack([np.ones(K * N, bool), drawn.reshape(-1)], axis=1).reshape(-1)  # v only for drawn points
+    values = code.reshape(-1)[keep]
+    nbytes = 1 + (values >= 1 << 7) + (values >= 1 << 14) + (values >= 1 << 21)
+    start = np.cumsum(nbytes) - nbytes
+    out = np.zeros(int(nbytes.sum()), np.uint8)
+    for b in range(4):
+        sel = nbytes > b
+        more = (nbytes[sel] > b + 1).astype(np.uint8) << 7
+        out[start[sel] + b] = ((values[sel] >> (7 * b)) & 0x7F).astype(np.uint8) | more
+    return out.tobytes()
+
+
+def _unpack_counts(raw: bytes, K: int, N: int) -> np.ndarray:
+    """The inverse of _pack_counts, walked as the page walks it."""
+    out = np.empty((K, N, 2), np.int16)
+    i = 0
+
+    def varint() -> int:
+        nonlocal i
+        v = shift = 0
+        while True:
+            b = raw[i]
+            i += 1
+            v |= (b & 0x7F) << shift
+            shift += 7
+            if not b & 0x80:
+                return v
+
+    def step(code: int) -> int:
+        z = code - 1
+        return (z >> 1) if not z & 1 else -((z + 1) >> 1)
+
+    anchor = (0, 0)
+    for k in range(K):
+        # ref: the last drawn point; prev: the one before it, when both are the last two points
+        ref, first, prev, last_drawn = None, None, None, False
+        for n in range(N):
+            cu = varint()
+            if cu == 0:
+                out[k, n] = _NOT_DRAWN, _NOT_DRAWN
+                prev, last_drawn = None, False
+                continue
+            if n >= 2 and prev is not None and last_drawn:
+                base = (2 * ref[0] - prev[0], 2 * ref[1] - prev[1])
+            else:
+                base = ref if ref is not None else anchor
+            u, v = base[0] + step(cu), base[1] + step(varint())
+            out[k, n] = u, v
+            prev = ref if (n >= 1 and last_drawn) else None
+            ref = (u, v)
+            last_drawn = True
+            first = first or ref
+        anchor = first or anchor
+    if i != len(raw):
+        raise ValueError(f"packed pixels: {len(raw) - i} bytes left over")
+    return out
 
 
 def project_trajectories(camera: CameraModel, positions: np.ndarray, *, motion: np.ndarray | None = None) -> Pixels:
@@ -277,13 +369,20 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
     """The JSON message the page draws: {type: 'plan', ...}.
 
     ``pixels`` (:meth:`Pixels.packed`) are the trajectories at the plan's
-    pose; null while the camera model is not known.
+    pose; null while the camera model is not known. The per-sample numbers
+    travel as base64 of little-endian arrays: ``total`` float32 (K,), the
+    colours; ``costs`` float16 (K, C), ``bump_max`` float16 (K,) and
+    ``command0`` float16 (K, 2), the hover table. static/app.js
+    ``unpackPlan`` and :func:`plan_arrays` read them (NaN: not finite). K =
+    1024: ~55 kB (it was ~115 kB as JSON lists).
     """
     K = int(view.positions.shape[0])
     lo, hi = cost_range(view.total_cost)
     pixels = None if camera is None else project_trajectories(camera, view.positions).packed()
     goal_px = None if camera is None else point_pixel(camera, view.goal)
-    bump = view.bumpiness if view.bumpiness.size else np.zeros((K, 1))
+    bump = np.asarray(view.bumpiness, dtype=np.float64)
+    bump_max = np.nanmax(bump, axis=1) if bump.ndim == 2 and bump.shape[1] and np.isfinite(bump).any() else np.zeros(K)
+    command0 = view.commands[:, 0, :] if view.commands.size else np.full((K, 2), np.nan)
     return {
         "type": "plan",
         "stamp": view.stamp,
@@ -292,17 +391,39 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
         "H": int(view.positions.shape[1]),
         "dt": view.dt,
         "cost_names": list(view.cost_names),
-        "costs": _finite(view.costs),
-        "total": _finite(view.total_cost),
+        "costs": _b64(view.costs, "<f2"),
+        "total": _b64(view.total_cost, "<f4"),
         "lo": lo,
         "hi": hi,
         "chosen": int(view.chosen),
         "latency": view.latency,
-        "bump_max": _finite(bump.max(axis=1) if bump.ndim == 2 and bump.shape[1] else np.zeros(K)),
-        "command0": _finite(view.commands[:, 0, :], 3) if view.commands.size else [],
+        "bump_max": _b64(bump_max, "<f2"),
+        "command0": _b64(command0, "<f2"),
         "pixels": pixels,  # at plan time; frames after the car moved carry their own (frame_overlay)
         "goal_px": goal_px,
         "goal_base": _finite(view.goal),
+    }
+
+
+def _b64(values: np.ndarray, dtype: str) -> str:
+    with np.errstate(over="ignore"):  # beyond float16: inf, which reads as not finite
+        return base64.b64encode(np.asarray(values, dtype=np.float64).astype(dtype).tobytes()).decode("ascii")
+
+
+def plan_arrays(payload: dict[str, Any]) -> dict[str, np.ndarray]:
+    """A plan payload's per-sample arrays as the page reads them: total (K,),
+    costs (K, C), bump_max (K,), command0 (K, 2), float64, NaN where not finite."""
+    K, C = int(payload["K"]), len(payload["cost_names"])
+
+    def read(name: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+        a = np.frombuffer(base64.b64decode(payload[name]), dtype=dtype).astype(np.float64).reshape(shape)
+        return np.where(np.isfinite(a), a, np.nan)
+
+    return {
+        "total": read("total", "<f4", (K,)),
+        "costs": read("costs", "<f2", (K, C)),
+        "bump_max": read("bump_max", "<f2", (K,)),
+        "command0": read("command0", "<f2", (K, 2)),
     }
 
 

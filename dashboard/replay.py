@@ -654,9 +654,7 @@ class Replay:
         _, view, payload = self.plan_at(t, cam)
         if payload is not None and cam is not None:
             # the pixels the page is sent for this frame: the plan's own, or re-projected (frame_overlay)
-            colors = cost_colors(
-                np.asarray([np.nan if c is None else c for c in payload["total"]], float), payload["lo"], payload["hi"]
-            )
+            colors = cost_colors(np.asarray(view.total_cost, float), payload["lo"], payload["hi"])
             pixels = project_trajectories(cam, view.positions, motion=self.plan_motion(view, self.session.pose_at(t)))
             draw_plan(img, pixels, colors, payload["chosen"], scale=scale)
         if future and cam is not None:

@@ -177,6 +177,7 @@
         resizeCanvas();
         break;
       case "plan":
+        unpackPlan(m);
         m.polylines = m.planPolylines = m.pixels ? unpackRuns(m.pixels) : null;
         state.plan = m;
         if (state.pinned >= m.K) state.pinned = -1;
@@ -339,21 +340,66 @@
   // where a point is not drawn (behind the camera); a trajectory is drawn as
   // its runs of consecutive drawn points (Pixels.runs in overlay.py).
   function unpackRuns(o) {
-    const bin = atob(o.px), bytes = new Uint8Array(bin.length);
-    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
-    const d = new DataView(bytes.buffer), out = [];
-    for (let k = 0, i = 0; k < o.k; k++) {
+    // Pixels.packed in overlay.py: per point a varint 0 (not drawn) or u then v
+    // as varint zigzag+1 steps from a reference (after two drawn points their
+    // straight continuation, else the last drawn point, else the previous
+    // trajectory's first drawn point, else 0, 0), in counts of 0.1 px
+    const bin = atob(o.px), n = bin.length, out = [];
+    let i = 0, anchor = [0, 0];
+    const varint = () => {
+      let v = 0, mul = 1, b;
+      do { b = bin.charCodeAt(i++); v += (b & 127) * mul; mul *= 128; } while (b & 128 && i < n);
+      return v;
+    };
+    const step = (code) => { const z = code - 1; return z & 1 ? -(z + 1) / 2 : z / 2; };
+    for (let k = 0; k < o.k; k++) {
       const runs = [];
-      let run = [];
-      for (let j = 0; j < o.n; j++, i += 4) {
-        const u = d.getInt16(i, true), v = d.getInt16(i + 2, true);
-        if (u !== -32768) run.push([u / 10, v / 10]);
-        else if (run.length) { runs.push(run); run = []; }
+      let run = [], ref = null, prev = null, first = null, lastDrawn = false;
+      for (let j = 0; j < o.n; j++) {
+        const cu = varint();
+        if (cu === 0) {
+          if (run.length) { runs.push(run); run = []; }
+          prev = null; lastDrawn = false;
+          continue;
+        }
+        const base = j >= 2 && prev && lastDrawn ? [2 * ref[0] - prev[0], 2 * ref[1] - prev[1]] : ref || anchor;
+        const u = base[0] + step(cu), v = base[1] + step(varint());
+        prev = j >= 1 && lastDrawn ? ref : null;
+        ref = [u, v];
+        lastDrawn = true;
+        if (!first) first = ref;
+        run.push([u / 10, v / 10]);
       }
       if (run.length) runs.push(run);
+      if (first) anchor = first;
       out.push(runs);
     }
     return out;
+  }
+  // overlay.py plan_payload: the per-sample numbers as base64 little-endian
+  // arrays (total float32, costs/bump_max/command0 float16), read into lists
+  // with null where not finite
+  function unpackPlan(m) {
+    if (typeof m.total !== "string") return; // already read
+    const bytes = (b64) => { const s = atob(b64), a = new Uint8Array(s.length); for (let i = 0; i < s.length; i++) a[i] = s.charCodeAt(i); return new DataView(a.buffer); };
+    const half = (h) => {
+      const e = (h >> 10) & 31, f = h & 1023, sg = h & 0x8000 ? -1 : 1;
+      return e === 31 ? null : sg * (e === 0 ? f * 2 ** -24 : (1 + f / 1024) * 2 ** (e - 15));
+    };
+    const f16 = (b64, w, flat) => {
+      const d = bytes(b64), out = [];
+      for (let k = 0; k < m.K; k++) {
+        const row = [];
+        for (let c = 0; c < w; c++) row.push(half(d.getUint16(2 * (k * w + c), true)));
+        out.push(flat ? row[0] : row);
+      }
+      return out;
+    };
+    const t = bytes(m.total);
+    m.total = Array.from({ length: t.byteLength / 4 }, (_, k) => { const x = t.getFloat32(4 * k, true); return isFinite(x) ? x : null; });
+    m.costs = f16(m.costs, m.cost_names.length, false);
+    m.bump_max = f16(m.bump_max, 1, true);
+    m.command0 = f16(m.command0, 2, false);
   }
   function applyOverlay(header) {
     const p = state.plan;
@@ -496,6 +542,8 @@
   }
   function drawGoal() {
     drawWaypoints();
+    const st = state.status;
+    if (st && st.connected && st.has_goal === false) return; // no goal (arrived): not the last plan's either
     const g = (state.header && state.header.goal_px) || (state.plan && state.plan.goal_px);
     if (!g) return;
     const x = g[0] * SCALE, y = g[1] * SCALE;

@@ -207,11 +207,20 @@ def test_plans_from_logs_without_samples_used_still_read():
         samples_used=1024,
     )
     fields = {f.name: getattr(new, f.name) for f in dataclasses.fields(store.types["cropnav_msgs/msg/Plan"])}
+    # that definition's arrays: float32, flat
+    fields.update(
+        positions=np.ones(90, np.float32),
+        orientations=np.zeros(90, np.float32),
+        bumpiness=np.zeros(30, np.float32),
+        commands=np.ones(60, np.float32),
+        costs=np.ones(6, np.float32),
+    )
     old = store.types["cropnav_msgs/msg/Plan"](**fields)
     data = bytes(store.serialize_cdr(old, "cropnav_msgs/msg/Plan"))
     v = plan_view(deserialize(data, "cropnav_msgs/msg/Plan"))
     assert v.samples_used == 0 and v.latency == pytest.approx(0.05) and v.chosen == 1
     assert v.positions.shape == (3, 10, 3) and math.isclose(v.goal[1], 2.0)
+    assert (v.positions == 1).all() and (v.commands == 1).all() and v.costs.shape == (3, 2)
     # today's messages carry it; a default message says all of its samples
     assert plan_view(deserialize(serialize(new, "cropnav_msgs/msg/Plan"), "cropnav_msgs/msg/Plan")).samples_used == 1024
     d = plan_message(

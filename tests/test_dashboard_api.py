@@ -15,7 +15,7 @@ from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import free_endpoint, wait_for
 
 from cropnav.dashboard.live import ClientSlot, decode_frame_header
-from cropnav.dashboard.overlay import Pixels, cost_colors, plan_payload
+from cropnav.dashboard.overlay import Pixels, cost_colors, plan_arrays, plan_payload
 from cropnav.robot_agent.synthetic_driver import ground_depth
 from cropnav.robot_agent.wire import plan_view
 
@@ -244,8 +244,9 @@ def test_plan_payload_is_the_plan_projected(stack):
     assert ok.all()
     assert np.allclose(np.array(Pixels.from_packed(payload["pixels"]).runs()[view.chosen][0]), uv, atol=0.06)
     assert payload["chosen"] == view.chosen and payload["K"] == view.positions.shape[0]
-    assert payload["total"] == pytest.approx(view.total_cost.tolist(), rel=1e-4)
-    assert payload["costs"][0] == pytest.approx(view.costs[0].tolist(), rel=1e-3, abs=1e-4)
+    arrays = plan_arrays(payload)  # the page's numbers, as it reads them
+    assert arrays["total"].tolist() == pytest.approx(view.total_cost.tolist(), rel=1e-4)
+    assert arrays["costs"][0].tolist() == pytest.approx(view.costs[0].tolist(), rel=1e-3, abs=1e-4)
     colors = cost_colors(view.total_cost)
     assert tuple(colors[int(np.argmin(view.total_cost))]) == (0x44, 0x01, 0x54)
     assert tuple(colors[int(np.argmax(view.total_cost))]) == (0xFD, 0xE7, 0x25)

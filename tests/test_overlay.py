@@ -113,7 +113,7 @@ def test_far_points_clamp_at_the_packed_limit():
     assert run[0][0] == PIXEL_LIMIT and run[1][0] == -PIXEL_LIMIT
 
 
-def test_packing_is_lossless_and_the_wire_form_is_int16():
+def test_packing_is_lossless():
     cam = camera_model(CarParams())
     pos = _arcs(32) + [1.0, 0.0, 0.0]
     pos[3, :4, 0] = -1.0  # behind the camera
@@ -123,6 +123,12 @@ def test_packing_is_lossless_and_the_wire_form_is_int16():
     back = Pixels.from_packed(json.loads(json.dumps(packed)))
     np.testing.assert_array_equal(back.counts, px.counts)
     assert back.runs() == px.runs() and len(back.runs()[3]) == 1 and len(back.runs()[3][0]) == 6
+    # any counts: far off the image, not drawn here and there, whole trajectories not drawn
+    rng = np.random.default_rng(3)
+    counts = rng.integers(-32767, 32768, (60, 7, 2)).astype(np.int16)
+    counts[rng.random((60, 7)) < 0.3] = -32768
+    counts[10] = -32768
+    np.testing.assert_array_equal(Pixels.from_packed(Pixels(counts).packed()).counts, counts)
 
 
 def test_motion_reprojects_from_the_later_pose():
@@ -283,9 +289,10 @@ def test_a_replayed_frame_carries_the_plan_reprojected_and_the_clip_draws_those_
 
 def test_a_k1024_frame_header_stays_bounded():
     """With K = 1024 the plan message was ~381 kB (pixels as JSON lists and the
-    positions the page re-projected) and a frame header ~230 B; now the plan
-    message is ~121 kB and a frame taken after the car moved ~55 kB (one
-    that did not move stays ~250 B)."""
+    positions the page re-projected) and a frame header ~230 B; then the plan
+    message was ~115 kB and a frame taken after the car moved ~55 kB (int16
+    pixels); now, pixels as varint steps and the numbers as binary arrays,
+    ~65 kB and ~40 kB for these paths (one that did not move stays ~250 B)."""
     cam = camera_model(CarParams())
     view = plan_view(_plan_msg(12.0, _arcs(1024, spread=0.5)))
     M = np.eye(4)
@@ -301,9 +308,9 @@ def test_a_k1024_frame_header_stays_bounded():
         overlay=frame_overlay(view, cam, M),
     )
     size = len(json.dumps(h, separators=(",", ":")))
-    assert 1024 * 10 * 4 * 4 / 3 < size < 56_000, size  # int16 u, v in base64, and little else
+    assert size < 42_000, size  # the packed pixels in base64, and little else
     plan = len(json.dumps(plan_payload(view, cam), separators=(",", ":")))
-    assert plan < 130_000, plan
+    assert plan < 67_000, plan
 
 
 # --- the page draws what it is sent ------------------------------------------------------------

@@ -387,48 +387,140 @@ def plan_message(
     latency: float,
     samples_used: int | None = None,
 ) -> Any:
-    """``samples_used``: the plan's K, when more were rolled out than the message carries (default: all)."""
-    positions = np.asarray(positions, dtype=np.float32)
+    """``samples_used``: the plan's K, when more were rolled out than the message carries (default: all).
+
+    The message has the compact layout (Plan.msg): positions to within
+    ``position_step / 2`` (1 cm unless a step is longer than 1.26 m),
+    bumpiness on a square-root scale of 8 bits, sub-costs and first commands
+    in float16, total costs in float32, and the chosen sample's commands and
+    orientations whole; :func:`plan_view` gives them back in their shapes."""
+    positions = np.asarray(positions, dtype=np.float64)
     k, h, _ = positions.shape
     costs = np.asarray(costs, dtype=np.float32).reshape(k, len(cost_names))
     if not 0 <= chosen < k:
         raise ValueError(f"chosen index {chosen} outside 0..{k - 1}")
+    orientations = np.asarray(orientations, dtype=np.float32).reshape(k, h, 3)
+    commands = np.asarray(commands, dtype=np.float32).reshape(k, h, 2)
+    step, positions_q = _quantise_positions(positions)
+    bump_step, bump_q = _quantise_bumpiness(np.asarray(bumpiness, dtype=np.float64).reshape(k, h))
+    cost_scale = _f16_scale(costs)
+    empty = np.zeros(0, np.float32)
     return _m("cropnav_msgs/msg/Plan")(
         header=header(t, BASE_FRAME),
         model=model,
         num_samples=k,
         horizon=h,
         dt=float(dt),
-        positions=positions.reshape(-1),
-        orientations=np.asarray(orientations, dtype=np.float32).reshape(-1),
-        bumpiness=np.asarray(bumpiness, dtype=np.float32).reshape(-1),
-        commands=np.asarray(commands, dtype=np.float32).reshape(-1),
+        positions=empty,
+        orientations=empty,
+        bumpiness=empty,
+        commands=empty,
         cost_names=list(cost_names),
-        costs=costs.reshape(-1),
+        costs=empty,
         total_cost=costs.sum(axis=1).astype(np.float32),
         chosen=int(chosen),
         goal=_point(goal),
         latency=float(latency),
         samples_used=int(k if samples_used is None else samples_used),
+        position_step=step,
+        positions_q=positions_q.reshape(-1),
+        bumpiness_step=bump_step,
+        bumpiness_q=bump_q.reshape(-1),
+        cost_scale=cost_scale,
+        costs_f16=(costs / cost_scale).astype(np.float16).view(np.uint16).reshape(-1),
+        command0_f16=commands[:, 0, :].astype(np.float16).view(np.uint16).reshape(-1),
+        chosen_commands=commands[chosen].reshape(-1),
+        chosen_orientations=orientations[chosen].reshape(-1),
     )
 
 
+_NOT_FINITE_Q = -128  # positions_q: this position is not finite
+
+
+def _quantise_positions(positions: np.ndarray) -> tuple[float, np.ndarray]:
+    """(position_step, (K, H, 3) int8 steps): the running sum of the steps,
+    times position_step, is within position_step / 2 of every finite position
+    (the rounding is of the positions, not of the steps, so it does not add up)."""
+    finite = np.isfinite(positions).all(axis=-1)
+    p = np.where(finite[..., None], positions, 0.0)
+    # a non-finite position repeats the one before it (its step is marked, not summed)
+    held = np.maximum.accumulate(np.where(finite, np.arange(p.shape[1]), -1), axis=1)
+    p = np.where((held >= 0)[..., None], np.take_along_axis(p, np.maximum(held, 0)[..., None], axis=1), 0.0)
+    prev = np.concatenate([np.zeros_like(p[:, :1]), p[:, :-1]], axis=1)
+    biggest = float(np.abs(p - prev).max()) if p.size else 0.0
+    # the message's float32 step; |round(a) - round(b)| <= |a - b| + 1 <= 127
+    step = float(np.float32(max(0.01, biggest / 126.0)))
+    counts = np.rint(p / step).astype(np.int64)
+    q = np.diff(counts, axis=1, prepend=0)
+    q = np.where(finite[..., None], q, _NOT_FINITE_Q)
+    return step, q.astype(np.int8)
+
+
+def _positions_from_q(step: float, q: np.ndarray) -> np.ndarray:
+    bad = (q == _NOT_FINITE_Q).any(axis=-1)
+    counts = np.cumsum(np.where(bad[..., None], 0, q.astype(np.int64)), axis=1)
+    return np.where(bad[..., None], np.nan, counts * float(step))
+
+
+def _quantise_bumpiness(b: np.ndarray) -> tuple[float, np.ndarray]:
+    """(bumpiness_step, uint8 codes): bumpiness ~ (q * step)^2, to within a
+    step of its square root; negative or non-finite predictions read 0."""
+    r = np.sqrt(np.clip(np.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None))
+    top = float(r.max()) if r.size else 0.0
+    step = float(np.float32(top / 255.0)) if top > 0 else 1.0
+    while r.size and np.rint(top / step) > 255:  # float32 rounding of the step
+        step = float(np.nextafter(np.float32(step), np.float32(np.inf)))
+    return step, np.rint(r / step).astype(np.uint8)
+
+
+def _f16_scale(costs: np.ndarray) -> float:
+    """A power of two that keeps the finite sub-costs inside float16's range."""
+    finite = np.abs(costs[np.isfinite(costs)])
+    top = float(finite.max()) if finite.size else 0.0
+    return float(2.0 ** max(0, math.ceil(math.log2(top / 32768.0)))) if top > 32768.0 else 1.0
+
+
+def _f16(bits: Any) -> np.ndarray:
+    return np.asarray(bits, dtype=np.uint16).view(np.float16).astype(np.float32)
+
+
 def plan_view(message: Any) -> PlanView:
-    """Reshape a Plan's flat arrays; raises ValueError if their sizes disagree."""
+    """Reshape a Plan's arrays (either layout); raises ValueError if their sizes disagree."""
     k, h, c = int(message.num_samples), int(message.horizon), len(message.cost_names)
     try:
+        if k < 0 or h < 0:
+            raise ValueError("negative sizes")
+        chosen = int(message.chosen)
+        if float(getattr(message, "position_step", 0.0)) > 0:  # the compact layout
+            positions = _positions_from_q(message.position_step, np.asarray(message.positions_q).reshape(k, h, 3))
+            bumpiness = (np.asarray(message.bumpiness_q).reshape(k, h) * np.float64(message.bumpiness_step)) ** 2
+            costs = _f16(message.costs_f16).reshape(k, c) * np.float32(message.cost_scale)
+            # what is not carried for every sample reads NaN
+            commands = np.full((k, h, 2), np.nan, np.float32)
+            orientations = np.full((k, h, 3), np.nan, np.float32)
+            if h:
+                commands[:, 0, :] = _f16(message.command0_f16).reshape(k, 2)
+            if 0 <= chosen < k:
+                commands[chosen] = np.asarray(message.chosen_commands).reshape(h, 2)
+                orientations[chosen] = np.asarray(message.chosen_orientations).reshape(h, 3)
+        else:  # logs from before it: float32 arrays
+            positions = np.asarray(message.positions).reshape(k, h, 3)
+            orientations = np.asarray(message.orientations).reshape(k, h, 3)
+            bumpiness = np.asarray(message.bumpiness).reshape(k, h)
+            commands = np.asarray(message.commands).reshape(k, h, 2)
+            costs = np.asarray(message.costs).reshape(k, c)
         return PlanView(
             stamp=stamp_seconds(message.header.stamp),
             model=message.model,
             dt=float(message.dt),
-            positions=np.asarray(message.positions).reshape(k, h, 3),
-            orientations=np.asarray(message.orientations).reshape(k, h, 3),
-            bumpiness=np.asarray(message.bumpiness).reshape(k, h),
-            commands=np.asarray(message.commands).reshape(k, h, 2),
+            positions=positions,
+            orientations=orientations,
+            bumpiness=bumpiness,
+            commands=commands,
             cost_names=tuple(message.cost_names),
-            costs=np.asarray(message.costs).reshape(k, c),
+            costs=costs,
             total_cost=np.asarray(message.total_cost).reshape(k),
-            chosen=int(message.chosen),
+            chosen=chosen,
             goal=np.array([message.goal.x, message.goal.y, message.goal.z]),
             latency=float(message.latency),
             samples_used=int(message.samples_used),

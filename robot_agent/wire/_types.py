@@ -49,7 +49,9 @@ def serialize(message: Any, typename: str) -> bytes:
 
 # Fields appended to a message after logs were recorded with it: CDR bytes of the
 # older definition end that many bytes early, and read with the fields zero.
-APPENDED_BYTES = {"cropnav_msgs/msg/Plan": 4, "cropnav_msgs/msg/AgentStatus": 16}  # samples_used; 4 health floats
+# Fields appended at different times: each multiple of 4 bytes up to it is tried.
+# Plan: samples_used, then the compact layout; AgentStatus: 4 health floats.
+APPENDED_BYTES = {"cropnav_msgs/msg/Plan": 40, "cropnav_msgs/msg/AgentStatus": 16}
 
 
 def deserialize(data: bytes | memoryview, typename: str) -> Any:
@@ -59,6 +61,11 @@ def deserialize(data: bytes | memoryview, typename: str) -> Any:
         pad = APPENDED_BYTES.get(typename)
         if not pad:
             raise
+        for extra in range(4, pad, 4):
+            try:
+                return typestore().deserialize_cdr(bytes(data) + bytes(extra), typename)
+            except SerdeError:
+                continue
         return typestore().deserialize_cdr(bytes(data) + bytes(pad), typename)
 
 
