@@ -51,12 +51,16 @@ def test_the_wheel_holds_the_page_the_weights_and_the_messages(installed):
 
     _, wheel = installed
     names = set(zipfile.ZipFile(wheel).namelist())
-    for rel in (
-        "static/index.html",
-        "static/app.js",
-        "planner/weights/crop_lstm.pt",
-        "robot_agent/wire/msg/cropnav_msgs/msg/Plan.msg",
-    ):
+    # every data file the tree ships: the page, the weights, the sample frame, the ROS 2 interfaces
+    data = [
+        p
+        for d in ("static", "planner/weights", "planner/samples", "robot_agent/wire/msg")
+        for p in (ROOT / d).rglob("*")
+        if p.is_file() and p.suffix not in (".py", ".pyc")
+    ]
+    assert len(data) > 20
+    for path in data:
+        rel = path.relative_to(ROOT).as_posix()
         assert f"cropnav/{rel}" in names, rel
     # every Python package of the tree is in the wheel
     for init in [
