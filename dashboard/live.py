@@ -31,12 +31,19 @@ import numpy as np
 from cropnav.planner.geometry import CameraModel, quat_to_matrix
 from cropnav.robot_agent.wire import (
     DEFAULT_ENDPOINT,
+    FROM_ENV,
+    SERVICES,
     TOPICS,
     Bus,
+    agent_key_path,
     camera_model_from_info,
     decode_depth,
+    identify_request,
+    new_nonce,
     plan_view,
+    read_agent_key,
     stamp_seconds,
+    verify_identity,
 )
 
 from .events import StatusEvents
@@ -67,6 +74,10 @@ ODOM_HISTORY = 300  # odometry samples kept (10 s at 30 Hz) to find the pose at 
 DEPTH_VIEW_MAX = 12.0  # m at the end of the depth colour map
 LOG_MAX = 300  # events kept for the log panel of a page that opens later
 GOAL_ARROW_M = 1.5  # length of the drawn goal heading, m
+IDENTITY_POLL_S = 0.1  # how often the linked sessions are looked at (a new one is challenged at once)
+IDENTITY_RECHECK_S = 10.0  # a verified agent is challenged again this often
+IDENTITY_RETRY_S = 0.5  # after a failed challenge
+IDENTITY_GRACE_S = 3.0  # a just-linked session that cannot answer yet is "checking", then "refused"
 
 
 # --- fan-out to browsers ------------------------------------------------------------
@@ -240,7 +251,14 @@ class Collection:
 class LiveState:
     """Subscribes to the robot's topics and keeps what the page needs."""
 
-    def __init__(self, *, connect: str | list[str] = DEFAULT_ENDPOINT, robot: str = "raicart", hub: Hub | None = None):
+    def __init__(
+        self,
+        *,
+        connect: str | list[str] = DEFAULT_ENDPOINT,
+        robot: str = "raicart",
+        hub: Hub | None = None,
+        secret: str | None = FROM_ENV,
+    ):
         self.endpoints = [connect] if isinstance(connect, str) else list(connect)
         self.robot = robot
         self.hub = hub or Hub()
@@ -288,8 +306,15 @@ class LiveState:
         self.collection = Collection()
         self.counts = collections.Counter()
         self.listeners: list[Any] = []  # callables(kind) for the 3D scene
-        self.bus = Bus(connect=self.endpoints, robot=robot)
-        sub = self.bus.subscribe
+        self.bus = Bus(connect=self.endpoints, robot=robot, secret=secret)
+        # who answers on the agent's port must prove it is the agent (srv/identify) before
+        # anything it publishes is shown: a process that took the port is refused
+        self.identity: dict[str, Any] = {"state": "waiting", "detail": "no agent linked yet", "since": time.time()}
+        self._closing = threading.Event()
+
+        def sub(topic: Any, callback: Any) -> Any:
+            return self.bus.subscribe(topic, self._from_agent(callback))
+
         self.subs = {
             "color": sub(TOPICS.COLOR, self._on_color),
             "depth": sub(TOPICS.DEPTH, self._on_depth),
@@ -301,9 +326,97 @@ class LiveState:
             "imu": sub(TOPICS.IMU, self._on_imu),
         }
         self.topics = TopicMonitor(self.bus.subscribe_raw)
+        self._identity_thread = threading.Thread(target=self._identity_loop, name="agent-identity", daemon=True)
+        self._identity_thread.start()
 
     def close(self) -> None:
+        self._closing.set()
+        self._identity_thread.join(5)
         self.bus.close()
+
+    # --- the agent's identity -------------------------------------------------------
+
+    def _from_agent(self, callback: Any) -> Any:
+        def deliver(message: Any) -> None:
+            if self.identity["state"] != "verified":
+                self.counts["unverified_dropped"] += 1
+                return
+            callback(message)
+
+        return deliver
+
+    def identity_refusal(self) -> str | None:
+        """Why whatever answers is not (yet) the agent this dashboard expects; None when verified."""
+        ident = self.identity
+        if ident["state"] == "verified":
+            return None
+        if ident["state"] == "refused":
+            return f"not the expected agent at {', '.join(self.endpoints)}: {ident['detail']}; nothing was sent"
+        return f"the agent is not verified yet ({ident['detail']}): nothing was sent"
+
+    def _set_identity(self, state: str, detail: str) -> None:
+        old = self.identity
+        if old["state"] == state and old["detail"] == detail:
+            return
+        self.identity = {"state": state, "detail": detail, "since": time.time()}
+        (log.warning if state == "refused" else log.info)("agent identity %s: %s", state, detail)
+        if state == "refused":
+            with self.lock:
+                self.status, self.status_json, self.status_time = None, None, None
+            self.hub.post("status", {"type": "status", "connected": False, "refused": detail})
+
+    def _identity_key(self) -> bytes | None:
+        if self.bus.identity_key is not None:
+            return self.bus.identity_key
+        for endpoint in self.endpoints:
+            key = read_agent_key(endpoint)
+            if key is not None:
+                return key
+        return None
+
+    def check_identity(self, peers: set[str], *, linked_for: float = math.inf) -> bool:
+        """Challenge whoever is linked; True when it proved it is the agent."""
+        key = self._identity_key()
+        if key is None:
+            paths = ", ".join(str(agent_key_path(e)) for e in self.endpoints)
+            self._set_identity(
+                "refused",
+                f"no bus secret, and no agent key of this user's at {paths}: cannot tell the agent from "
+                "another process on its port (give both the same bus secret)",
+            )
+            return False
+        nonce = new_nonce()
+        reply = self.bus.request(SERVICES.IDENTIFY, identify_request(nonce), timeout=1.0)
+        if reply.ok:
+            ok, why = verify_identity(key, reply.data, nonce=nonce, robot=self.robot, peers=self.bus.peers())
+        else:
+            ok, why = False, f"it does not answer srv/identify ({reply.message})"
+        if ok:
+            self._set_identity("verified", why)
+        elif linked_for < IDENTITY_GRACE_S and not reply.ok:
+            self._set_identity("checking", why)  # an agent that is still starting
+        else:
+            self._set_identity("refused", why)
+        return ok
+
+    def _identity_loop(self) -> None:
+        last: set[str] = set()
+        linked = due = 0.0
+        while not self._closing.wait(IDENTITY_POLL_S):
+            try:
+                peers = self.bus.peers()
+                now = time.monotonic()
+                if peers != last:
+                    last, linked, due = peers, now, 0.0
+                    if not peers:
+                        self._set_identity("waiting", "no agent linked")
+                    else:
+                        self._set_identity("checking", "a session linked: challenging it")
+                if peers and now >= due:
+                    ok = self.check_identity(peers, linked_for=now - linked)
+                    due = now + (IDENTITY_RECHECK_S if ok else IDENTITY_RETRY_S)
+            except Exception:  # noqa: BLE001 - keep checking
+                log.exception("identity check failed")
 
     def _notify(self, kind: str) -> None:
         for f in list(self.listeners):
@@ -689,7 +802,7 @@ class LiveState:
         """The pill's level and reasons (see :func:`health_of`), with what it read."""
         with self.lock:
             s = self.status_json
-        return health_of(
+        out = health_of(
             agent_age=self.agent_age(),
             camera_hz=self.topics.rate(TOPICS.COLOR.name),
             camera_nominal=TOPICS.COLOR.rate_hz,
@@ -697,6 +810,12 @@ class LiveState:
             plan_age=self.plan_age(),
             faults=[] if not s else list(s.get("faults") or ()),
         )
+        ident = self.identity
+        out["identity"] = ident["state"]
+        if ident["state"] == "refused":  # whatever it publishes is not shown: say why
+            out["level"], out["text"] = "bad", "agent: REFUSED, not the expected agent"
+            out["reasons"] = [f"not the expected agent: {ident['detail']}", *out["reasons"]]
+        return out
 
     def flush_series(self) -> dict[str, list[list[float]]]:
         with self.lock:
@@ -711,6 +830,7 @@ class LiveState:
             return {
                 "robot": self.robot,
                 "connect": self.endpoints,
+                "identity": dict(self.identity),
                 "seq": self.seq,
                 "counts": dict(self.counts),
                 "agent_age": None if math.isinf(self.agent_age()) else round(self.agent_age(), 3),

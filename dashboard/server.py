@@ -38,9 +38,14 @@ from fastapi.staticfiles import StaticFiles
 
 from cropnav.robot_agent.wire import (
     DEFAULT_ENDPOINT,
+    FROM_ENV,
+    INVALID_CAPABILITY,
     SERVICES,
     TOPICS,
+    BusSecretError,
     Reply,
+    check_endpoints,
+    control_request,
     empty_request,
     goal_request,
     recording_request,
@@ -48,6 +53,7 @@ from cropnav.robot_agent.wire import (
     set_mode_request,
     teleop_message,
 )
+from cropnav.robot_agent.wire import bus_secret as read_bus_secret
 
 from .http_guard import (
     ConnectionLimits,
@@ -106,6 +112,10 @@ class Control:
         self.slots: set[Any] = set()  # the holder's page(s): WebSockets that showed the capability
         self.last_seen = -math.inf
         self.last_publish = -math.inf
+        # this dashboard's own capability at the agent (srv/control): it signs what it sends there;
+        # browsers never see it
+        self.agent_cap: str | None = None
+        self.last_signed = -math.inf  # when something signed with it last went to the agent
 
     def check(self, capability: str | None) -> bool:
         cap = self.capability
@@ -177,6 +187,7 @@ def create_app(
     secure: bool = False,
     max_ws_clients: int = 32,
     max_ws_per_address: int = 8,
+    bus_secret: str | None = FROM_ENV,
 ) -> FastAPI:
     """The dashboard app. The bus session opens when the app starts (lifespan).
 
@@ -186,7 +197,8 @@ def create_app(
     names; ``["*"]`` for any, with a token only). ``token``: the entrance's
     secret (None: none needed, for loopback). WebSockets (``/ws`` and the
     scene's together) are capped at ``max_ws_clients``, ``max_ws_per_address``
-    from one address.
+    from one address. ``bus_secret``: the bus's (the environment's by default;
+    required for an agent beyond loopback).
     """
     static = Path(static_dir) if static_dir else STATIC_DIR
     hub = Hub()
@@ -197,7 +209,7 @@ def create_app(
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         hub.bind(asyncio.get_running_loop())
-        live = await asyncio.to_thread(LiveState, connect=connect, robot=robot, hub=hub)
+        live = await asyncio.to_thread(LiveState, connect=connect, robot=robot, hub=hub, secret=bus_secret)
         app.state.live = live
         app.state.teleop_pub = live.bus.publisher(TOPICS.CMD_TELEOP)
 
@@ -233,6 +245,9 @@ def create_app(
                     await task
             if scene is not None:
                 await asyncio.to_thread(scene.close)
+            if control.agent_cap is not None:  # let another dashboard take control at once
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(release_agent)
             await asyncio.to_thread(live.close)
 
     app = FastAPI(
@@ -264,8 +279,49 @@ def create_app(
             raise HTTPException(503, "the dashboard is starting")
         return live
 
+    def agent_request(service, message, timeout: float | None = None) -> Reply:
+        """A request to the agent, signed with this dashboard's capability if it holds one.
+        Only the verified agent is asked (e-stop goes to whoever answers: stopping is always safe)."""
+        live = live_of()
+        if service is not SERVICES.ESTOP and live.identity["state"] != "waiting":  # waiting: nobody to tell
+            refusal = live.identity_refusal()
+            if refusal is not None:
+                raise HTTPException(503, refusal)
+        cap = control.agent_cap
+        reply = live.bus.request(service, message, timeout=timeout or app.state.request_timeout, capability=cap)
+        if cap is not None:
+            control.last_signed = time.monotonic()
+        return reply
+
+    def take_agent() -> Reply:
+        """Take control at the agent (afresh, if this dashboard holds it: signed with the old capability)."""
+        reply = agent_request(SERVICES.CONTROL, control_request("take", client=wire_client))
+        if reply.ok and reply.data:
+            control.agent_cap = reply.data
+            control.last_signed = time.monotonic()
+        return reply
+
+    def release_agent() -> None:
+        if control.agent_cap is not None:
+            agent_request(SERVICES.CONTROL, control_request("release"))
+            control.agent_cap = None
+
     def ask(service, message, timeout: float | None = None) -> Reply:
-        return live_of().bus.request(service, message, timeout=timeout or app.state.request_timeout)
+        reply = agent_request(service, message, timeout)
+        if not reply.ok and reply.message.startswith(INVALID_CAPABILITY) and control.holder_alive() is not None:
+            # the agent no longer knows our capability (it restarted): take control again, once
+            if take_agent().ok:
+                reply = agent_request(service, message, timeout)
+        return reply
+
+    def renew_agent() -> None:
+        """Keep this dashboard the agent's controller while its browser holds control."""
+        if control.agent_cap is None:
+            return
+        reply = agent_request(SERVICES.CONTROL, control_request("renew"))
+        if not reply.ok and reply.message.startswith(INVALID_CAPABILITY):
+            control.agent_cap = None
+            take_agent()
 
     def client_of(x_client_id: str | None) -> str:
         client = valid_client(x_client_id)
@@ -288,8 +344,11 @@ def create_app(
             seq = wire["seq"]
         control.last_publish = time.monotonic()
         app.state.teleop_pub.put(
-            teleop_message(seq=seq, client=wire_client, speed=speed, steering=steering, t=time.time())
+            teleop_message(seq=seq, client=wire_client, speed=speed, steering=steering, t=time.time()),
+            capability=control.agent_cap,  # signed: the agent obeys only its controller's commands
         )
+        if control.agent_cap is not None:
+            control.last_signed = control.last_publish
 
     def zero_teleop(client: str | None = None) -> None:
         with contextlib.suppress(Exception):
@@ -307,6 +366,9 @@ def create_app(
 
     def require_agent() -> LiveState:
         live = live_of()
+        refusal = live.identity_refusal()
+        if refusal is not None and live.identity["state"] == "refused":
+            raise HTTPException(503, refusal)
         age = live.agent_age()
         if age > AGENT_SILENT_S:
             said = "nothing heard from it yet" if math.isinf(age) else f"nothing heard from it for {age:.1f} s"
@@ -326,10 +388,15 @@ def create_app(
         if had_teleop:
             with contextlib.suppress(Exception):
                 ask(SERVICES.SET_MODE, set_mode_request("idle", client=wire_client))
+        with contextlib.suppress(Exception):
+            release_agent()
         if reason:
             hub.post("notice", {"type": "notice", "level": "info", "text": reason})
 
     app.state.free_control = free_control
+    app.state.ask = ask
+    app.state.renew_agent = renew_agent
+    app.state.release_agent = release_agent
     app.state.publish_teleop = publish_teleop
     app.state.zero_teleop = zero_teleop
     app.state.broadcast_control = broadcast_control
@@ -414,6 +481,9 @@ def create_app(
             if holder is not None and not mine:
                 raise HTTPException(409, f"control is held by another browser ({holder[:8]}); it must release it first")
             live = live_of()
+            reply = take_agent()  # the agent's own grant: one controller per agent, however many dashboards
+            if not reply.ok:
+                return _reply_response(reply, holder=control.holder)
             status = live.status_json or {}
             if status.get("connected") and status.get("mode") == "estop" and live.agent_age() <= AGENT_SILENT_S:
                 # the agent takes no teleop while latched: hold control to release it
@@ -444,8 +514,12 @@ def create_app(
         broadcast_control()
         app.state.waypoints.stop("control was released")
         if not had_teleop:
+            with contextlib.suppress(Exception):
+                release_agent()
             return JSONResponse({"ok": True, "message": "control released", "holder": None})
         reply = ask(SERVICES.SET_MODE, set_mode_request("idle", client=wire_client))
+        with contextlib.suppress(Exception):
+            release_agent()
         return _reply_response(reply, holder=None)
 
     @app.post("/api/teleop")
@@ -766,9 +840,16 @@ async def _periodic(app: FastAPI) -> None:
             holder = control.holder_alive()
             if before is not None and holder is None:
                 app.state.broadcast_control()
-            if holder is not None and control.teleop and time.monotonic() - control.last_publish > HEARTBEAT_S:
+            quiet = time.monotonic() - max(control.last_publish, control.last_signed) > HEARTBEAT_S
+            if holder is not None and control.teleop and quiet:
                 with contextlib.suppress(Exception):
                     app.state.publish_teleop(0.0, 0.0)  # keeps this dashboard the agent's controller
+            elif holder is not None and control.agent_cap is not None and quiet:
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(app.state.renew_agent)  # not driving (navigate, e-stop): renew
+            elif holder is None and control.agent_cap is not None and not control.take_lock.locked():
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(app.state.release_agent)  # its holder went: free it at the agent
             hub.post("health", _health_message(app, holder=holder))
 
 
@@ -816,9 +897,7 @@ def _resolve_goal(live: LiveState, body: GoalBody) -> tuple[np.ndarray, float | 
 
 def _request_goal(app: FastAPI, p_odom: np.ndarray, yaw: float | None) -> Reply:
     live: LiveState = app.state.live
-    reply = live.bus.request(
-        SERVICES.GOAL, goal_request(*p_odom.tolist(), frame_id="odom", t=time.time()), timeout=app.state.request_timeout
-    )
+    reply = app.state.ask(SERVICES.GOAL, goal_request(*p_odom.tolist(), frame_id="odom", t=time.time()))
     if reply.ok:
         with live.lock:
             live.goal_heading = (p_odom.copy(), yaw)
@@ -843,12 +922,7 @@ def _send_waypoint(app: FastAPI, w: Waypoint) -> Reply:
     if control.teleop:
         with contextlib.suppress(Exception):
             app.state.publish_teleop(0.0, 0.0)
-    live: LiveState = app.state.live
-    reply = live.bus.request(
-        SERVICES.SET_MODE,
-        set_mode_request("navigate", client=app.state.wire_client),
-        timeout=app.state.request_timeout,
-    )
+    reply = app.state.ask(SERVICES.SET_MODE, set_mode_request("navigate", client=app.state.wire_client))
     if reply.ok:
         control.teleop = False
     return reply
@@ -880,6 +954,14 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
             help=f"Zenoh endpoint of the agent (default {DEFAULT_ENDPOINT}); repeatable",
         )
     p.add_argument("--robot", default="raicart", help="robot name, the first part of every key (default raicart)")
+    if connect:
+        p.add_argument(
+            "--bus-secret-file",
+            default=None,
+            metavar="PATH",
+            help="the bus secret (a file only you may read; default $CROPNAV_BUS_SECRET or $CROPNAV_BUS_SECRET_FILE): "
+            "required for an agent beyond loopback",
+        )
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -899,7 +981,14 @@ def build_parser(prog: str = "cropnav dashboard", *, connect: bool = True) -> ar
 
 
 def serve(args: argparse.Namespace, *, on_ready=None) -> int:
+    from cropnav.planner.cli_args import usage_error
+
     token, tls = entrance_from_args(args, "cropnav dashboard")
+    try:
+        secret = read_bus_secret(file=getattr(args, "bus_secret_file", None))
+        check_endpoints(args.connect or [DEFAULT_ENDPOINT], secret)
+    except (BusSecretError, ValueError) as exc:
+        return usage_error("cropnav dashboard", str(exc))
     if not is_loopback(args.host):
         print(
             f"binding {args.host}: every request needs the token (in the URL below; keep it secret)"
@@ -914,6 +1003,7 @@ def serve(args: argparse.Namespace, *, on_ready=None) -> int:
         allowed_hosts=hosts,
         token=token,
         secure=bool(tls),
+        bus_secret=secret,
     )
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 

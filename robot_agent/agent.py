@@ -41,6 +41,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import json
 import logging
 import threading
 import time
@@ -60,7 +61,7 @@ from .modes import Mode, ModeMachine, NavigationResult, Observation, Planner, va
 from .navigator import Navigator, goal_distance
 from .random_commands import RandomCommandConfig
 from .recorder import EpisodeRecorder, EpisodeSummary
-from .safety import RateMeter, SensorWatchdog, TeleopGate
+from .safety import ControlGrant, RateMeter, SensorWatchdog, TeleopGate
 from .wire import (
     DEFAULT_ROBOT,
     SERVICES,
@@ -71,6 +72,7 @@ from .wire import (
     agent_status_message,
     drive_message,
     header,
+    identity_proof,
     reading_messages,
 )
 
@@ -129,6 +131,7 @@ class Agent:
         self.modes = ModeMachine()
         self.shaper = CommandShaper(driver.limits, dt=cfg.dt)
         self.gate = TeleopGate(deadman=cfg.deadman, tick=cfg.dt)
+        self.control = ControlGrant(lease=self.gate.lease)  # who holds control over the bus (srv/control)
         self.watchdog = SensorWatchdog(timeout=cfg.sensor_timeout)
         self.files = EpisodeRecorder(
             record_dir=cfg.record_dir,
@@ -169,13 +172,18 @@ class Agent:
         self._sync_stamps()
         self._status_due = driver.time
         self.watchdog.reset(driver.time)
-        self._inbox: collections.deque[tuple[float, Any]] = collections.deque()  # (arrival, teleop message)
+        # (arrival, teleop message, its wire.Signed: None when handed in within the process)
+        self._inbox: collections.deque[tuple[float, Any, Any]] = collections.deque()
         self.record_fault: str | None = None  # why the last recording stopped on its own, until the next one
         self._closed = False
         self._bus: BusAdapter | None = None
         if bus is not None:
             self._bus = BusAdapter(
-                bus, handlers=self._handlers(), on_teleop=self._on_teleop, request_timeout=cfg.request_timeout
+                bus,
+                handlers=self._handlers(),
+                immediate={SERVICES.IDENTIFY: self._identify},
+                on_teleop=self._on_teleop,
+                request_timeout=cfg.request_timeout,
             )
 
     # --- properties -------------------------------------------------------------------
@@ -244,25 +252,101 @@ class Agent:
 
     # --- the bus ------------------------------------------------------------------------
 
-    def _handlers(self) -> dict[Any, Callable[[Any], Reply]]:
+    def _handlers(self) -> dict[Any, Callable[[Any, Any], Reply]]:
+        """The bus's requests, each ``(request, wire.Signed) -> Reply`` on the loop's thread.
+        A driving one is obeyed only from the holder of control, or from anyone
+        while nobody holds it (:meth:`ControlGrant.judge`)."""
+
+        def driving(name: str, handler: Callable[[Any, Any], Reply]) -> Callable[[Any, Any], Reply]:
+            def run(req: Any, signed: Any) -> Reply:
+                why = self.control.judge(signed, self.clock())
+                if why is not None:
+                    log.warning("refused %s: %s", name, why)
+                    return Reply.error(why)
+                return handler(req, signed)
+
+            return run
+
         return {
-            SERVICES.SET_MODE: lambda req: self.set_mode(req.mode, client=req.client),
-            SERVICES.ESTOP: lambda req: self.estop(),
-            SERVICES.RELEASE: lambda req: self.release(),
-            SERVICES.GOAL: lambda req: self.set_goal(
-                (req.point.x, req.point.y, req.point.z), frame_id=req.header.frame_id
+            SERVICES.SET_MODE: driving("set_mode", self._bus_set_mode),
+            SERVICES.ESTOP: lambda req, signed: self.estop(),  # anyone may stop the car
+            SERVICES.RELEASE: driving("release", lambda req, signed: self.release()),
+            SERVICES.GOAL: driving(
+                "goal",
+                lambda req, signed: self.set_goal(
+                    (req.point.x, req.point.y, req.point.z), frame_id=req.header.frame_id
+                ),
             ),
-            SERVICES.RESET: lambda req: self.reset_world(int(req.world_seed) if req.use_seed else None),
-            SERVICES.RECORDING: lambda req: self.start_recording(req.label) if req.start else self.stop_recording(),
+            SERVICES.RESET: driving(
+                "reset", lambda req, signed: self.reset_world(int(req.world_seed) if req.use_seed else None)
+            ),
+            SERVICES.RECORDING: driving(
+                "recording",
+                lambda req, signed: self.start_recording(req.label) if req.start else self.stop_recording(),
+            ),
+            SERVICES.CONTROL: self._bus_control,
         }
 
-    def _on_teleop(self, message: Any) -> None:  # bus thread
-        self._inbox.append((self.clock(), message))
+    def _bus_set_mode(self, req: Any, signed: Any) -> Reply:
+        # signed (judged the holder's): teleop obeys the holder, whatever client the request names
+        return self.set_mode(req.mode, client=self.control.holder if signed.signed else req.client)
+
+    def _bus_control(self, req: Any, signed: Any) -> Reply:
+        """srv/control: take (the capability in the reply's data), renew, release."""
+        now = self.clock()
+        action = str(req.action).strip().lower()
+        mine = self.control.by_holder(signed, now)
+        if action == "take":
+            client = str(req.client).strip()
+            if not 1 <= len(client) <= 64 or not client.isprintable():
+                return Reply.error("take needs a client name (1-64 printable characters)")
+            if self.control.held(now) and not mine:
+                return Reply.error(
+                    f"control is held by {self.control.holder!r}, which is still active: it must release it first"
+                )
+            teleop = self.gate.controller
+            if not mine and teleop and teleop != self.control.holder and self.gate.held(now):
+                return Reply.error(f"teleop control is held by {teleop!r}, which is still sending commands")
+            capability = self.control.take(client, now=now)
+            if self.modes.mode is Mode.TELEOP and self.gate.controller != client:
+                self.modes.force(Mode.IDLE)  # nobody else's commands drive from now on
+                self._mode_changed(Mode.TELEOP, "")
+            log.info("control taken by %r", client)
+            return Reply(True, f"control granted to {client!r}", data=capability)
+        if action not in ("renew", "release"):
+            return Reply.error(f"unknown control action {action!r}: expected take, renew or release")
+        if not mine:
+            why = self.control.judge(signed, now) or "renew and release need the holder's capability"
+            return Reply.error(why)
+        if action == "renew":
+            return Reply(True, f"control renewed for {self.control.holder!r}")
+        holder = self.control.holder
+        self.control.release()
+        if self.modes.mode is Mode.TELEOP:  # teleop without its controller: stop
+            self.modes.force(Mode.IDLE)
+            self._mode_changed(Mode.TELEOP, "")
+        log.info("control released by %r", holder)
+        return Reply(True, f"control released by {holder!r}")
+
+    def _identify(self, req: Any, signed: Any) -> Reply:  # bus thread: reads nothing the loop writes
+        """srv/identify: prove this is the agent (an HMAC of the nonce, robot and
+        Zenoh id under the bus secret's key, or this run's agent key)."""
+        nonce = str(req.nonce)
+        adapter = self._bus
+        if adapter is None or not 16 <= len(nonce) <= 128:
+            return Reply.error("identify needs a nonce of 16-128 characters")
+        robot = self.bus.robot if self.bus is not None else self.config.robot
+        proof = identity_proof(adapter.identity_key, nonce=nonce, robot=robot, zid=adapter.zid)
+        data = json.dumps({"robot": robot, "zid": adapter.zid, "key": adapter.identity_source, "proof": proof})
+        return Reply(True, "identity proof", data=data)
+
+    def _on_teleop(self, message: Any, signed: Any) -> None:  # bus thread
+        self._inbox.append((self.clock(), message, signed))
 
     def offer_teleop(self, message: Any, *, now: float | None = None) -> None:
-        """Hand in a received teleop command (what the bus subscription does);
-        it is judged at the next step."""
-        self._inbox.append((self.clock() if now is None else now, message))
+        """Hand in a received teleop command from within the process (trusted: no
+        signature is asked for); it is judged at the next step."""
+        self._inbox.append((self.clock() if now is None else now, message, None))
 
     def _emit(self, topic: Any, message: Any, stamp: float) -> None:
         if self._bus is not None:
@@ -478,8 +562,12 @@ class Agent:
         now = self.clock()
         self.rates["tick"].add(now)
         while self._inbox:
-            arrived, message = self._inbox.popleft()
-            self.gate.offer(message, now=arrived)
+            arrived, message, signed = self._inbox.popleft()
+            why = None if signed is None else self.control.judge(signed, arrived)
+            if why is not None:  # over the bus, while a controller holds control: not its
+                self.gate.rejected.add("unsigned", why)
+            else:
+                self.gate.offer(message, now=arrived)
             if getattr(message, "__msgtype__", None) == TOPICS.CMD_TELEOP.typename:
                 self._write(TOPICS.CMD_TELEOP, message, self._stamp(self.driver.time))
         if self.modes.mode is Mode.COLLECT and self.files.episode is None:

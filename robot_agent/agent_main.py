@@ -23,7 +23,7 @@ from typing import Any
 
 from .agent import Agent, AgentConfig
 from .collect import DEFAULT_DRIVER, _resolve
-from .wire import DEFAULT_ENDPOINT, Bus
+from .wire import DEFAULT_ENDPOINT, Bus, BusSecretError, bus_secret, check_endpoints
 
 log = logging.getLogger("cropnav.robot_agent.agent_main")
 
@@ -41,7 +41,16 @@ def build_parser() -> argparse.ArgumentParser:
         type=endpoint,
         default=None,
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
+        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT}); beyond loopback it needs "
+        "the bus secret",
+    )
+    p.add_argument(
+        "--bus-secret-file",
+        default=None,
+        metavar="PATH",
+        help="the bus secret, in a file only you may read (default $CROPNAV_BUS_SECRET or "
+        "$CROPNAV_BUS_SECRET_FILE): Zenoh user/password authentication on the bus, and the key of "
+        "the agent's identity proof",
     )
     p.add_argument("--lockstep", action="store_true", help="run as fast as possible instead of in real time (tests)")
     p.add_argument(
@@ -161,6 +170,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return usage_error("cropnav agent", f"--cost-weights {args.cost_weights!r}: {exc}")
     from .foxglove_bridge import is_loopback
 
+    try:
+        secret = bus_secret(file=args.bus_secret_file)
+        check_endpoints(args.listen or [DEFAULT_ENDPOINT], secret)
+    except (BusSecretError, ValueError) as exc:
+        return usage_error("cropnav agent", str(exc))
     foxglove_token = args.foxglove_token or os.environ.get("CROPNAV_TOKEN") or None
     if args.foxglove and not is_loopback(args.foxglove_host) and not foxglove_token:
         return usage_error(
@@ -204,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     agent = None
     try:
-        with Bus(listen=listen) as bus:
+        with Bus(listen=listen, secret=secret) as bus:
             config = AgentConfig(
                 world_seed=args.world_seed,
                 record_dir=run_dir,

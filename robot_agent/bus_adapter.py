@@ -7,6 +7,13 @@ queued by the bus thread and run by the loop at its next tick
 ``request_timeout``). A request on the loop's own thread runs at once. Once
 the loop has stopped, or the agent is closing, requests get an error reply
 instead of racing with the shutdown.
+
+Every request and teleop command reaches the agent with the
+``wire.Signed`` of its attachment (who may drive is the agent's to judge).
+``immediate`` handlers (srv/identify, which reads no agent state) answer on
+the bus thread. Without a bus secret, the adapter makes the agent's per-run
+identity key and leaves it for this user's dashboards beside each loopback
+endpoint it listens on (``wire.agent_key_path``); it removes them on close.
 """
 
 from __future__ import annotations
@@ -14,11 +21,12 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import queue
+import secrets
 import threading
 from collections.abc import Callable
 from typing import Any
 
-from .wire import TOPICS, Bus, Reply, Service
+from .wire import TOPICS, Bus, Reply, Service, remove_agent_key, write_agent_key
 
 __all__ = ["BusAdapter"]
 
@@ -32,17 +40,31 @@ class BusAdapter:
         self,
         bus: Bus,
         *,
-        handlers: dict[Service, Callable[[Any], Reply]],
-        on_teleop: Callable[[Any], None],
+        handlers: dict[Service, Callable[[Any, Any], Reply]],
+        on_teleop: Callable[[Any, Any], None],
         request_timeout: float,
+        immediate: dict[Service, Callable[[Any, Any], Reply]] | None = None,
     ):
         self.request_timeout = request_timeout
+        self.zid = bus.zid
+        # the identity proof's key: from the bus secret, else this run's own, left for the dashboards
+        self.identity_key = bus.identity_key or secrets.token_bytes(32)
+        self.identity_source = "bus secret" if bus.identity_key else "agent key"
+        self.key_files: dict[str, Any] = {}
+        if bus.identity_key is None:
+            for endpoint in bus.listen:
+                path = write_agent_key(endpoint, self.identity_key)
+                if path is not None:
+                    self.key_files[endpoint] = path
+                else:
+                    log.warning("no agent key file for %s: dashboards cannot verify this agent there", endpoint)
         self.loop_thread: int | None = None  # the thread that steps the agent, while it runs
         self.accepting = True  # False once the loop has stopped or the agent closes
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._pubs = {topic.name: bus.publisher(topic) for topic in TOPICS.all() if topic is not TOPICS.CMD_TELEOP}
-        self._teleop = bus.subscribe(TOPICS.CMD_TELEOP, on_teleop)
-        self._servers = [bus.serve(service, self._queued(handler)) for service, handler in handlers.items()]
+        self._teleop = bus.subscribe(TOPICS.CMD_TELEOP, on_teleop, signed=True)
+        self._servers = [bus.serve(service, self._queued(h), signed=True) for service, h in handlers.items()]
+        self._servers += [bus.serve(service, h, signed=True) for service, h in (immediate or {}).items()]
 
     @property
     def malformed_teleop(self) -> int:
@@ -54,16 +76,16 @@ class BusAdapter:
         if pub is not None:
             pub.put(message)
 
-    def _queued(self, handler: Callable[[Any], Reply]) -> Callable[[Any], Reply]:
+    def _queued(self, handler: Callable[[Any, Any], Reply]) -> Callable[[Any, Any], Reply]:
         """``handler`` run by the loop's next :meth:`drain`, its reply awaited."""
 
-        def run(request: Any) -> Reply:
+        def run(request: Any, signed: Any) -> Reply:
             if not self.accepting:
                 return Reply.error("the agent is shutting down")
             if self.loop_thread == threading.get_ident():
-                return handler(request)
+                return handler(request, signed)
             future: concurrent.futures.Future = concurrent.futures.Future()
-            self._requests.put((handler, request, future))
+            self._requests.put((handler, (request, signed), future))
             try:
                 return future.result(timeout=self.request_timeout)
             except concurrent.futures.TimeoutError:
@@ -79,7 +101,7 @@ class BusAdapter:
             except queue.Empty:
                 return
             try:
-                future.set_result(handler(request))
+                future.set_result(handler(*request))
             except Exception as exc:  # noqa: BLE001 - report it to the asker, keep driving
                 log.exception("request failed")
                 future.set_result(Reply.error(f"internal error: {exc}"))
@@ -102,3 +124,6 @@ class BusAdapter:
             except Exception:  # noqa: BLE001 - the bus may be closed already
                 pass
         self._servers, self._teleop, self._pubs = [], None, {}
+        for endpoint in list(self.key_files):
+            remove_agent_key(endpoint, self.identity_key)
+        self.key_files.clear()

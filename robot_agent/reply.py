@@ -18,6 +18,8 @@ class Reply:
 
     ok: bool
     message: str = ""
+    # what a program reads (srv/control: the capability; srv/identify: the proof); not printed
+    data: str = dataclasses.field(default="", repr=False)
 
     @classmethod
     def error(cls, message: str) -> Reply:

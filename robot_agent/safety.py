@@ -26,6 +26,21 @@ Teleop rules (:class:`TeleopGate`):
   dashboard keeps an idle holder's control with a zero command every few
   seconds, and gives it up by asking for another mode.
 
+Control over the bus (:class:`ControlGrant`, ``srv/control``):
+
+- A client takes control and gets a capability (unguessable, sent only in
+  that reply). While it holds control, every driving message (mode, goal,
+  reset, recording, release of the e-stop, teleop) must carry its signature
+  (``wire.Signed``): anything unsigned, signed with another capability, or
+  replayed (a counter not above the last one on that key) is refused.
+  E-stop needs no capability.
+- It holds control while active: until ``lease`` seconds pass with no
+  signed message from it. Until then nobody else may take control, however
+  many dashboards ask; a new take voids the old capability.
+- While nobody holds control, unsigned requests are obeyed (scripts, the
+  evaluation, ROS 2 tools), but teleop over the bus still needs a
+  capability: the mode's own rules (above) then apply to in-process callers.
+
 Stale sensors (:class:`SensorWatchdog`): a stream with no reading for more
 than ``timeout`` seconds is stale. The agent stops the car in navigate at the
 first tick that would end more than ``timeout`` after the last camera frame
@@ -40,8 +55,9 @@ from typing import Any
 
 from .control import CommandError, validate_command
 from .driver import Command
+from .wire import INVALID_CAPABILITY, new_capability
 
-__all__ = ["RejectCounter", "TeleopGate", "SensorWatchdog", "RateMeter", "REASONS", "CONTROL_LEASE"]
+__all__ = ["RejectCounter", "TeleopGate", "ControlGrant", "SensorWatchdog", "RateMeter", "REASONS", "CONTROL_LEASE"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +72,7 @@ REASONS = {
     "not_controller": "sent by a client that does not hold control",
     "not_teleop": "the agent is not in teleop mode",
     "undecodable": "payload that did not decode as a TeleopCommand",
+    "unsigned": "no signature, or a wrong one, while a controller holds control (srv/control)",
 }
 
 
@@ -156,6 +173,58 @@ class TeleopGate:
     @property
     def last_received(self) -> float | None:
         return self._received
+
+
+class ControlGrant:
+    """Who holds control of the agent over the bus, proven by a capability."""
+
+    def __init__(self, *, lease: float = CONTROL_LEASE):
+        self.lease = lease
+        self.holder = ""  # the holder's client id (public); "" when nobody took control
+        self._capability: str | None = None
+        self._active = -float("inf")
+        self._counters: dict[str, int] = {}
+
+    def held(self, now: float) -> bool:
+        """Whether a holder was active less than ``lease`` seconds ago (nobody else may take over)."""
+        return bool(self.holder) and now - self._active < self.lease
+
+    def by_holder(self, signed: Any, now: float) -> bool:
+        """Whether ``signed`` (a ``wire.Signed``) is the holder's: its capability's
+        signature, with a counter above the last on its key. Refreshes the lease."""
+        if self._capability is None or signed is None or not signed.valid_for(self._capability):
+            return False
+        last = self._counters.get(signed.key)
+        if last is not None and signed.counter <= last:
+            return False  # a replay, or an old message arriving late
+        self._counters[signed.key] = signed.counter
+        self._active = now
+        return True
+
+    def judge(self, signed: Any, now: float) -> str | None:
+        """None if a driving message may be obeyed, else why not. Signed by the
+        holder: yes. Unsigned while nobody holds control: yes. Else: no."""
+        if self.by_holder(signed, now):
+            return None
+        if signed is not None and signed.signed:
+            return f"{INVALID_CAPABILITY}: control was released, taken by another, or the agent restarted"
+        if self.held(now):
+            return f"control is held by {self.holder!r}: take control first (srv/control)"
+        return None
+
+    def take(self, client: str, *, now: float) -> str:
+        """``client`` holds control from now on; returns its new capability (the old one is void)."""
+        self.holder = client
+        self._capability = new_capability()
+        self._counters.clear()
+        self._active = now
+        return self._capability
+
+    def release(self) -> None:
+        self.holder = ""
+        self._capability = None
+        self._counters.clear()
+        self._active = -float("inf")
 
 
 class SensorWatchdog:

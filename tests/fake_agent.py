@@ -36,7 +36,7 @@ from cropnav.robot_agent.agent import Agent, AgentConfig
 from cropnav.robot_agent.driver import Command
 from cropnav.robot_agent.modes import Mode, Observation, PlanResult
 from cropnav.robot_agent.synthetic_driver import PATH_HALF_WIDTH, SyntheticDriver
-from cropnav.robot_agent.wire import TOPICS, Bus, plan_message
+from cropnav.robot_agent.wire import SERVICES, TOPICS, Bus, plan_message
 
 __all__ = ["ArcPlanner", "FakeAgent", "RecordingBus", "START_POSE", "running_dashboard", "free_port"]
 
@@ -44,12 +44,19 @@ START_POSE = (1.0, 2.0, 0.5)  # x, y, yaw in odom: not the identity, so frames m
 _LIVE: dict[str, FakeAgent] = {}  # endpoint -> the running FakeAgent (running_dashboard asks it for a plan)
 
 
+# who holds control and who the agent is: the dashboards' own housekeeping (take, renew,
+# release, the identity challenge), noted apart from the requests a browser causes
+HOUSEKEEPING = (SERVICES.CONTROL.name, SERVICES.IDENTIFY.name)
+
+
 @dataclasses.dataclass
 class Received:
-    """What the agent was sent, in order of arrival."""
+    """What the agent was sent, in order of arrival: ``requests`` the driving ones
+    and e-stops, ``control`` the srv/control and srv/identify ones."""
 
     requests: list[tuple[str, Any]] = dataclasses.field(default_factory=list)
     teleop: list[Any] = dataclasses.field(default_factory=list)
+    control: list[tuple[str, Any]] = dataclasses.field(default_factory=list)
 
     def of(self, service_name: str) -> list[Any]:
         return [m for s, m in self.requests if s == service_name]
@@ -67,25 +74,26 @@ class RecordingBus(Bus):
         self.frames_published = 0
         self.last_plan: Any = None
 
-    def serve(self, service, handler):
-        def noted(request: Any):
-            reply = handler(request)  # the agent's loop answers it at its next tick
+    def serve(self, service, handler, *, signed=False):
+        def noted(request: Any, *signature: Any):
+            reply = handler(request, *signature)  # the agent's loop answers it at its next tick
             with self.lock:  # noted once answered, so a test that saw it sees its effect too
-                self.received.requests.append((service.name, request))
+                where = self.received.control if service.name in HOUSEKEEPING else self.received.requests
+                where.append((service.name, request))
             return reply
 
-        return super().serve(service, noted)
+        return super().serve(service, noted, signed=signed)
 
-    def subscribe(self, topic, callback=None):
+    def subscribe(self, topic, callback=None, *, signed=False):
         if topic is not TOPICS.CMD_TELEOP or callback is None:
-            return super().subscribe(topic, callback)
+            return super().subscribe(topic, callback, signed=signed)
 
-        def noted(message: Any) -> None:
+        def noted(message: Any, *signature: Any) -> None:
             with self.lock:
                 self.received.teleop.append(message)
-            callback(message)
+            callback(message, *signature)
 
-        return super().subscribe(topic, noted)
+        return super().subscribe(topic, noted, signed=signed)
 
     def publisher(self, topic):
         pub = super().publisher(topic)
@@ -259,11 +267,13 @@ class FakeAgent:
         if agent.recording:
             assert agent.stop_recording().ok
         agent.goal = None  # no request clears a goal
+        agent.control.release()  # nobody holds control (a dashboard takes it afresh)
         self.driver.reset_error = None
         assert agent.reset_world(0).ok
         with self.bus.lock:
             self.bus.received.requests.clear()
             self.bus.received.teleop.clear()
+            self.bus.received.control.clear()
         self._run()
 
     def fresh_plan(self) -> Any:

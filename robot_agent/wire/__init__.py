@@ -4,8 +4,25 @@ The agent, the dashboard and the tools all speak through this package; none
 of them builds a Zenoh config or touches message bytes themselves.
 """
 
-from ._bus import Bus, Publisher, Reply, Server, Subscription
-from ._config import DEFAULT_ENDPOINT, config_dict, open_session, zenoh_config
+from ._auth import (
+    INVALID_CAPABILITY,
+    SECRET_ENV,
+    SECRET_FILE_ENV,
+    BusSecretError,
+    Signed,
+    agent_key_path,
+    bus_secret,
+    identity_proof,
+    is_loopback_endpoint,
+    new_capability,
+    new_nonce,
+    read_agent_key,
+    remove_agent_key,
+    verify_identity,
+    write_agent_key,
+)
+from ._bus import FROM_ENV, Bus, Publisher, Reply, Server, Subscription, control_request, identify_request
+from ._config import DEFAULT_ENDPOINT, check_endpoints, config_dict, open_session, zenoh_config
 from ._images import as_logged
 from ._log import (
     BusRecorder,
@@ -61,7 +78,26 @@ __all__ = [
     "Reply",
     "Server",
     "Subscription",
+    "FROM_ENV",
+    "control_request",
+    "identify_request",
+    "INVALID_CAPABILITY",
+    "SECRET_ENV",
+    "SECRET_FILE_ENV",
+    "BusSecretError",
+    "Signed",
+    "agent_key_path",
+    "bus_secret",
+    "identity_proof",
+    "is_loopback_endpoint",
+    "new_capability",
+    "new_nonce",
+    "read_agent_key",
+    "remove_agent_key",
+    "verify_identity",
+    "write_agent_key",
     "DEFAULT_ENDPOINT",
+    "check_endpoints",
     "config_dict",
     "open_session",
     "zenoh_config",

@@ -32,6 +32,8 @@ class Service:
 
     name: str  # e.g. 'srv/set_mode'
     typename: str  # the request's type
+    # a driving request: while a controller holds control, only it may send one (signed with its capability)
+    driving: bool = True
 
     def key(self, robot: str = DEFAULT_ROBOT) -> str:
         return f"{robot}/{self.name}"
@@ -71,11 +73,13 @@ class SERVICES:
     """The requests, each answered by the agent with a Reply."""
 
     SET_MODE = Service("srv/set_mode", "cropnav_msgs/msg/SetMode")
-    ESTOP = Service("srv/estop", "std_msgs/msg/Empty")
+    ESTOP = Service("srv/estop", "std_msgs/msg/Empty", driving=False)  # anyone may stop the car
     RELEASE = Service("srv/release", "std_msgs/msg/Empty")
     GOAL = Service("srv/goal", "geometry_msgs/msg/PointStamped")
     RESET = Service("srv/reset", "cropnav_msgs/msg/Reset")
     RECORDING = Service("srv/recording", "cropnav_msgs/msg/Recording")
+    CONTROL = Service("srv/control", "cropnav_msgs/msg/Control", driving=False)  # take / renew / release
+    IDENTIFY = Service("srv/identify", "cropnav_msgs/msg/Identify", driving=False)  # the agent proves who it is
 
     @classmethod
     def all(cls) -> tuple[Service, ...]:

@@ -11,6 +11,8 @@ find_package(ackermann_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AgentStatus.msg"
+  "msg/Control.msg"
+  "msg/Identify.msg"
   "msg/Plan.msg"
   "msg/Recording.msg"
   "msg/Reply.msg"
