@@ -395,8 +395,10 @@ class Agent:
             planner=self.planner,
             has_goal=self.goal is not None,
             controller_active=self.gate.held(self.clock()),
-            can_collect=self.config.record_dir is not None,
-            collect_problem="no record directory is configured (--record-dir)",
+            # a driver that cannot reset (a real robot) says why it cannot start collect episodes
+            can_collect=self.config.record_dir is not None and not getattr(self.driver, "cannot_collect", ""),
+            collect_problem=getattr(self.driver, "cannot_collect", "")
+            or "no record directory is configured (--record-dir)",
         )
         if reply.ok:
             self.navigator.fault = None

@@ -27,7 +27,11 @@ from .wire import DEFAULT_ENDPOINT, Bus, BusSecretError, bus_secret, check_endpo
 
 log = logging.getLogger("cropnav.robot_agent.agent_main")
 
-DRIVERS = {"sim": DEFAULT_DRIVER, "synthetic": "cropnav.robot_agent.synthetic_driver:SyntheticDriver"}  # --driver's names
+DRIVERS = {  # --driver's names
+    "sim": DEFAULT_DRIVER,
+    "synthetic": "cropnav.robot_agent.synthetic_driver:SyntheticDriver",
+    "ros2": "cropnav.robot_agent.ros2.driver:Ros2Driver",  # built from --robot-config (_ros2_driver)
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -120,9 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--driver",
         default="sim",
-        metavar="sim|synthetic|MODULE:CLASS",
+        metavar="sim|synthetic|ros2|MODULE:CLASS",
         help="the robot: sim (MuJoCo, the default), synthetic (a flat course drawn without a simulator, "
-        "robot_agent.synthetic_driver: light, for the dashboard), or a Driver class",
+        "robot_agent.synthetic_driver: light, for the dashboard), ros2 (a robot whose own stack speaks "
+        "ROS 2 on rmw_zenoh, named by --robot-config), or a Driver class",
     )
     p.add_argument(
         "--foxglove",
@@ -155,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="ROS 2: the domain (default $ROS_DOMAIN_ID, else 0)",
     )
+    p.add_argument(
+        "--robot-config",
+        default=None,
+        metavar="FILE",
+        help="--driver ros2: the robot's topics, frames, command and limits (YAML; docs/robot_config.example.yaml)",
+    )
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -168,6 +179,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         CostWeights.parse(args.cost_weights)
     except (TypeError, ValueError) as exc:
         return usage_error("cropnav agent", f"--cost-weights {args.cost_weights!r}: {exc}")
+    robot_config = None
+    if (args.driver == "ros2") != (args.robot_config is not None):
+        return usage_error("cropnav agent", "--driver ros2 and --robot-config FILE go together")
+    if args.robot_config is not None:
+        from .ros2.config import RobotConfigError, load_robot_config
+
+        if args.lockstep or args.mode == "collect":  # collect resets the robot between episodes
+            return usage_error(
+                "cropnav agent", "a real robot runs in real time and cannot be reset: no --lockstep or --mode collect"
+            )
+        try:
+            robot_config = load_robot_config(args.robot_config)
+        except RobotConfigError as exc:
+            return usage_error("cropnav agent", str(exc))
     from .foxglove_bridge import is_loopback
 
     try:
@@ -195,9 +220,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"cropnav agent: error: cannot load the model {args.model}: {one_line(exc)}", file=sys.stderr)
             return 1
     try:
-        driver = _resolve(DRIVERS.get(args.driver, args.driver))(
-            world_seed=args.world_seed, realtime=not args.lockstep, render=True
-        )
+        if robot_config is not None:
+            driver = _ros2_driver(args, robot_config)
+        else:
+            driver = _resolve(DRIVERS.get(args.driver, args.driver))(
+                world_seed=args.world_seed, realtime=not args.lockstep, render=True
+            )
     except Exception as exc:  # noqa: BLE001 - say why there is no robot
         print(f"cropnav agent: error: cannot start the driver {args.driver}: {one_line(exc)}", file=sys.stderr)
         return 1
@@ -275,6 +303,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _ros2_driver(args: argparse.Namespace, robot_config: Any):
+    """The robot of --robot-config over ROS 2 (robot_agent/ros2/driver.py); waits for its camera."""
+    driver_class = _resolve(DRIVERS["ros2"])
+    domain = args.ros_domain_id
+    if domain is None and robot_config.domain is None:
+        domain = int(os.environ.get("ROS_DOMAIN_ID") or 0)
+    return driver_class(robot_config, connect=args.ros2_connect, domain=domain)
+
+
 def _ros2_bridge(args: argparse.Namespace, bus: Bus, driver: Any):
     """The agent as a ROS 2 node on rmw_zenoh (robot_agent/ros2/bridge.py)."""
     from .ros2.bridge import Ros2Bridge
@@ -346,8 +383,9 @@ def _make_planner(args: argparse.Namespace, model, driver):
         return build_planner("oracle", config=config, driver=driver)
     if args.samples:
         config.samples = dataclasses.replace(config.samples, num_samples=args.samples)
-    if getattr(model, "name", "") == "bicycle" and hasattr(driver, "car_params"):
-        model.config = dataclasses.replace(model.config, wheelbase=float(driver.car_params.wheelbase))
+    wheelbase = getattr(getattr(driver, "car_params", None), "wheelbase", getattr(driver, "wheelbase", None))
+    if getattr(model, "name", "") == "bicycle" and wheelbase is not None:  # the sim's car, a ROS 2 robot's config
+        model.config = dataclasses.replace(model.config, wheelbase=float(wheelbase))
     name = args.model if "/" not in args.model and not args.model.endswith(".pt") else getattr(model, "name", "model")
     return NavigationPlanner(model, config=config, name=name)
 

@@ -289,6 +289,26 @@ class RosEndpoint:
         seq = iter(range(1, 1 << 62))
         return lambda cdr: pub.put(cdr, attachment=encode_attachment(next(seq), gid))
 
+    def latched_publisher(self, name, typename, *, depth=1):
+        """A transient local publisher (tf2's static broadcaster: depth 1), as
+        rmw_publisher_data.cpp makes one: an advanced publisher with publisher
+        detection, a cache of ``depth`` samples and, being reliable, sample miss
+        detection by sporadic heartbeats every 500 ms; congestion control drop."""
+        typ, h = dds_name(typename), cropnav_store().hash_rihs01(typename)
+        token = self._token("MP", name, typ, h, qos=f":1:,{depth}:,:,:,,")
+        pub = zenoh.ext.declare_advanced_publisher(
+            self.s,
+            self.key(name, typ, h),
+            cache=zenoh.ext.CacheConfig(depth),
+            publisher_detection=True,
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=0.5),
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        self._keep.append(pub)
+        gid = hashlib.md5(token.encode()).digest()
+        seq = iter(range(1, 1 << 62))
+        return lambda cdr: pub.put(cdr, attachment=encode_attachment(next(seq), gid))
+
     def subscribe(self, name, typename, callback, *, hash_=None):
         typ, h = dds_name(typename), hash_ or cropnav_store().hash_rihs01(typename)
         self._token("MS", name, typ, h)
