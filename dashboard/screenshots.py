@@ -2,8 +2,11 @@
 
 Starts the agent on the synthetic driver (``cropnav agent --driver synthetic``,
 planning with the kinematic bicycle) and the dashboard with
-its 3D scene on free loopback ports, drives to a goal so that there is a path
-and a plan, and photographs each view in Debian's headless Chromium (WebGL
+its 3D scene on free loopback ports, queues three waypoints with headings and
+navigates through them (live-navigating.png, the README's picture), so that
+there is a path and a plan, photographs each view, the inspector (the IMU's
+message, its z acceleration plotted) and an e-stop as an event and in the
+log panel, in Debian's headless Chromium (WebGL
 through SwiftShader for the 3D scene), on a desktop window and on a phone
 (390x844) and a tablet (820x1180) with touch. Nothing is downloaded.
 """
@@ -259,12 +262,31 @@ def main(argv: list[str] | None = None) -> int:
             page.goto(base + "/")
             page.wait_for_function("window.__dash && __dash.frames > 3", timeout=15000)
             page.wait_for_timeout(3000)  # the 3D scene loads, plots fill
+            # three waypoints with headings, visited in order (the dashboard's queue): the
+            # first is the goal (its heading an arrow), the others numbered beyond it; a
+            # zero now and then keeps this (page-less) holder's control, so the queue goes on
             H = _take_control(http, H)
-            http.post("/api/goal", json={"x": 30.0, "y": -0.5}, headers=H).raise_for_status()
-            http.post("/api/mode", json={"mode": "navigate"}, headers=H).raise_for_status()
-            page.wait_for_function("__dash.plan", timeout=15000)  # the agent plans while it navigates
-            page.wait_for_timeout(4000)  # a path behind the robot
+            for x, y, yaw in ((25.0, -0.6, 0.0), (38.0, 0.8, 0.26), (52.0, -0.5, -0.17)):
+                body = {"x": x, "y": y, "yaw": yaw, "frame": "base_link"}
+                http.post("/api/waypoints", json=body, headers=H).raise_for_status()
+            http.post("/api/waypoints/go", json={}, headers=H).raise_for_status()
+            keep = threading.Event()
+
+            def keep_control() -> None:
+                seq = 0
+                while not keep.wait(2.0):
+                    seq += 1
+                    http.post("/api/teleop", json={"seq": seq, "speed": 0.0, "steering": 0.0}, headers=H)
+
+            threading.Thread(target=keep_control, daemon=True).start()
+            page.wait_for_function("__dash.plan && __dash.planApplies()", timeout=15000)  # plans while it navigates
+            page.wait_for_timeout(2500)  # a path behind the robot
+            _hide_viser_notice(page)
+            box = page.locator("#live").bounding_box()
+            page.screenshot(path=str(out / "live-navigating.png"), clip=box)  # the README's picture
             if args.only == "mobile":
+                keep.set()
+                http.post("/api/control/release", json={}, headers=H)
                 page.close()
                 _mobile_shots(browser, base, out)
                 browser.close()
@@ -273,7 +295,9 @@ def main(argv: list[str] | None = None) -> int:
             _hover(page)
 
             def shot(selector: str, name: str) -> None:
-                box = page.locator(selector).bounding_box()
+                box = page.locator(selector).bounding_box()  # in the viewport; the clip is in the page
+                box["x"] += page.evaluate("scrollX")
+                box["y"] += page.evaluate("scrollY")
                 page.screenshot(path=str(out / name), clip=box, full_page=True)
 
             page.screenshot(path=str(out / "dashboard.png"))
@@ -281,11 +305,31 @@ def main(argv: list[str] | None = None) -> int:
             shot("#scene-panel", "scene-3d.png")
             shot("#plots", "plots.png")
             shot("#controls", "controls.png")
+            # the inspector: the IMU's latest message, its z acceleration plotted
+            page.locator("#inspector").scroll_into_view_if_needed()
+            page.wait_for_function("document.querySelectorAll('#topics tbody tr').length > 5", timeout=10000)
+            # (the inspector's own functions: its table and tree are rebuilt each second under a click)
+            page.evaluate("__inspector.select('imu').then(() => __inspector.addPlot('imu', 'linear_acceleration.z'))")
+            page.wait_for_function("__inspector.fields.size === 1", timeout=10000)
+            page.wait_for_timeout(3500)
+            shot("#inspector", "inspector.png")
             page.mouse.move(5, 5)
             page.check("#depth-toggle")
             page.wait_for_function("__dash.header.kind === 'depth'", timeout=5000)
             page.wait_for_timeout(300)
             shot("#camera-wrap", "depth.png")
+            page.uncheck("#depth-toggle")
+            # an event: the E-STOP, on the image and in the log panel
+            page.locator("#estop").click()
+            page.locator("#event-banner").wait_for(state="visible", timeout=5000)
+            page.wait_for_timeout(600)
+            page.evaluate("window.scrollTo(0, 0)")
+            shot("#camera-wrap", "event-estop.png")
+            page.locator("#log-panel").scroll_into_view_if_needed()
+            shot("#log-panel", "log-panel.png")
+            keep.set()
+            http.post("/api/release", json={}, headers=H)  # idle: the phone drives next
+            http.post("/api/control/release", json={}, headers=H)
             page.close()
             if args.only != "desktop":
                 _mobile_shots(browser, base, out)

@@ -67,7 +67,8 @@
       tr.dataset.name = t.name;
       if (t.name === I.selected) tr.classList.add("open");
       const hz = t.hz === null || t.hz === undefined ? "—" : `${fmt(t.hz, 1)} Hz`;
-      const cells = [t.name, t.type.replace("/msg/", "/"), hz, bytes(t.bytes_per_s), t.last_stamp === null ? "—" : fmt(t.last_stamp, 3), t.age === null || t.age === undefined ? "—" : `${fmt(t.age, 1)} s`];
+      const fixed = (v, d) => (v === null || v === undefined || !isFinite(v) ? "—" : Number(v).toFixed(d)); // stamps are 1.8e9 s
+      const cells = [t.name, t.type.replace("/msg/", "/"), hz, bytes(t.bytes_per_s), fixed(t.last_stamp, 3), t.age === null || t.age === undefined ? "—" : `${fixed(t.age, 2)} s`];
       cells.forEach((c, i) => { const td = document.createElement("td"); td.textContent = c; if (i >= 2) td.className = "mono"; tr.appendChild(td); });
       if (t.nominal_hz && t.hz !== null && t.hz !== undefined) tr.title = `nominal ${t.nominal_hz} Hz; ${t.count} messages`;
       tr.addEventListener("click", () => select(t.name));
@@ -96,7 +97,7 @@
     if (!r.ok) { el.textContent = r.body.detail || `message: ${r.status}`; return; }
     const m = r.body;
     I.lastMessage = m;
-    $("msg-name").textContent = `${name}${m.type ? " (" + m.type + ")" : ""}${m.bytes ? ", " + m.bytes + " B" : ""}${m.stamp ? ", stamp " + fmt(m.stamp, 3) : ""}`;
+    $("msg-name").textContent = `${name}${m.type ? " (" + m.type + ")" : ""}${m.bytes ? ", " + m.bytes + " B" : ""}${m.stamp ? ", stamp " + Number(m.stamp).toFixed(3) : ""}`;
     if (m.message === null || m.message === undefined) { el.textContent = "no message on this topic yet"; return; }
     const open = new Set([...el.querySelectorAll("details[open]")].map((d) => d.dataset.path));
     el.innerHTML = "";
@@ -111,7 +112,7 @@
       const li = document.createElement("li");
       if (x && typeof x === "object" && !Array.isArray(x) && "array" in x) {
         li.innerHTML = `<span class="k">${esc(k)}</span>: <span class="muted">${esc(x.array)}[${x.len}]${x.bytes !== undefined ? " (" + x.bytes + " bytes)" : ""}</span>`;
-        if (x.head) { const d = details(`first ${x.head.length}`, p, open); d.appendChild(tree(x.head, p, open, topic)); li.appendChild(d); }
+        if (x.head) { const d = details(`[0..${x.head.length - 1}]`, p, open); d.appendChild(tree(x.head, p, open, topic)); li.appendChild(d); }
       } else if (x && typeof x === "object") {
         const d = details(k, p, open);
         d.appendChild(tree(x, p, open, topic));
