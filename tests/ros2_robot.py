@@ -237,6 +237,7 @@ def main(argv=None) -> int:
     p.add_argument("--depth", choices=("16UC1", "32FC1", "none"), default="16UC1")
     p.add_argument("--no-tf-static", action="store_true")
     p.add_argument("--seconds", type=float, default=120.0)
+    p.add_argument("--clock-offset", type=float, default=0.0, help="s: the robot's clock this far off (no sync)")
     args = p.parse_args(argv)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -252,7 +253,7 @@ def main(argv=None) -> int:
             depth=args.depth,
             tf_static=not args.no_tf_static,
         )
-        robot.epoch = time.time() - robot.driver.time  # the synthetic clock starts now, on the wall clock
+        robot.epoch = time.time() - robot.driver.time + args.clock_offset  # its clock starts now
         print("ready", flush=True)
         end = time.monotonic() + args.seconds
         while not stop.is_set() and time.monotonic() < end:

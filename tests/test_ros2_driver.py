@@ -14,6 +14,7 @@ transforms, images and depth, frames of the IMU), Twist commands, the config's e
 from __future__ import annotations
 
 import math
+import re
 import socket
 import subprocess
 import sys
@@ -33,7 +34,7 @@ from cropnav.robot_agent.agent import Agent, AgentConfig
 from cropnav.robot_agent.driver import CameraFrame, Command, ImuSample, VioPose
 from cropnav.robot_agent.ros2.bridge import twist_to_command
 from cropnav.robot_agent.ros2.config import RobotConfigError, load_robot_config, parse_robot_config
-from cropnav.robot_agent.ros2.driver import RobotCannotReset, Ros2Driver, command_to_twist, decode_image
+from cropnav.robot_agent.ros2.driver import RobotCannotReset, Ros2Driver, command_to_twist, decode_image, odom_in_base
 from cropnav.robot_agent.synthetic_driver import ground_depth, synthetic_camera
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,18 +130,28 @@ def test_a_file_that_is_no_yaml_or_no_mapping_is_one_line(tmp_path):
             load_robot_config(tmp_path / name)
 
 
-def test_cropnav_agent_refuses_a_bad_robot_config_and_a_lone_driver_in_one_line(tmp_path):
+def test_cropnav_agent_refuses_a_bad_robot_config_and_a_lone_driver_in_one_line(tmp_path, capsys):
+    from cropnav.robot_agent import agent_main
+
     bad = tmp_path / "robot.yaml"
     bad.write_text(yaml.safe_dump({k: v for k, v in ROBOT.items() if k != "imu"}))
-    agent = [sys.executable, "-m", "cropnav.robot_agent.agent_main"]
+    out = subprocess.run(
+        [sys.executable, "-m", "cropnav.robot_agent.agent_main", "--driver", "ros2", "--robot-config", str(bad)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and out.stderr.strip() == f"cropnav agent: error: robot config {bad}: imu: missing"
     for args, says in (
-        (["--driver", "ros2", "--robot-config", str(bad)], f"robot config {bad}: imu: missing"),
         (["--driver", "ros2"], "--driver ros2 and --robot-config FILE go together"),
+        (["--robot-config", str(EXAMPLE)], "--driver ros2 and --robot-config FILE go together"),
         (["--driver", "ros2", "--robot-config", str(EXAMPLE), "--lockstep"], "cannot be reset"),
+        (["--driver", "ros2", "--robot-config", str(EXAMPLE), "--mode", "collect"], "cannot be reset"),
     ):
-        out = subprocess.run([*agent, *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        lines = out.stderr.strip().splitlines()
-        assert out.returncode == 2 and len(lines) == 1 and says in lines[0], out.stderr
+        assert agent_main.main(args) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0], lines
 
 
 # --- conversions ------------------------------------------------------------------------
@@ -180,6 +191,25 @@ def test_images_decode_in_each_encoding_with_padded_rows():
     np.testing.assert_array_equal(decode_image(image(rgb[..., :1], "mono8")), np.repeat(rgb[..., :1], 3, axis=2))
     with pytest.raises(ValueError, match="unsupported colour encoding 'yuv422'"):
         decode_image(image(rgb, "yuv422"))
+
+
+def test_odometry_of_a_child_frame_becomes_base_links():
+    """base_footprint 0.2 m behind and 0.1 m below base_link, the robot turning on the spot
+    about base_link at 1 rad/s, heading 90 degrees: base_link stands still."""
+    T_base_child = np.eye(4)
+    T_base_child[:3, 3] = [-0.2, 0.0, -0.1]
+    T_odom_base = np.eye(4)
+    T_odom_base[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T_odom_base[:3, 3] = [3.0, 1.0, 0.1]
+    w = np.array([0.0, 0.0, 1.0])
+    v_child = np.cross(w, T_base_child[:3, 3])  # the child circles base_link's origin
+    T, v, w_base = odom_in_base(T_odom_base @ T_base_child, v_child, w, T_base_child=T_base_child)
+    np.testing.assert_allclose(T, T_odom_base, atol=1e-12)
+    np.testing.assert_allclose(v, 0.0, atol=1e-12)
+    np.testing.assert_allclose(w_base, w)
+    # driving straight at 1 m/s: every point of the robot moves alike
+    _, v, _ = odom_in_base(T_odom_base @ T_base_child, np.array([1.0, 0, 0]), np.zeros(3), T_base_child=T_base_child)
+    np.testing.assert_allclose(v, [1.0, 0, 0])
 
 
 # --- the driver against the robot, in process -----------------------------------------------
@@ -246,6 +276,25 @@ def test_the_driver_reads_a_twist_robot_with_raw_images_and_no_tf_static(tmp_pat
         driver.advance(0.5)
         still = driver.advance(0.3)
         assert all(abs(p.linear_velocity[0]) < 1e-9 for p in still if isinstance(p, VioPose))
+    finally:
+        if driver is not None:
+            driver.close()
+        world.close()
+
+
+def test_a_robot_clock_out_of_sync_falls_back_to_arrival_times(caplog):
+    world = _World("--clock-offset", "-5", "--seconds", "30")
+    driver = None
+    try:
+        driver = Ros2Driver(parse_robot_config(ROBOT), connect=[world.connect])
+        readings = []
+        for _ in range(10):
+            readings += driver.advance(0.1)
+        now = driver.time
+        stamps = [r.stamp for r in readings]
+        assert stamps == sorted(stamps) and all(now - 1.5 < t <= now + 0.01 for t in stamps), (stamps[0], now)
+        assert sum(isinstance(r, CameraFrame) for r in readings) >= 7 and driver.dropped == {}  # still paired
+        assert re.search(r"header stamp -5\.\d s from this machine's clock: arrival times from now on", caplog.text)
     finally:
         if driver is not None:
             driver.close()

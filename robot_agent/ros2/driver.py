@@ -75,7 +75,15 @@ from .config import (
 from .keys import LATCHED
 from .node import ROUTER, Ros2Node
 
-__all__ = ["DRIVER_NODE", "MAX_SKEW", "Ros2Driver", "RobotCannotReset", "command_to_twist", "decode_image"]
+__all__ = [
+    "DRIVER_NODE",
+    "MAX_SKEW",
+    "RobotCannotReset",
+    "Ros2Driver",
+    "command_to_twist",
+    "decode_image",
+    "odom_in_base",
+]
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +125,18 @@ def decode_image(message: Any) -> np.ndarray:
     if c == 1:
         return np.repeat(pixels, 3, axis=2)
     return np.ascontiguousarray(pixels)
+
+
+def odom_in_base(
+    T_odom_child: np.ndarray, v_child: np.ndarray, w_child: np.ndarray, *, T_base_child: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Odometry of a frame rigidly on the robot (``child``, placed in base_link by
+    ``T_base_child``) as base_link's: its pose in odom, and its twist in base_link
+    (REP 105: a twist is in the child frame; base_link's origin moves at v + w x r)."""
+    T_child_base = np.linalg.inv(T_base_child)
+    r = T_child_base[:3, 3]  # base_link's origin in the child frame
+    R = T_base_child[:3, :3]  # child -> base_link
+    return T_odom_child @ T_child_base, R @ (v_child + np.cross(w_child, r)), R @ w_child
 
 
 def _transform_matrix(tr: Any) -> np.ndarray:
@@ -443,11 +463,7 @@ class Ros2Driver(Driver):
             T_base_child = self._rotation_to_base(child, "odom")
             if T_base_child is None:
                 return None
-            T_child_base = np.linalg.inv(T_base_child)
-            T = T_odom_child @ T_child_base
-            r = T_child_base[:3, 3]  # base_link's origin in the child frame: its velocity is v + w x r
-            R = T_child_base[:3, :3].T  # child -> base
-            v, w = R @ (v_child + np.cross(w_child, r)), R @ w_child
+            T, v, w = odom_in_base(T_odom_child, v_child, w_child, T_base_child=T_base_child)
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
             raise ValueError("non-finite odometry")
         return VioPose(
