@@ -1156,7 +1156,8 @@ def create_replay_app(
             if entry["cancel"]:
                 raise Cancelled("cancelled before it started")
             with clip_gate:
-                data, n = r.clip(start, end, format, fps=fps, progress=progress)
+                # progress and cancel only for an export the page follows (a job id)
+                data, n = r.clip(start, end, format, fps=fps, **({"progress": progress} if job else {}))
             entry["state"] = "done"
         except Cancelled as exc:
             entry["state"] = "cancelled"
