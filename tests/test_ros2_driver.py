@@ -365,7 +365,9 @@ def test_cropnav_agent_drives_a_ros2_robot_teleop_deadman_estop_and_navigate(tmp
 
     def joystick():
         seq = 0
-        while driving.wait(5) and not stop.is_set():
+        while not stop.is_set():
+            if not driving.wait(0.5):
+                continue
             seq += 1
             teleop.put(teleop_message(seq=seq, client="op", speed=1.0, steering=0.0, t=time.time()))
             time.sleep(0.05)
