@@ -51,7 +51,7 @@ __all__ = ["collect", "main", "DEFAULT_DRIVER"]
 log = logging.getLogger(__name__)
 
 DEFAULT_DRIVER = "cropnav.robot_agent.sim:SimDriver"  # the installed name: found from any folder
-TASK_MEMORY_MB = 1024  # what a Ray task reserves: one simulator and its renderer (measured ~0.5 GB, docs/SCALE.md)
+TASK_MEMORY_MB = 2048  # what a Ray task reserves: one simulator and its renderer (1.0-1.6 GB measured, docs/SCALE.md)
 
 
 def _resolve(factory: str | Callable[..., Any]) -> Callable[..., Any]:
@@ -97,13 +97,18 @@ def _worker(factory: Any, world_seed: int, config: AgentConfig, tasks: Any, resu
     logging.basicConfig(level=logging.WARNING, format=f"worker {worker}: %(levelname)s %(name)s: %(message)s")
     driver = agent = None
     try:
-        driver = _make_driver(factory, world_seed)
+        task = tasks.get()
+        if task is None:
+            return
+        # built for its first world (a base-seed world would be rebuilt at once: the same data, seconds lost)
+        driver = _make_driver(factory, world_seed + task[0] // config.episodes_per_world)
         agent = Agent(driver, config=config)
         results.put(("ready", worker, driver.name, dataclasses.asdict(driver.limits)))
-        while (task := tasks.get()) is not None:
+        while task is not None:
             for index in task:
                 summary = _run_episode(agent, index, lambda s, c: results.put(("progress", worker, (s, c))))
                 results.put(("episode", worker, summary.to_dict()))
+            task = tasks.get()
     except BaseException:  # noqa: BLE001 - report everything to the parent
         results.put(("error", worker, traceback.format_exc()))
     finally:
@@ -131,7 +136,6 @@ class CollectResult:
 def _ray_world(factory: Any, world_seed: int, config: AgentConfig, indices: list[int], *, emit: Any) -> dict:
     """A Ray task: one world's episodes, in order, each emitted as its file is closed."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    # built for its own world at once (the collector would rebuild a base-seed world for it: the same data)
     driver = _make_driver(factory, world_seed + indices[0] // config.episodes_per_world)
     agent = None
     try:

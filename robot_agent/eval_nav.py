@@ -62,9 +62,8 @@ import numpy as np
 __all__ = ["DelayedDriver", "DelayedPlanner", "TrialResult", "run_trial", "bumpiness_experienced", "summarize", "main"]
 
 PLANNERS = ("crop_lstm", "badgr_modified", "oracle", "bicycle")
-TASK_MEMORY_MB = (
-    2048  # what a Ray trial reserves: a simulator, its renderer and a model (~1 GB measured, docs/SCALE.md)
-)
+# what a Ray trial reserves: a simulator, its renderer and a planner (1.5-1.9 GB measured with the bicycle)
+TASK_MEMORY_MB = 3072
 EPS = 1e-9
 
 

@@ -42,6 +42,7 @@ MISSING_RAY = "--ray needs Ray, which is not installed: pip install 'cropnav[ray
 _LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 _QUIET_ENV = {"RAY_USAGE_STATS_ENABLED": "0"}  # no usage report to anyscale
 _WORKER_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "CROPNAV_DEBUG")  # what the simulator's workers must see
+_started_here = False  # a local cluster started by cluster(): its workers inherit this process's environment
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -125,6 +126,7 @@ def cluster(address: str, *, local_cpus: int | None = None) -> Iterator[Any]:
         )
     import logging
 
+    global _started_here
     common: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": True}
     if address == "local":
         ray.init(
@@ -133,6 +135,7 @@ def cluster(address: str, *, local_cpus: int | None = None) -> Iterator[Any]:
             object_store_memory=128 * 2**20,  # results are small dicts; files go to the shared folder
             **common,
         )
+        _started_here = True
     else:
         try:
             ray.init(address=address, **common)
@@ -142,6 +145,7 @@ def cluster(address: str, *, local_cpus: int | None = None) -> Iterator[Any]:
         yield ray
     finally:
         ray.shutdown()  # local: stops the cluster; an address: disconnects, the cluster stays
+        _started_here = False
 
 
 class _Tracker:
@@ -229,7 +233,10 @@ def run(
     keys = [k for k, _ in items]
     if len(set(keys)) != len(keys):
         raise ValueError("task keys must be unique")
-    runtime_env = {"env_vars": {**{k: os.environ[k] for k in _WORKER_ENV if k in os.environ}, **(env or {})}}
+    # a cluster elsewhere gets the variables the simulator needs (a runtime env: new workers, seconds each);
+    # a local one's workers have them already
+    passed = {} if _started_here else {k: os.environ[k] for k in _WORKER_ENV if k in os.environ}
+    runtime_env = {"env_vars": {**passed, **(env or {})}}
     check = marker = None
     if shared_dir is not None:
         Path(shared_dir).mkdir(parents=True, exist_ok=True)
