@@ -12,7 +12,7 @@ Readings:
   to ``step`` are fine) or ``sensor_msgs/CompressedImage`` (JPEG or PNG);
   depth: ``sensor_msgs/Image`` 16UC1 (mm) or 32FC1 (m), registered to the
   colour camera (resized, nearest, when its size differs). A colour image and
-  the depth image nearest in stamp within ``camera.sync_slop`` make one
+  the depth image nearest in header stamp within ``camera.sync_slop`` make one
   :class:`CameraFrame` at the colour image's stamp; without a depth topic the
   depth is 0 (no return).
 - the camera model: the first ``CameraInfo`` (``k``, or ``p`` for rectified
@@ -147,6 +147,10 @@ def _transform_matrix(tr: Any) -> np.ndarray:
     return T
 
 
+def _seconds(header: Any) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
 def _vec(v: Any) -> np.ndarray:
     return np.array([v.x, v.y, v.z], dtype=np.float64)
 
@@ -214,8 +218,9 @@ class Ros2Driver(Driver):
         self._tree = _StaticTree(cfg.static_transforms)
         self._info: Any = None
         self._info_event = threading.Event()
-        self._colors: list[tuple[float, np.ndarray]] = []  # decoded, waiting for their depth
-        self._depths: list[tuple[float, np.ndarray]] = []
+        # decoded, waiting for their pair: (camera's header stamp, reading stamp, image)
+        self._colors: list[tuple[float, float, np.ndarray]] = []
+        self._depths: list[tuple[float, float, np.ndarray]] = []
         self._due: float | None = None
         self._header_stamps = cfg.stamps == "header"
         self._warned: set[str] = set()
@@ -232,6 +237,9 @@ class Ros2Driver(Driver):
                 # latched: tf2's static broadcaster is transient local, depth 1; late joiners query its cache
                 self.node.subscribe(cfg.tf_static.topic, cfg.tf_static.type, self._on_tf_static, qos=LATCHED)
             self.camera = self._wait_for_camera(cfg.startup_timeout)
+            with self._lock:  # what came while the subscriptions were being declared may lack its pair
+                for q in self._queue.values():
+                    q.clear()
         except Exception:
             self.node.close()
             raise
@@ -382,7 +390,7 @@ class Ros2Driver(Driver):
 
     def _stamp(self, header: Any, arrival: float, what: str) -> float:
         if self._header_stamps:
-            t = header.stamp.sec + header.stamp.nanosec * 1e-9
+            t = _seconds(header)
             if abs(t - arrival) <= MAX_SKEW:
                 return t - self._epoch
             # every topic from now on, so that colour and depth (and the IMU) stay on one clock
@@ -474,7 +482,7 @@ class Ros2Driver(Driver):
             angular_velocity=w,
         )
 
-    def _color(self, message: Any, arrival: float) -> tuple[float, np.ndarray] | None:
+    def _color(self, message: Any, arrival: float) -> tuple[float, float, np.ndarray] | None:
         rgb = decode_color(message) if self.config.color.type == COMPRESSED_IMAGE else decode_image(message)
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
             self.dropped["color_size"] += 1
@@ -487,35 +495,36 @@ class Ros2Driver(Driver):
                 self.camera.height,
             )
             return None
-        return self._stamp(message.header, arrival, "color"), rgb
+        return _seconds(message.header), self._stamp(message.header, arrival, "color"), rgb
 
-    def _depth(self, message: Any, arrival: float) -> tuple[float, np.ndarray]:
+    def _depth(self, message: Any, arrival: float) -> tuple[float, float, np.ndarray]:
         depth = decode_depth(message)
         if depth.shape != (self.camera.height, self.camera.width):
             depth = cv2.resize(depth, (self.camera.width, self.camera.height), interpolation=cv2.INTER_NEAREST)
-        return self._stamp(message.header, arrival, "depth"), depth
+        return _seconds(message.header), self._stamp(message.header, arrival, "depth"), depth
 
     def _pair(self, *, depth_topic: bool) -> list[CameraFrame]:
-        """Each colour image with the depth image nearest in stamp within the slop."""
+        """Each colour image with the depth image nearest in header stamp (the camera's own
+        clock, whatever the readings are stamped with) within the slop."""
         frames: list[CameraFrame] = []
         now = self.time
         if not depth_topic:
             no_return = np.zeros((self.camera.height, self.camera.width), np.float32)
-            frames = [CameraFrame(stamp=t, rgb=rgb, depth=no_return) for t, rgb in self._colors]
+            frames = [CameraFrame(stamp=t, rgb=rgb, depth=no_return) for _, t, rgb in self._colors]
             self._colors.clear()
             return frames
         slop = self.config.sync_slop
-        waiting: list[tuple[float, np.ndarray]] = []
-        for t, rgb in self._colors:
-            near = [(abs(td - t), i) for i, (td, _) in enumerate(self._depths) if abs(td - t) <= slop]
+        waiting: list[tuple[float, float, np.ndarray]] = []
+        for key, t, rgb in self._colors:
+            near = [(abs(kd - key), i) for i, (kd, _, _) in enumerate(self._depths) if abs(kd - key) <= slop]
             if near:
                 _, i = min(near)
-                frames.append(CameraFrame(stamp=t, rgb=rgb, depth=self._depths[i][1]))
+                frames.append(CameraFrame(stamp=t, rgb=rgb, depth=self._depths[i][2]))
                 del self._depths[: i + 1]  # older depths can pair with no later colour image
-            elif now - t > PENDING_S or any(td > t + slop for td, _ in self._depths):
+            elif now - t > PENDING_S or any(kd > key + slop for kd, _, _ in self._depths):
                 self.dropped["color_unpaired"] += 1  # its depth will not come
             else:
-                waiting.append((t, rgb))
+                waiting.append((key, t, rgb))
         self._colors = waiting
-        self._depths = [(td, d) for td, d in self._depths if now - td <= PENDING_S]
+        self._depths = [d for d in self._depths if now - d[1] <= PENDING_S]
         return frames
