@@ -27,6 +27,7 @@ import numpy as np
 
 __all__ = [
     "Appearance",
+    "AppearanceRanges",
     "Course",
     "CourseParams",
     "FAMILIES",
@@ -149,11 +150,100 @@ class Appearance:
             texture_seed=1,
         )
 
+    @classmethod
+    def randomised(cls, rng: np.random.Generator | int, *, ranges: AppearanceRanges | None = None) -> Appearance:
+        """A random look for a training world, drawn from ``ranges`` (default
+        :class:`AppearanceRanges` ()): never within its gaps of the held-out
+        look (:meth:`two_months_later`) on any parameter. Deterministic per
+        generator state (an int seeds a fresh one)."""
+        return (ranges or AppearanceRanges()).sample(rng)
+
+    @classmethod
+    def for_world(cls, seed: int, *, ranges: AppearanceRanges | None = None) -> Appearance:
+        """The randomised look of world ``seed`` (a function of the seed and ``ranges`` only)."""
+        return cls.randomised(np.random.default_rng(np.random.SeedSequence([int(seed), 0xA99E])), ranges=ranges)
+
     @property
     def sun_direction(self) -> np.ndarray:
         """Unit vector pointing towards the sun (course frame)."""
         az, el = math.radians(self.sun_azimuth_deg), math.radians(self.sun_elevation_deg)
         return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+# The parameters Appearance.randomised draws, in draw order.
+_RANDOMISED = ("grass_amount", "sun_azimuth_deg", "sun_elevation_deg", "brightness")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AppearanceRanges:
+    """Where :meth:`Appearance.randomised` draws training looks from.
+
+    Each parameter is uniform over its range less an open gap of half width
+    ``*_gap`` around the ``held_out`` look's value (azimuth: on the circle),
+    so that no training world looks like the test appearance in any single
+    parameter, while the ranges reach past it on both sides (the model
+    interpolates rather than extrapolates). ``texture_seed`` is drawn from
+    [2, 2**31), never the default's 0 nor two_months_later's 1. The defaults,
+    around two_months_later (grass 0.75, sun 250 deg at 30 deg, brightness 0.78):
+
+    | parameter | range | excluded | allowed |
+    |---|---|---|---|
+    | grass_amount | 0-1 | 0.60-0.90 | 0-0.60, 0.90-1 |
+    | sun_azimuth_deg | 0-360 | 210-290 | 290 round through 0 to 210 |
+    | sun_elevation_deg | 15-70 | 24-36 | 15-24, 36-70 |
+    | brightness | 0.60-1.25 | 0.70-0.86 | 0.60-0.70, 0.86-1.25 |
+    """
+
+    grass_amount: tuple[float, float] = (0.0, 1.0)
+    grass_amount_gap: float = 0.15
+    sun_azimuth_deg: tuple[float, float] = (0.0, 360.0)
+    sun_azimuth_deg_gap: float = 40.0
+    sun_elevation_deg: tuple[float, float] = (15.0, 70.0)
+    sun_elevation_deg_gap: float = 6.0
+    brightness: tuple[float, float] = (0.60, 1.25)
+    brightness_gap: float = 0.08
+    held_out: Appearance = Appearance.two_months_later()
+
+    def __post_init__(self):
+        for name in _RANDOMISED:
+            lo, hi = getattr(self, name)
+            gap = getattr(self, f"{name}_gap")
+            if not hi > lo or gap < 0:
+                raise ValueError(f"AppearanceRanges.{name}: range {lo}-{hi}, gap {gap}")
+            c = getattr(self.held_out, name)
+            if name == "sun_azimuth_deg":
+                covered = min(hi - lo, 2 * gap) >= 360.0
+            else:
+                covered = c - gap <= lo and c + gap >= hi
+            if covered:
+                raise ValueError(f"AppearanceRanges.{name}: the gap around {c} covers the whole range {lo}-{hi}")
+
+    def distance(self, name: str, value: float) -> float:
+        """|value - held_out's| for one parameter (azimuth: the shorter way round)."""
+        d = abs(float(value) - float(getattr(self.held_out, name)))
+        return min(d % 360.0, 360.0 - d % 360.0) if name == "sun_azimuth_deg" else d
+
+    def excludes(self, appearance: Appearance) -> bool:
+        """True when ``appearance`` is outside the held-out look's gap on every parameter."""
+        return appearance.texture_seed != self.held_out.texture_seed and all(
+            self.distance(n, getattr(appearance, n)) >= getattr(self, f"{n}_gap") for n in _RANDOMISED
+        )
+
+    def sample(self, rng: np.random.Generator | int) -> Appearance:
+        if not isinstance(rng, np.random.Generator):
+            rng = np.random.default_rng(rng)
+        values: dict[str, float] = {}
+        for name in _RANDOMISED:
+            lo, hi = getattr(self, name)
+            gap = getattr(self, f"{name}_gap")
+            for _ in range(10_000):  # rejection: uniform over the range less the gap
+                v = float(rng.uniform(lo, hi))
+                if self.distance(name, v) >= gap:
+                    break
+            else:  # pragma: no cover - __post_init__ refuses a gap that leaves nothing
+                raise RuntimeError(f"no {name} outside the gap")
+            values[name] = v % 360.0 if name == "sun_azimuth_deg" else v
+        return Appearance(**values, texture_seed=int(rng.integers(2, 2**31)))
 
 
 # Course families by name: where collection and training happen, and where the

@@ -39,6 +39,7 @@ from .course import (
     TERRAIN_PHYSICS,
     TERRAIN_TYPES,
     Appearance,
+    AppearanceRanges,
     Course,
     CourseParams,
     generate_course,
@@ -48,6 +49,9 @@ from .sensors import CameraRenderer, ImuModel, SensorParams, VioModel
 __all__ = ["GroundTruth", "SimDriver", "SimState", "TerminationParams"]
 
 STEPS_PER_SECOND = 300
+# What TerminationParams.continue_after simulates past: the car is still on
+# the ground and in the world (not flipped, not off the map or the straw).
+CONTINUED = (Termination.COLLISION, Termination.STUCK)
 IMU_EVERY = 3
 VIO_EVERY = 10
 CAMERA_EVERY = 30
@@ -78,6 +82,13 @@ class TerminationParams:
     off_path: bool = False
     off_path_margin: float = 0.25  # m beyond the straw edge (car centre)
     off_path_grace: float = 0.5  # s continuously beyond it
+    # Real terminations for collection: a collision or a stall is reported
+    # this many seconds after it happened, and the car is simulated meanwhile
+    # (pushing against the trunk, wheels spinning in the ditch), so that the
+    # log holds "throttle on, car not moving" instead of a pose held by the
+    # labeller. A flip, leaving the map or the straw during them ends the run
+    # at once. 0 (the default): reported when it happens, as before.
+    continue_after: float = 0.0
 
     @classmethod
     def paper(cls, **overrides) -> TerminationParams:
@@ -126,6 +137,7 @@ class _World:
     physics: worldmod.PhysicsWorld
     render: worldmod.RenderWorld | None
     renderer: CameraRenderer | None = None  # made on the prepare thread, ready to draw
+    appearance: Appearance | None = None
 
 
 class SimDriver(Driver):
@@ -150,7 +162,13 @@ class SimDriver(Driver):
         car_params: carmod.CarParams | None = None,
         sensor_params: SensorParams | None = None,
         termination_params: TerminationParams | None = None,
+        appearance_ranges: AppearanceRanges | None = None,
     ):
+        # appearance_ranges: every world its own look, Appearance.for_world(seed)
+        # (training worlds; never near the held-out look); `appearance` is then the current world's
+        if appearance is not None and appearance_ranges is not None:
+            raise ValueError("give an appearance or appearance_ranges, not both")
+        self.appearance_ranges = appearance_ranges
         self.appearance = appearance or Appearance()
         self.realtime = bool(realtime)
         self.render_enabled = bool(render)
@@ -190,6 +208,7 @@ class SimDriver(Driver):
         self._cmd = Command(speed=0.0, steering=0.0)
         self._steer = 0.0
         self._termination: Termination | None = None
+        self._event: tuple[Termination, float] | None = None
         self._wall_anchor: tuple[float, float] | None = None
         self.place(0.0, 0.0, 0.0, _restart_vio=False)
         pos, R = self._pose()
@@ -224,7 +243,9 @@ class SimDriver(Driver):
         parameters (no driver state: it may run on the prepare thread)."""
         course = generate_course(seed, self.course_params)
         physics = worldmod.build_physics(course, self.car_params)
-        render = worldmod.build_render(course, self.appearance, self.car_params) if self.render_enabled else None
+        ranges = self.appearance_ranges
+        appearance = self.appearance if ranges is None else Appearance.for_world(seed, ranges=ranges)
+        render = worldmod.build_render(course, appearance, self.car_params) if self.render_enabled else None
         renderer = None
         if render is not None and threading.current_thread() is not threading.main_thread():
             # the GL context and its upload of the meshes and the texture (a
@@ -233,13 +254,15 @@ class SimDriver(Driver):
             if not renderer.detach():
                 renderer.close()
                 renderer = None
-        return _World(seed, course, physics, render, renderer)
+        return _World(seed, course, physics, render, renderer, appearance)
 
     def _build(self, seed: int) -> None:
         pending, self._pending = self._pending, None
         built = pending[1].result() if pending is not None and pending[0] == seed else self._make_world(seed)
         self._close_renderer()
         self.world_seed = seed
+        if built.appearance is not None:
+            self.appearance = built.appearance
         self.course = built.course
         self.world = built.physics
         self.model = self.world.model
@@ -306,6 +329,7 @@ class SimDriver(Driver):
         self._codes_win = np.zeros(4, np.int64)
         self._stuck_hist: list[tuple[float, float, float]] = []
         self._termination = None
+        self._event = None
         self._off_since: float | None = None
         self._odometer = 0.0
         self._last_xy = self._pose()[0][:2].copy()
@@ -508,32 +532,47 @@ class SimDriver(Driver):
         if self._termination is not None:
             return
         tp = self.term_params
+        if self._event is not None:  # a collision or stall being simulated on (continue_after)
+            kind, since = self._event
+            fatal = self._detect(stamp, pos, R, continuing=True)
+            if fatal is not None:
+                self._termination = fatal
+            elif stamp - since >= tp.continue_after - 1e-9:
+                self._termination = kind
+            return
+        kind = self._detect(stamp, pos, R, continuing=False)
+        if kind is None:
+            return
+        self._event = (kind, stamp)
+        if tp.continue_after <= 0 or kind not in CONTINUED:
+            self._termination = kind
+
+    def _detect(self, stamp: float, pos: np.ndarray, R: np.ndarray, *, continuing: bool) -> Termination | None:
+        """The termination condition met now, if any; ``continuing``: only those
+        that end a run at once (a collision or stall was already seen)."""
+        tp = self.term_params
         d = self.data
         nc = d.ncon
         t0, t1 = self.world.tree_geoms
         o0, o1 = self.world.obstacle_geoms
-        if nc and (t1 > t0 or o1 > o0):
+        if not continuing and nc and (t1 > t0 or o1 > o0):
             g = d.contact.geom[:nc]
             if np.any(((g >= t0) & (g < t1)) | ((g >= o0) & (g < o1))):
-                self._termination = Termination.COLLISION
-                return
+                return Termination.COLLISION
         if R[2, 2] < math.cos(tp.flip_tilt):
-            self._termination = Termination.FLIPPED
-            return
+            return Termination.FLIPPED
         if not self.course.inside(pos[0], pos[1], tp.map_margin) or pos[2] < self._zmin - 1.0:
-            self._termination = Termination.OFF_MAP
-            return
+            return Termination.OFF_MAP
         if tp.off_path:
             mid = pos + R[:, 0] * (0.5 * self.car_params.wheelbase)
             if float(self.course.beyond_straw(mid[0], mid[1])) > tp.off_path_margin:
                 if self._off_since is None:
                     self._off_since = stamp
                 if stamp - self._off_since >= tp.off_path_grace - 1e-9:
-                    self._termination = Termination.OFF_PATH
-                    return
+                    return Termination.OFF_PATH
             else:
                 self._off_since = None
-        if self._n % CAMERA_EVERY == 0:  # 10 Hz stuck bookkeeping
+        if not continuing and self._n % CAMERA_EVERY == 0:  # 10 Hz stuck bookkeeping
             h = self._stuck_hist
             h.append((pos[0], pos[1], abs(self._cmd.speed)))
             k = int(round(tp.stuck_window * 10))
@@ -542,11 +581,19 @@ class SimDriver(Driver):
             if len(h) == k + 1:
                 moved = math.hypot(h[-1][0] - h[0][0], h[-1][1] - h[0][1])
                 if moved < tp.stuck_max_motion and min(c for _, _, c in h) >= tp.stuck_min_command:
-                    self._termination = Termination.STUCK
+                    return Termination.STUCK
+        return None
 
     def termination(self) -> Termination | None:
-        """The first termination since reset/place (latched)."""
+        """The first termination since reset/place (latched); with
+        ``TerminationParams.continue_after``, a collision or stall only once
+        that many seconds have been simulated past it."""
         return self._termination
+
+    def termination_seen(self) -> tuple[Termination, float] | None:
+        """The first termination condition since reset/place and the stamp it
+        was met at, whether or not :meth:`termination` reports it yet."""
+        return self._event
 
     # ------------------------------------------------------------ ground truth
     def ground_truth(self) -> GroundTruth:
@@ -596,6 +643,7 @@ class SimDriver(Driver):
             "codes_win": self._codes_win.copy(),
             "stuck": list(self._stuck_hist),
             "term": self._termination,
+            "event": self._event,
             "off_since": self._off_since,
             "odo": self._odometer,
             "last_xy": self._last_xy.copy(),
@@ -623,6 +671,7 @@ class SimDriver(Driver):
         self._codes_win = py["codes_win"]
         self._stuck_hist = py["stuck"]
         self._termination = py["term"]
+        self._event = py.get("event")
         self._off_since = py.get("off_since")
         self._odometer = py["odo"]
         self._last_xy = py["last_xy"]

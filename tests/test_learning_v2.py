@@ -1,0 +1,170 @@
+"""The means of Learning v2 (docs/LEARNING.md): real terminations, appearance
+randomisation, photometric augmentation, patch normalisation, finer feature maps.
+Each is off by default; these tests check what each does when on."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cropnav.robot_agent.driver import Command, Termination
+from cropnav.robot_agent.sim import CourseParams, SimDriver, TerminationParams
+from cropnav.robot_agent.sim.course import Appearance, AppearanceRanges
+from cropnav.robot_agent.sim.scenarios import place_on_course
+
+SMALL = CourseParams(length=25.0)
+
+
+# --- 1. real terminations ------------------------------------------------------------
+
+
+def _at_a_tree(drv):
+    """Place the car 3 m before a tree near the path, facing it (tests/test_sim_driver.py's scenario)."""
+    c = drv.course
+    tree = min(
+        (t for t in c.trees if 5.0 < float(c.frenet(t.x, t.y)[0]) < 22.0),
+        key=lambda t: abs(float(c.frenet(t.x, t.y)[1])),
+    )
+    s, _ = c.frenet(tree.x, tree.y)
+    p0 = c.point_along(float(s) - 3.0)
+    yaw = math.atan2(tree.y - p0[1], tree.x - p0[0])
+    drv.place(p0[0] - 0.25 * math.cos(yaw), p0[1] - 0.25 * math.sin(yaw), yaw)
+    return tree
+
+
+def _drive(drv, command, seconds):
+    """Send ``command`` every 0.1 s until the driver reports a termination; the readings and time."""
+    readings, t = [], 0.0
+    while t < seconds and drv.termination() is None:
+        drv.send(command)
+        readings.extend(drv.advance(0.1))
+        t += 0.1
+    return readings, t
+
+
+@pytest.fixture(scope="module")
+def drivers():
+    now = SimDriver(world_seed=1, render=False, course_params=SMALL)
+    later = SimDriver(
+        world_seed=1, render=False, course_params=SMALL, termination_params=TerminationParams(continue_after=2.0)
+    )
+    yield now, later
+    now.close()
+    later.close()
+
+
+def test_a_collision_is_simulated_past_and_reported_later(drivers):
+    now, later = drivers
+    out = {}
+    for drv in drivers:
+        drv.reset()
+        _at_a_tree(drv)
+        readings, _ = _drive(drv, Command(speed=2.0, steering=0.0), 8.0)
+        out[drv] = (readings, drv.termination(), drv.termination_seen(), drv.ground_truth_trace(), drv.time)
+    r0, term0, seen0, tr0, t0 = out[now]
+    r1, term1, seen1, tr1, t1 = out[later]
+    # the default: reported on the tick it happened
+    assert term0 == Termination.COLLISION and seen0 is not None and seen0[0] == term0
+    assert seen0[1] <= t0 + 1e-9 and t0 - seen0[1] < 0.1 + 1e-9
+    # the same collision at the same stamp: nothing before it depends on the option
+    assert seen1 == seen0
+    n = len(tr0["t"])
+    for key in ("x", "y", "z", "acc_z"):
+        np.testing.assert_array_equal(tr1[key][:n], tr0[key][:n])
+    # continue_after = 2: reported 2 s later, the car simulated meanwhile
+    assert term1 == Termination.COLLISION
+    assert t1 - seen1[1] >= 2.0 - 1e-9 and t1 - seen1[1] < 2.1 + 1e-9
+    after = tr1["t"] > seen1[1]
+    assert after.sum() >= 199  # 100 Hz ground truth through the extra seconds
+    # throttle on, car not (much) moving: pushing against the trunk, not a held pose
+    xy = np.stack([tr1["x"][after], tr1["y"][after]], axis=1)
+    assert np.linalg.norm(xy[-1] - xy[0]) < 1.0
+    assert np.ptp(tr1["acc_z"][after]) > 1e-3  # real physics shakes; a held pose reads one constant
+    assert sum(r.stamp > seen1[1] for r in r1) >= 200  # the sensors keep reading after the collision
+
+
+def test_a_stall_is_simulated_past_and_reported_later(drivers):
+    _, drv = drivers
+    drv.reset()
+    place_on_course(drv, 10.0, 0.6, heading_offset=math.radians(60))
+    _drive(drv, Command(speed=1.5, steering=0.0), 14.0)
+    seen = drv.termination_seen()
+    assert drv.termination() == Termination.STUCK and seen[0] == Termination.STUCK
+    assert drv.time - seen[1] >= 2.0 - 1e-9
+    tr = drv.ground_truth_trace()
+    after = tr["t"] > seen[1]
+    assert np.all(np.abs(tr["speed"][after]) < 0.3)  # commanded 1.5 m/s, hardly moving
+    # the latch and the pending event clear on reset
+    drv.reset()
+    assert drv.termination() is None and drv.termination_seen() is None
+
+
+def test_a_snapshot_keeps_a_pending_termination(drivers):
+    _, drv = drivers
+    drv.reset()
+    _at_a_tree(drv)
+    while drv.termination_seen() is None:
+        drv.send(Command(speed=2.0, steering=0.0))
+        drv.advance(0.1)
+    assert drv.termination() is None  # seen, not reported yet
+    st = drv.get_state()
+    _drive(drv, Command(speed=2.0, steering=0.0), 5.0)
+    end = (drv.termination(), drv.time)
+    drv.set_state(st)
+    assert drv.termination() is None and drv.termination_seen() is not None
+    _drive(drv, Command(speed=2.0, steering=0.0), 5.0)
+    assert (drv.termination(), drv.time) == end
+
+
+# --- 2. appearance randomisation -----------------------------------------------------
+
+
+def test_randomised_appearances_never_come_near_two_months_later():
+    ranges = AppearanceRanges()
+    held = Appearance.two_months_later()
+    assert ranges.held_out == held and not ranges.excludes(held)
+    looks = [Appearance.for_world(seed) for seed in range(3000)]
+    looks += [Appearance.randomised(np.random.default_rng(seed)) for seed in range(1000)]
+    for ap in looks:
+        assert ranges.excludes(ap)
+        assert abs(ap.grass_amount - held.grass_amount) >= 0.15
+        az = abs(ap.sun_azimuth_deg - held.sun_azimuth_deg) % 360.0
+        assert min(az, 360.0 - az) >= 40.0
+        assert abs(ap.sun_elevation_deg - held.sun_elevation_deg) >= 6.0
+        assert abs(ap.brightness - held.brightness) >= 0.08
+        assert ap.texture_seed not in (0, held.texture_seed)
+        assert 0.0 <= ap.grass_amount <= 1.0 and 0.0 <= ap.sun_azimuth_deg < 360.0
+        assert 15.0 <= ap.sun_elevation_deg <= 70.0 and 0.6 <= ap.brightness <= 1.25
+    # the ranges reach past the held-out look on both sides (interpolation, not extrapolation)
+    for name in ("grass_amount", "sun_elevation_deg", "brightness"):
+        v = np.array([getattr(ap, name) for ap in looks])
+        c = getattr(held, name)
+        assert (v < c).mean() > 0.05 and (v > c).mean() > 0.05, name
+    assert len({ap.texture_seed for ap in looks}) > 3900
+
+
+def test_randomised_appearance_is_deterministic_per_seed():
+    assert Appearance.for_world(7) == Appearance.for_world(7)
+    assert Appearance.for_world(7) != Appearance.for_world(8)
+    assert Appearance.randomised(3) == Appearance.randomised(np.random.default_rng(3))
+    narrow = AppearanceRanges(brightness=(0.9, 1.1), brightness_gap=0.0)
+    assert 0.9 <= Appearance.for_world(7, ranges=narrow).brightness <= 1.1
+    with pytest.raises(ValueError):
+        AppearanceRanges(brightness=(0.75, 0.8))  # all inside the gap around 0.78
+    with pytest.raises(ValueError):
+        AppearanceRanges(sun_azimuth_deg_gap=180.0)
+
+
+def test_the_driver_gives_each_world_its_randomised_look():
+    ranges = AppearanceRanges()
+    drv = SimDriver(world_seed=5, render=False, course_params=SMALL, appearance_ranges=ranges)
+    try:
+        assert drv.appearance == Appearance.for_world(5, ranges=ranges)
+        drv.reset(seed=6)
+        assert drv.appearance == Appearance.for_world(6, ranges=ranges)
+    finally:
+        drv.close()
+    with pytest.raises(ValueError):
+        SimDriver(world_seed=5, render=False, appearance=Appearance(), appearance_ranges=ranges)
