@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -113,6 +114,36 @@ def test_handler_exception_becomes_an_error_reply(pair):
     time.sleep(0.2)
     r = client.request(SERVICES.SET_MODE, set_mode_request("idle"))
     assert not r.ok and "internal error" in r.message
+
+
+def test_codecs_are_generated_when_declared_not_on_zenohs_thread(pair, monkeypatch):
+    """rosbags generates a type's CDR code at first use; on the first message that
+    would run on Zenoh's receive thread and hold up every topic of the link."""
+    from cropnav.robot_agent.wire._types import typestore
+
+    server, client = pair
+    store = typestore()
+    store.cache.clear()  # every type cold, nested ones too
+    made: list[tuple[str, str]] = []
+    real = store.get_msgdef
+
+    def spy(name):
+        if name not in store.cache:
+            made.append((name, threading.current_thread().name))
+        return real(name)
+
+    monkeypatch.setattr(store, "get_msgdef", spy)
+    got = []
+    client.subscribe(TOPICS.IMU, got.append)
+    server.serve(SERVICES.SET_MODE, lambda req: Reply(True, req.mode))
+    declared = list(made)
+    assert {"sensor_msgs/msg/Imu", "cropnav_msgs/msg/SetMode"} <= {name for name, _ in declared}
+    time.sleep(0.2)
+    server.publisher(TOPICS.IMU).put(imu_message(imu()))
+    assert wait_for(lambda: len(got) == 1)
+    assert client.request(SERVICES.SET_MODE, set_mode_request("idle")) == Reply(True, "idle")
+    main = threading.main_thread().name
+    assert [m for m in made if m[1] != main] == []  # nothing generated on a Zenoh thread
 
 
 def test_across_two_processes():

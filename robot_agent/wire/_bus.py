@@ -25,13 +25,34 @@ from ..reply import Reply  # below the mode rules that decide replies and this b
 from ._auth import Signed, bus_secret, identity_key_from_secret, sign
 from ._config import open_session
 from ._topics import DEFAULT_ROBOT, Service, Topic
-from ._types import deserialize, msg_type, serialize
+from ._types import deserialize, msg_type, serialize, typestore
 
-__all__ = ["Bus", "Publisher", "Subscription", "Reply", "Server", "FROM_ENV", "control_request", "identify_request"]
+__all__ = [
+    "Bus",
+    "Publisher",
+    "Subscription",
+    "Reply",
+    "Server",
+    "FROM_ENV",
+    "control_request",
+    "identify_request",
+    "warm",
+]
 
 log = logging.getLogger(__name__)
 
 REPLY_TYPE = "cropnav_msgs/msg/Reply"
+
+
+def warm(*typenames: str) -> None:
+    """Generate the CDR codecs of ``typenames`` now. rosbags builds its typestore
+    (~1 s) and each type's code (5-30 ms, 10x that under load) at first use: on
+    the first message that would happen on Zenoh's receive thread, which then
+    holds up every topic of the link (measured: the first frame 345 ms, the IMU
+    behind it 250 ms). Declaring a publisher, subscription or server calls this."""
+    store = typestore()
+    for name in typenames:
+        store.get_msgdef(name)
 
 
 class _FromEnv:
@@ -211,6 +232,7 @@ class Bus:
         # the key of the agent's identity proof, when the bus has a secret (else the agent's own key)
         self.identity_key: bytes | None = None if secret is None else identity_key_from_secret(secret)
         self._session = open_session(listen=listen, connect=connect, secret=secret)
+        warm(REPLY_TYPE)  # the typestore too, here rather than on the first message (see warm)
         self.zid = str(self._session.info.zid())
         self._closeables: list[Any] = []
         self._counter = itertools.count(1)  # signatures' counters: strictly increasing (next() is atomic)
@@ -232,6 +254,7 @@ class Bus:
         self.close()
 
     def publisher(self, topic: Topic) -> Publisher:
+        warm(topic.typename)
         pub = Publisher(self._session.declare_publisher(topic.key(self.robot)), topic, self._sign)
         self._closeables.append(pub._publisher)
         return pub
@@ -242,6 +265,7 @@ class Bus:
         """Decode every message of ``topic``; ``callback`` (if any) runs on Zenoh's
         thread, so keep it short. The subscription also keeps the latest message.
         ``signed``: the callback gets ``(message, Signed)``."""
+        warm(topic.typename)
         sub = Subscription(topic, callback, signed=signed)
         sub._subscriber = self._session.declare_subscriber(
             topic.key(self.robot), zenoh.handlers.Callback(sub._on_sample, indirect=False)
@@ -269,6 +293,7 @@ class Bus:
         """Answer requests of ``service`` with ``handler(request) -> Reply``
         (``signed``: ``handler(request, Signed)``). A malformed request, or a
         handler that raises, gets an error reply."""
+        warm(service.typename, REPLY_TYPE)  # the request it decodes and the reply it encodes
         server = Server(service, handler, signed=signed)
         server._queryable = self._session.declare_queryable(
             service.key(self.robot), zenoh.handlers.Callback(server._on_query, indirect=False)
@@ -280,6 +305,7 @@ class Bus:
         """Send a request and wait for its reply; no answer in time is an error reply.
         ``capability``: signed as the controller that holds it."""
         key = service.key(self.robot)
+        warm(service.typename, REPLY_TYPE)  # a no-op after the first
         payload = _encode(message, service.typename)
         attachment = None if capability is None else self._sign(capability, key, payload)
         replies = self._session.get(key, payload=payload, timeout=timeout, attachment=attachment)

@@ -2,8 +2,16 @@
 processes over loopback, and the recorder's sustained write rate.
 
 A child process publishes 10 Hz RGB-D (jpeg colour, 16UC1 depth, camera info)
-and 100 Hz IMU, each stamped with the wall clock at sending; this process
-subscribes and measures receive time minus stamp.
+and 100 Hz IMU, each message stamped with the wall clock as it is handed to
+the bus (after its jpeg and depth encoding, which the child times apart); this
+process subscribes and measures receive time minus stamp: serialisation,
+Zenoh, the wire and decoding.
+
+Where stalls come from (measured, see docs/AGENT.md "The bus's latency"): the
+first message of a type used to generate its CDR code on Zenoh's receive
+thread (now done when the topic is declared, ``_bus.warm``); the rest are the
+CPU scheduler, Zenoh's threads runnable but waiting for a core while other
+jobs hold it, which ``nice -n -5`` (or a quiet machine) removes.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..driver import CameraFrame, ImuSample
-from . import TOPICS, Bus, EpisodeMetadata, Recorder, reading_messages, stamp_seconds
+from . import TOPICS, Bus, EpisodeMetadata, Recorder, reading_messages, stamp, stamp_seconds
 from ._config import DEFAULT_ENDPOINT
 
 _CAMERA_TOPICS = (TOPICS.COLOR, TOPICS.DEPTH)
@@ -53,6 +61,7 @@ def publish(endpoint: str, seconds: float) -> None:
     camera = _camera()
     frame = _sample_frame(0.0, rng)
     sent = {t.name: 0 for t in (*_CAMERA_TOPICS, TOPICS.IMU)}
+    encode: list[float] = []  # s to build a frame's messages (jpeg, depth), before they reach the bus
     with Bus(connect=[endpoint]) as bus:
         pubs = {t: bus.publisher(t) for t in (*_CAMERA_TOPICS, TOPICS.CAMERA_INFO, TOPICS.IMU)}
         time.sleep(1.0)  # let the link and declarations settle before timing
@@ -63,18 +72,21 @@ def publish(endpoint: str, seconds: float) -> None:
             delay = target - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            now = time.time()
             if tick % 10 == 0:
-                stamped = CameraFrame(stamp=now, rgb=frame.rgb, depth=frame.depth)
-                for topic, msg in reading_messages([stamped], camera):
+                t0 = time.perf_counter()
+                messages = reading_messages([CameraFrame(stamp=time.time(), rgb=frame.rgb, depth=frame.depth)], camera)
+                encode.append(time.perf_counter() - t0)
+                for topic, msg in messages:
                     if topic in pubs:
+                        if topic in _CAMERA_TOPICS:  # the bus's latency: from the hand-over
+                            msg.header.stamp = stamp(time.time())
                         pubs[topic].put(msg)
                         sent[topic.name] = sent.get(topic.name, 0) + 1
             for topic, msg in reading_messages([_imu(time.time())], camera):
                 pubs[topic].put(msg)
                 sent[topic.name] += 1
         time.sleep(0.5)
-    print(json.dumps(sent), flush=True)
+    print(json.dumps({"sent": sent, "encode": encode}), flush=True)
 
 
 def recorder_rate(seconds_of_data: float = 20.0) -> tuple[float, float]:
@@ -108,7 +120,18 @@ def recorder_rate(seconds_of_data: float = 20.0) -> tuple[float, float]:
 
 
 MIN_FRAMES = 20  # camera frames per topic (2 s) before the latency target is judged
-TARGETS = "targets (p50 < 2 ms, nothing lost, recorder >= 10x live)"
+CAMERA_P50_MS, CAMERA_P99_MS, IMU_P99_MS = 1.0, 10.0, 5.0  # issue 15: on a quiet machine, over 60 s
+TARGETS = (
+    f"targets (camera p50 <= {CAMERA_P50_MS:g} ms and p99 <= {CAMERA_P99_MS:g} ms, IMU p99 <= {IMU_P99_MS:g} ms, "
+    "nothing lost, recorder >= 10x live)"
+)
+
+
+def meets_targets(name: str, p50: float, p99: float) -> bool:
+    """Whether one topic's latencies (ms) meet the targets."""
+    if name == TOPICS.IMU.name:
+        return bool(p99 <= IMU_P99_MS)
+    return bool(p50 <= CAMERA_P50_MS and p99 <= CAMERA_P99_MS)
 
 
 def verdict(ok: bool, *, seconds: float, frames: int, imu: int) -> tuple[str, int]:
@@ -174,17 +197,28 @@ def main(argv: list[str] | None = None) -> int:
         out = child.stdout.readline()
         child.wait(timeout=30)
         time.sleep(0.3)
-    sent = json.loads(out)
+    report = json.loads(out)
+    sent = report["sent"]
     print(f"bus: {args.seconds:g} s of 10 Hz 336x188 RGB-D + 100 Hz IMU between two processes over loopback")
-    print(f"{'topic':28s} {'sent':>6s} {'recv':>6s} {'lost':>5s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}")
+    print("latency: from the hand-over to the bus (stamp) to the decoded message in this process")
+    header = f"{'topic':28s} {'sent':>6s} {'recv':>6s} {'lost':>5s} {'first ms':>9s}"
+    print(header + f" {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}")
     ok = True
     for name, lat in latencies.items():
         arr = np.array(lat) * 1e3
         lost = max(0, sent[name] - len(arr))
         ok &= lost == 0
-        p50, p99, mx = (np.percentile(arr, 50), np.percentile(arr, 99), arr.max()) if len(arr) else (np.nan,) * 3
-        ok &= bool(p50 < 2.0)
-        print(f"{name:28s} {sent[name]:6d} {len(arr):6d} {lost:5d} {p50:8.3f} {p99:8.3f} {mx:8.3f}")
+        first, p50, p99, mx = (
+            (arr[0], np.percentile(arr, 50), np.percentile(arr, 99), arr.max()) if len(arr) else (np.nan,) * 4
+        )
+        ok &= meets_targets(name, p50, p99)
+        print(f"{name:28s} {sent[name]:6d} {len(arr):6d} {lost:5d} {first:9.3f} {p50:8.3f} {p99:8.3f} {mx:8.3f}")
+    enc = np.array(report["encode"]) * 1e3
+    if len(enc):
+        print(
+            f"encoding a frame's messages before the hand-over (jpeg, depth; not in the latency): "
+            f"p50 {np.percentile(enc, 50):.3f} ms, p99 {np.percentile(enc, 99):.3f} ms"
+        )
     rate, live = recorder_rate()
     print(f"recorder: {rate:.1f} MB/s sustained vs {live:.2f} MB/s live = {rate / live:.1f}x (target >= 10x)")
     ok &= rate / live >= 10
