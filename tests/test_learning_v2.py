@@ -8,11 +8,17 @@ import math
 
 import numpy as np
 import pytest
+import torch
+from planner_synthetic import make_camera
 
+from cropnav.planner.models import build_model, load_model, save_model
+from cropnav.planner.models.common import make_backbone
 from cropnav.robot_agent.driver import Command, Termination
 from cropnav.robot_agent.sim import CourseParams, SimDriver, TerminationParams
 from cropnav.robot_agent.sim.course import Appearance, AppearanceRanges
 from cropnav.robot_agent.sim.scenarios import place_on_course
+
+torch.set_num_threads(1)  # as the other model tests: two threads on two loaded cores spin for seconds
 
 SMALL = CourseParams(length=25.0)
 
@@ -168,3 +174,115 @@ def test_the_driver_gives_each_world_its_randomised_look():
         drv.close()
     with pytest.raises(ValueError):
         SimDriver(world_seed=5, render=False, appearance=Appearance(), appearance_ranges=ranges)
+
+
+# --- 4. image-domain cropping's own normalisation -------------------------------------
+
+TINY = {"image_width": 64, "image_height": 36, "hidden": 32, "image_embed": 32, "state_embed": 16, "action_embed": 8}
+
+
+def _tiny(name, **kw):
+    extra = {"crop_image": {"patch_size": 16, "crop_embed": 16}, "crop_lstm": {"crop_channels": 8, "crop_embed": 16}}
+    torch.manual_seed(0)
+    return build_model(name, camera=make_camera(), **{**TINY, **extra.get(name, {}), **kw})
+
+
+def _inputs(b=4, h=10, w=64, hh=36):
+    g = torch.Generator().manual_seed(1)
+    return (
+        torch.randn(b, 4, hh, w, generator=g),
+        torch.randn(b, 8, generator=g) * 0.3,
+        torch.randn(b, h, 2, generator=g) * 0.5 + torch.tensor([1.0, 0.0]),
+    )
+
+
+def _bn_stats(backbone):
+    return [
+        torch.cat([m.running_mean, m.running_var]).clone()
+        for m in backbone.modules()
+        if isinstance(m, torch.nn.BatchNorm2d)
+    ]
+
+
+def test_patch_norm_keeps_the_patches_out_of_the_image_statistics():
+    image, state, actions = _inputs()
+    stats = {}
+    for flag in (False, True):
+        m = _tiny("crop_image", patch_norm=flag).train()
+        m(image, state, actions)
+        stats[flag] = _bn_stats(m.encoder.backbone)
+    # what the images alone make of the encoder's statistics (the BADGR models' encoder)
+    ref = _tiny("crop_image").train()
+    ref.encoder(image, ref.norm_state(state))
+    alone = _bn_stats(ref.encoder.backbone)
+    for a, b in zip(stats[True], alone):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # the artefact it removes: without it the H patch passes move the image's statistics
+    assert max(float((a - b).abs().max()) for a, b in zip(stats[False], alone)) > 1e-2
+
+
+def test_patch_norm_shares_the_filters_and_survives_save_load_and_training(tmp_path):
+    plain, m = _tiny("crop_image"), _tiny("crop_image", patch_norm=True)
+    assert plain.patch_backbone is None
+    assert not any(k.startswith("patch_backbone.") for k in plain.state_dict())
+    bn = sum(
+        p.numel()
+        for mod in m.patch_backbone.modules()
+        if isinstance(mod, torch.nn.BatchNorm2d)
+        for p in mod.parameters()
+    )
+    assert sum(p.numel() for p in m.parameters()) == sum(p.numel() for p in plain.parameters()) + bn
+    conv_a, conv_b = m.encoder.backbone[0][0], m.patch_backbone[0][0]
+    assert conv_a.weight is conv_b.weight and m.encoder.backbone[0][1] is not m.patch_backbone[0][1]
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    image, state, actions = _inputs()
+    p = m(image, state, actions)
+    (p.dp.square().mean() + p.bump.square().mean()).backward()
+    opt.step()
+    assert conv_a.weight is conv_b.weight  # still one tensor after a step
+    save_model(tmp_path / "m.pt", m)
+    back = load_model(tmp_path / "m.pt")
+    assert back.config.patch_norm and back.encoder.backbone[0][0].weight is back.patch_backbone[0][0].weight
+    m.eval()
+    with torch.no_grad():
+        a, b = m(image, state, actions), back(image, state, actions)
+    torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=0)
+    torch.testing.assert_close(a.bump, b.bump, rtol=0, atol=0)
+
+
+# --- 5. a finer feature map ------------------------------------------------------------
+
+
+def test_output_stride_8_doubles_the_feature_map_and_keeps_the_weights():
+    # the generic builder at 16 / 32 is torchvision's dilated / plain backbone, module for module
+    assert repr(make_backbone(output_stride=16)) == repr(make_backbone(dilated=True))
+    assert repr(make_backbone(output_stride=32)) == repr(make_backbone(dilated=False))
+    x = torch.zeros(1, 4, 64, 112)
+    shapes = {s: tuple(make_backbone(output_stride=s)(x).shape[2:]) for s in (8, 16, 32)}
+    assert shapes == {8: (8, 14), 16: (4, 7), 32: (2, 4)}
+    fine, coarse = make_backbone(output_stride=8), make_backbone(dilated=True)
+    assert [p.shape for p in fine.parameters()] == [p.shape for p in coarse.parameters()]
+    with pytest.raises(ValueError):
+        make_backbone(output_stride=4)
+
+
+@pytest.mark.parametrize("overrides", [{"output_stride": 8}, {"image_width": 96, "image_height": 54}])
+def test_finer_crop_lstm_plans_like_its_reference(overrides, tmp_path):
+    m = _tiny("crop_lstm", **overrides).eval()
+    for head in (m.head_dp, m.head_dr, m.head_bump):
+        torch.nn.init.normal_(head[-1].weight, std=0.5)
+    w, h = m.config.image_width, m.config.image_height
+    image, state, _ = _inputs(b=1, w=w, hh=h)
+    actions = _inputs(b=64)[2]
+    with torch.no_grad():
+        enc = m.encode(image, state)
+        stride = 8 if overrides.get("output_stride") == 8 else 16
+        assert enc["fmap"].shape[2:] == (math.ceil(h / stride), math.ceil(w / stride))
+        ref, fast = m.rollout(enc, actions), m.plan_rollout(enc, actions)
+    torch.testing.assert_close(fast.positions, ref.positions, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(fast.bump, ref.bump, atol=1e-4, rtol=1e-4)
+    save_model(tmp_path / "m.pt", m)
+    back = load_model(tmp_path / "m.pt")
+    assert back.config.output_stride == m.config.output_stride
+    with torch.no_grad():
+        torch.testing.assert_close(back.rollout(back.encode(image, state), actions).positions, ref.positions)

@@ -13,6 +13,7 @@ Training calls ``forward`` with B = N.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Any
 
@@ -20,11 +21,19 @@ import numpy as np
 import torch
 from torch import nn
 from torchvision.models import mobilenet_v3_small
+from torchvision.models.mobilenetv3 import MobileNetV3, _mobilenet_v3_conf
 
 from ..data import Normalization, resize_rgbd, rgbd_to_tensor
 from ..geometry import CameraModel, clamp_pixels_torch, matrix_to_rpy_torch, project_base_torch, scale_camera
 
-__all__ = ["ModelConfig", "Prediction", "DynamicsModel", "make_backbone", "BACKBONE_CHANNELS"]
+__all__ = [
+    "ModelConfig",
+    "Prediction",
+    "DynamicsModel",
+    "make_backbone",
+    "shared_weights_own_norms",
+    "BACKBONE_CHANNELS",
+]
 
 BACKBONE_CHANNELS = 576  # mobilenet_v3_small's last feature layer
 
@@ -46,6 +55,10 @@ class ModelConfig:
     # our small inputs a stride-32 map would be only 2 x 4 cells, too coarse
     # to crop from.
     dilated: bool = True
+    # A finer feature map (Learning v2, docs/LEARNING.md): 8 dilates the last
+    # two stages instead (stride 8: 8 x 14 cells at 112 x 64, the same
+    # weights, ~4x the late layers' work). None: ``dilated`` decides (16 or 32).
+    output_stride: int | None = None
     image_embed: int = 128
     state_embed: int = 64
     action_embed: int = 32
@@ -84,12 +97,35 @@ class Prediction:
         return matrix_to_rpy_torch(self.rotations)
 
 
-def make_backbone(*, in_channels: int = 4, dilated: bool = True, bn_momentum: float = 0.1) -> nn.Sequential:
+def _strided_features(output_stride: int) -> nn.Sequential:
+    """MobileNetV3-small features whose stride-2 blocks past ``output_stride``
+    dilate instead (torchvision's ``dilated=True`` is this for 16)."""
+    if output_stride not in (8, 16, 32):
+        raise ValueError(f"output_stride must be 8, 16 or 32, got {output_stride}")
+    setting, last_channel = _mobilenet_v3_conf("mobilenet_v3_small")
+    stride, dilation = 2, 1  # the stem halves the input
+    for cnf in setting:
+        if cnf.stride == 2:
+            if stride * 2 > output_stride:
+                dilation *= 2  # InvertedResidual: a dilated block does not stride
+            else:
+                stride *= 2
+        cnf.dilation = dilation
+    return MobileNetV3(setting, last_channel).features
+
+
+def make_backbone(
+    *, in_channels: int = 4, dilated: bool = True, bn_momentum: float = 0.1, output_stride: int | None = None
+) -> nn.Sequential:
     """MobileNetV3-small features (no classifier), first conv widened to RGB-D.
 
+    ``output_stride`` (8, 16, 32) overrides ``dilated`` (True: 16, False: 32).
     Never downloads weights (weights=None): the project trains from scratch.
     """
-    features = mobilenet_v3_small(weights=None, dilated=dilated).features
+    if output_stride is None:
+        features = mobilenet_v3_small(weights=None, dilated=dilated).features
+    else:
+        features = _strided_features(output_stride)
     old = features[0][0]
     features[0][0] = nn.Conv2d(
         in_channels, old.out_channels, kernel_size=old.kernel_size, stride=old.stride, padding=old.padding, bias=False
@@ -99,6 +135,20 @@ def make_backbone(*, in_channels: int = 4, dilated: bool = True, bn_momentum: fl
         if isinstance(m, nn.BatchNorm2d):
             m.momentum = bn_momentum
     return features
+
+
+def shared_weights_own_norms(module: nn.Module) -> nn.Module:
+    """A twin of ``module`` that uses the same parameters except its BatchNorm
+    layers', which are its own (weights and running statistics): two inputs
+    of different statistics through one set of filters, each normalised by
+    its own."""
+    twin = copy.deepcopy(module)
+    for mine, theirs in zip(twin.modules(), module.modules()):
+        if isinstance(mine, nn.modules.batchnorm._BatchNorm):
+            continue
+        for name, _ in list(mine.named_parameters(recurse=False)):
+            setattr(mine, name, getattr(theirs, name))
+    return twin
 
 
 def mlp(sizes: list[int], *, zero_last: bool = False) -> nn.Sequential:
@@ -235,7 +285,9 @@ class GlobalEncoder(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        self.backbone = make_backbone(dilated=config.dilated, bn_momentum=config.bn_momentum)
+        self.backbone = make_backbone(
+            dilated=config.dilated, bn_momentum=config.bn_momentum, output_stride=config.output_stride
+        )
         self.image_fc = nn.Sequential(nn.Linear(BACKBONE_CHANNELS, config.image_embed), nn.ReLU())
         self.state_fc = nn.Sequential(nn.Linear(config.state_dim, config.state_embed), nn.ReLU())
 

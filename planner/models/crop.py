@@ -36,6 +36,7 @@ from .common import (
     ModelConfig,
     Prediction,
     mlp,
+    shared_weights_own_norms,
 )
 
 __all__ = ["CropLSTMConfig", "CropImageConfig", "CropLSTM", "CropImage"]
@@ -66,6 +67,8 @@ class CropLSTMConfig(_CropConfig):
 class CropImageConfig(_CropConfig):
     # Same footprint as Crop-LSTM's crop: 2 cells x 16 px.
     patch_size: int = 32
+    # The patches' own BatchNorm (same filters): see CropImage. Off in the shipped configs.
+    patch_norm: bool = False
 
 
 class _CropModel(DynamicsModel):
@@ -188,14 +191,30 @@ class CropLSTM(_CropModel):
 
 
 class CropImage(_CropModel):
-    """Ablation: crop the RGB-D image and run MobileNetV3 on the patch at every step."""
+    """Ablation: crop the RGB-D image and run MobileNetV3 on the patch at every step.
+
+    The BatchNorm artefact: the patches go through the global encoder's
+    MobileNetV3, BatchNorm layers included. In training each call normalises
+    by its own batch's statistics and pulls the running statistics towards
+    them (momentum 0.1), and a forward makes one call on the whole images and
+    H (10) on 32 x 32 patches of the ground ahead, whose statistics differ
+    (a narrower scene, a 2 x 2 last map). At evaluation the whole image is
+    then normalised by running statistics that are mostly the patches', not
+    the ones it was trained with: the global encoding -- the LSTMs' initial
+    state -- shifts between training and evaluation, which penalises this
+    row of Table 1 and planning with it. ``patch_norm`` gives the patch pass
+    its own BatchNorm layers (same filters, :func:`shared_weights_own_norms`),
+    so each input is normalised by its own statistics in both modes.
+    """
 
     name = "crop_image"
     config_class = CropImageConfig
+    config: CropImageConfig
 
     def __init__(self, *, config: CropImageConfig, camera, normalization=None):
         super().__init__(config=config, camera=camera, normalization=normalization)
         self.crop_fc = nn.Sequential(nn.Linear(BACKBONE_CHANNELS, config.crop_embed), nn.ReLU())
+        self.patch_backbone = shared_weights_own_norms(self.encoder.backbone) if config.patch_norm else None
 
     def _encode_image(self, image, fmap):
         return {"image": image}
@@ -212,5 +231,6 @@ class CropImage(_CropModel):
             [self.batch_index(image.shape[0], P.shape[0], P.device)[:, None], ctr - half, ctr + half], dim=-1
         ).to(image.dtype)
         patch = roi_align(image, boxes, output_size=c.patch_size, spatial_scale=1.0, sampling_ratio=1, aligned=True)
-        f = self.encoder.backbone(patch).mean(dim=(2, 3))  # MobileNetV3 on every patch, every step
+        backbone = self.encoder.backbone if self.patch_backbone is None else self.patch_backbone
+        f = backbone(patch).mean(dim=(2, 3))  # MobileNetV3 on every patch, every step
         return self.crop_fc(f), uv
