@@ -32,7 +32,9 @@ interrupted build leaves a readable data set of the shards finished so far.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
 import os
 import shutil
 from collections.abc import Mapping, Sequence
@@ -48,6 +50,7 @@ from .labels import ACTION_NAMES, STATE_NAMES
 __all__ = [
     "FORMAT",
     "Normalization",
+    "PhotometricAugment",
     "resize_rgbd",
     "rgbd_to_tensor",
     "ShardWriter",
@@ -157,6 +160,94 @@ def rgbd_to_tensor(rgb: np.ndarray, depth_mm: np.ndarray, *, norm: Normalization
     d = torch.where(d > 0, d, torch.full_like(d, norm.depth_max)).clamp(0, norm.depth_max)
     d = d / norm.depth_max * 2.0 - 1.0
     return torch.cat([x.movedim(-1, -3), d.unsqueeze(-3)], dim=-3).contiguous()
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PhotometricAugment:
+    """Training-time jitter of a sample's colour (its depth is never touched),
+    for looks the training worlds were not rendered in (Learning v2,
+    docs/LEARNING.md). In this order, each drawn per sample:
+
+    | step | what | default range |
+    |---|---|---|
+    | colour | torchvision ``ColorJitter``: brightness, contrast, saturation factors, hue shift | x [0.6, 1.4], x [0.7, 1.3], x [0.7, 1.3], +-0.04 turn |
+    | shadows | with ``shadow_p``, 1-3 straight soft dark bands at any angle (trunk shadows) | p 0.5, darken by 25-60 %, 4-20 % of the width wide |
+    | blur | with ``blur_p``, torchvision ``GaussianBlur`` (5 x 5) | p 0.3, sigma 0.1-1.2 px |
+
+    Deterministic: sample ``index`` of ``epoch`` gets the draws of
+    ``SeedSequence([seed, epoch, index])`` whatever the order, the batch or the
+    DataLoader worker (torch's generator is forked, the caller's left as it was).
+    """
+
+    brightness: float = 0.4
+    contrast: float = 0.3
+    saturation: float = 0.3
+    hue: float = 0.04
+    shadow_p: float = 0.5
+    shadow_count: tuple[int, int] = (1, 3)
+    shadow_darkness: tuple[float, float] = (0.25, 0.6)
+    shadow_width: tuple[float, float] = (0.04, 0.2)  # fraction of the image width
+    blur_p: float = 0.3
+    blur_sigma: tuple[float, float] = (0.1, 1.2)
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> PhotometricAugment:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown augmentation fields {sorted(unknown)}; choose from {sorted(names)}")
+        kw: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+    @functools.cached_property
+    def _colour(self):
+        from torchvision.transforms import v2
+
+        return v2.ColorJitter(
+            brightness=self.brightness, contrast=self.contrast, saturation=self.saturation, hue=self.hue
+        )
+
+    @functools.cached_property
+    def _blur(self):
+        from torchvision.transforms import v2
+
+        return v2.GaussianBlur(kernel_size=5, sigma=self.blur_sigma)
+
+    def __call__(self, rgb: np.ndarray, *, epoch: int, index: int) -> np.ndarray:
+        """(h, w, 3) uint8 -> the jittered (h, w, 3) uint8."""
+        seed = int(np.random.SeedSequence([self.seed, int(epoch), int(index)]).generate_state(1)[0])
+        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            x = self._colour(x)
+            if float(torch.rand(())) < self.shadow_p:
+                x = self._shadows(x)
+            if float(torch.rand(())) < self.blur_p:
+                x = self._blur(x)
+        return x.permute(1, 2, 0).contiguous().numpy()
+
+    def _shadows(self, x: torch.Tensor) -> torch.Tensor:
+        _, h, w = x.shape
+        v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        light = torch.ones(h, w)
+
+        def uniform(lo_hi):
+            lo, hi = lo_hi
+            return lo + (hi - lo) * float(torch.rand(()))
+
+        lo, hi = self.shadow_count
+        for _ in range(int(torch.randint(lo, hi + 1, ()))):
+            u0, v0 = float(torch.rand(())) * w, float(torch.rand(())) * h
+            theta = float(torch.rand(())) * math.pi
+            half = 0.5 * uniform(self.shadow_width) * w
+            dist = ((u - u0) * math.cos(theta) + (v - v0) * math.sin(theta)).abs()
+            band = ((half - dist) / 1.5 + 0.5).clamp(0, 1)  # ~1.5 px soft edge
+            light = light * (1 - uniform(self.shadow_darkness) * band)
+        return (x.float() * light).round().clamp(0, 255).to(torch.uint8)
 
 
 class _Running:
@@ -325,6 +416,7 @@ class ShardDataset(torch.utils.data.Dataset):
         *,
         indices: Sequence[int] | np.ndarray | None = None,
         normalization: Normalization | None = None,
+        augment: PhotometricAugment | None = None,
     ):
         self.root = Path(root)
         self.info = json.loads((self.root / "index.json").read_text())
@@ -337,6 +429,8 @@ class ShardDataset(torch.utils.data.Dataset):
         if len(self.indices) and (self.indices.min() < 0 or self.indices.max() >= total):
             raise IndexError("indices out of range")
         self.normalization = normalization or self.default_normalization()
+        self.augment = augment  # colour jitter of every sample read (training sets), None: off
+        self.epoch = 0  # what the augmentation draws depend on (set_epoch)
         self._maps: dict[int, dict[str, np.ndarray]] = {}
         self._pid: int | None = None
 
@@ -367,8 +461,19 @@ class ShardDataset(torch.utils.data.Dataset):
     def subset(self, indices: Sequence[int] | np.ndarray) -> ShardDataset:
         """A view of some of this view's samples (indices relative to this view)."""
         return ShardDataset(
-            self.root, indices=self.indices[np.asarray(indices, dtype=np.int64)], normalization=self.normalization
+            self.root,
+            indices=self.indices[np.asarray(indices, dtype=np.int64)],
+            normalization=self.normalization,
+            augment=self.augment,
         )
+
+    def with_augment(self, augment: PhotometricAugment | None) -> ShardDataset:
+        """The same samples, read with ``augment`` (None: without)."""
+        return ShardDataset(self.root, indices=self.indices, normalization=self.normalization, augment=augment)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Training calls this before each epoch: the augmentation draws anew every epoch."""
+        self.epoch = int(epoch)
 
     def __getstate__(self) -> dict:
         # Workers started by spawn get a pickled copy: send paths, not memory maps
@@ -396,7 +501,10 @@ class ShardDataset(torch.utils.data.Dataset):
         k = int(np.searchsorted(self._starts, g, side="right") - 1)
         j = g - int(self._starts[k])
         m = self._shard(k)
-        out = {"image": rgbd_to_tensor(np.array(m["rgb"][j]), np.array(m["depth_mm"][j]), norm=self.normalization)}
+        rgb = np.array(m["rgb"][j])
+        if self.augment is not None:
+            rgb = self.augment(rgb, epoch=self.epoch, index=g)
+        out = {"image": rgbd_to_tensor(rgb, np.array(m["depth_mm"][j]), norm=self.normalization)}
         for f in SAMPLE_FIELDS:
             out[f] = torch.from_numpy(np.array(m[f][j], dtype=np.float32))
         out["episode"] = torch.tensor(int(m["episode"][j]))

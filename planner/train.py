@@ -22,6 +22,11 @@ checkpointed and counted in metrics.csv's ``steps``/``samples``);
 ``--max-train-samples`` / ``--max-val-samples`` train / validate on a seeded
 random subset of the split; ``--eval-max-samples`` caps each split of
 eval.json. split.json records the split's seed, fraction and what was used.
+
+``--augment [KEY=VALUE ...]`` jitters the colour of every training sample
+(planner.data.PhotometricAugment: brightness, contrast, colour, soft shadow
+bands, blur; depth untouched; seeded by --seed, the epoch and the sample),
+never the validation or test samples; off by default (docs/LEARNING.md).
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from . import distributed
+from .data import PhotometricAugment
 from .distributed import Rank
 from .models import MODELS, DynamicsModel, build_model, model_from_dict, model_to_dict, save_model
 
@@ -71,11 +77,19 @@ class TrainConfig:
     time_budget_s: float | None = None  # stop (after validating) once training steps took this long; None = no limit
     keep_checkpoints: int = 3
     progress: bool = True
+    # planner.data.PhotometricAugment fields for the training samples (its seed
+    # is this config's); None: off. The training set must be a ShardDataset.
+    augment: dict | None = None
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["alpha"] = list(self.alpha)
         return d
+
+    def augmentation(self) -> PhotometricAugment | None:
+        if self.augment is None:
+            return None
+        return PhotometricAugment.from_dict({**self.augment, "seed": self.seed})
 
 
 def resolve_device(name: str) -> torch.device:
@@ -267,6 +281,11 @@ def train(
     """
     rank = rank or distributed.from_env()
     out = Path(out_dir)
+    augment = config.augmentation()
+    if augment is not None:
+        if not hasattr(train_set, "with_augment"):
+            raise TypeError(f"TrainConfig.augment needs a planner.data.ShardDataset, got {type(train_set).__name__}")
+        train_set = train_set.with_augment(augment)
     if rank.main:
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     device = distributed.start(rank, resolve_device(config.device))
@@ -306,6 +325,8 @@ def train(
                 )
             break
         model.train()
+        if augment is not None:
+            train_set.set_epoch(epoch)  # new draws every epoch; a resumed run draws the same
         gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
         drop_last = len(train_set) > config.batch_size  # BatchNorm needs > 1 sample
         # the seeded global batches, each process its share (one process: all of it)
@@ -518,6 +539,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="model config fields, e.g. --set crop_channels=32 hidden=128",
     )
+    p.add_argument(
+        "--augment",
+        nargs="*",
+        default=None,
+        metavar="KEY=VALUE",
+        help="jitter the training samples' colour (planner.data.PhotometricAugment; depth untouched, seeded by "
+        "--seed), e.g. --augment or --augment brightness=0.3 blur_p=0",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -607,7 +636,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         max_steps_per_epoch=args.max_steps,
         progress=not args.no_progress,
         time_budget_s=None if args.time_budget is None else args.time_budget * 60.0,
+        augment=None if args.augment is None else _parse_overrides(args.augment),
     )
+    try:
+        config.augmentation()
+    except (TypeError, ValueError) as exc:
+        return usage_error("cropnav train", f"--augment: {exc}")
     resume = None
     if args.resume is not None:
         resume = out / "last.pt" if args.resume == "auto" else Path(args.resume)

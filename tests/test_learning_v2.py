@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from planner_synthetic import make_camera
+from planner_synthetic import make_camera, write_synthetic_dataset
 
+from cropnav.planner.data import PhotometricAugment, ShardDataset
 from cropnav.planner.models import build_model, load_model, save_model
 from cropnav.planner.models.common import make_backbone
 from cropnav.robot_agent.driver import Command, Termination
@@ -174,6 +175,109 @@ def test_the_driver_gives_each_world_its_randomised_look():
         drv.close()
     with pytest.raises(ValueError):
         SimDriver(world_seed=5, render=False, appearance=Appearance(), appearance_ranges=ranges)
+
+
+# --- 3. photometric augmentation ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, duration=8.0)
+
+
+def test_augmentation_changes_the_colour_not_the_depth_and_is_seeded(dataset_dir):
+    plain = ShardDataset(dataset_dir)
+    aug = plain.with_augment(PhotometricAugment(seed=3))
+    rng_before = torch.get_rng_state()
+    a = [aug[i]["image"] for i in range(12)]
+    assert torch.equal(torch.get_rng_state(), rng_before)  # the caller's generator is not consumed
+    p = [plain[i]["image"] for i in range(12)]
+    for x, y in zip(a, p):
+        torch.testing.assert_close(x[3], y[3], rtol=0, atol=0)  # depth untouched
+        assert (x[:3] - y[:3]).abs().mean() > 1e-3  # the colour jittered, every sample
+    # the same seed, epoch and sample: the same image, in any order, any copy (DataLoader workers)
+    again = ShardDataset(dataset_dir).with_augment(PhotometricAugment(seed=3))
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(aug))
+    for i in (11, 0, 5):
+        torch.testing.assert_close(again[i]["image"], a[i], rtol=0, atol=0)
+        torch.testing.assert_close(copy[i]["image"], a[i], rtol=0, atol=0)
+    torch.testing.assert_close(aug.subset([5])[0]["image"], a[5], rtol=0, atol=0)
+    # another epoch or seed draws anew
+    other_seed = plain.with_augment(PhotometricAugment(seed=4))
+    assert not torch.equal(other_seed[0]["image"], a[0])
+    aug.set_epoch(1)
+    assert not torch.equal(aug[0]["image"], a[0])
+    # the labels are the sample's own
+    torch.testing.assert_close(aug[0]["dp"], plain[0]["dp"], rtol=0, atol=0)
+
+
+def test_each_augmentation_step_does_what_it_says():
+    rgb = np.full((36, 64, 3), 128, np.uint8)
+    rgb[:, 32:] = (40, 160, 90)
+    off = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, shadow_p=0.0, blur_p=0.0)
+    np.testing.assert_array_equal(PhotometricAugment(**off)(rgb, epoch=0, index=0), rgb)
+    bright = [PhotometricAugment(**{**off, "brightness": 0.4})(rgb, epoch=0, index=i) for i in range(20)]
+    ratios = [float(b.astype(float).mean() / rgb.mean()) for b in bright]
+    assert min(ratios) < 0.9 and max(ratios) > 1.1 and all(0.55 < r < 1.45 for r in ratios)
+    shade = PhotometricAugment(**{**off, "shadow_p": 1.0})(rgb, epoch=0, index=0)
+    darker = (shade.astype(int) < rgb.astype(int) - 20).all(axis=2)
+    assert 0.02 < darker.mean() < 0.9 and (shade <= rgb).all()  # bands darken, never brighten
+    blur = PhotometricAugment(**{**off, "blur_p": 1.0, "blur_sigma": (1.0, 1.0)})(rgb, epoch=0, index=0)
+    assert (blur[:, 31] != rgb[:, 31]).any() and (blur[:, :25] == rgb[:, :25]).all()  # the edge only
+
+
+def test_training_with_augmentation_records_it_and_only_jitters_the_training_set(dataset_dir, tmp_path, monkeypatch):
+    import json
+
+    from cropnav.planner.train import TrainConfig, main, train
+
+    data = ShardDataset(dataset_dir)
+    model = _tiny("badgr_modified")
+    cfg = TrainConfig(epochs=1, batch_size=8, max_steps_per_epoch=2, progress=False, augment={"blur_p": 0.0})
+    seen = []
+    original = ShardDataset.__getitem__
+
+    def spy(self, i):
+        seen.append(self.augment)
+        return original(self, i)
+
+    monkeypatch.setattr(ShardDataset, "__getitem__", spy)
+    train(
+        model=model,
+        train_set=data.subset(range(40)),
+        val_set=data.subset(range(40, 50)),
+        out_dir=tmp_path / "r",
+        config=cfg,
+    )
+    monkeypatch.undo()
+    assert PhotometricAugment(blur_p=0.0, seed=0) in seen and None in seen  # training jittered, validation not
+    assert json.loads((tmp_path / "r" / "train_config.json").read_text())["augment"] == {"blur_p": 0.0}
+    with pytest.raises(TypeError):
+        train(model=model, train_set=list(data.subset(range(8))), val_set=[], out_dir=tmp_path / "s", config=cfg)
+    base = [
+        "--model",
+        "badgr_original",
+        "--data",
+        str(dataset_dir),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "8",
+        "--max-steps",
+        "1",
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--set",
+        "hidden=16",
+        "image_embed=16",
+    ]
+    assert main([*base, "--out", str(tmp_path / "cli"), "--augment", "brightness=0.2", "--eval-max-samples", "8"]) == 0
+    recorded = json.loads((tmp_path / "cli" / "train_config.json").read_text())
+    assert recorded["augment"] == {"brightness": 0.2}
+    assert main([*base, "--out", str(tmp_path / "bad"), "--augment", "sparkle=1"]) == 2
 
 
 # --- 4. image-domain cropping's own normalisation -------------------------------------
