@@ -108,6 +108,19 @@ class AgentConfig:
     plan_in_background: bool = False  # navigate: plan on a worker thread, the loop never waits (the live agent)
     max_plan_age: float = 1.0  # s: with background planning, an older plan stops the car (fault plan_stale)
     rate_window: float = 2.0  # s over which the status's camera_hz, imu_hz and tick_hz are counted
+    # a new world (reset, collect) builds while the loop ticks with the car held still (driver.prepare/ready);
+    # else reset blocks until it is built, which then has the CPU (lockstep). run(realtime=True) always does.
+    build_in_background: bool = False
+
+
+@dataclasses.dataclass
+class _WorldBuild:
+    """A world the driver builds while the loop ticks with the car held still."""
+
+    seed: int
+    then: Callable[[], None]  # on the loop's thread, once it is built: the reset (and collect's episode)
+    collect: bool  # collect's next episode: dropped when collect mode is left
+    faults: list[str] = dataclasses.field(default_factory=list)  # the faults of the tick it was asked in
 
 
 class Agent:
@@ -159,6 +172,7 @@ class Agent:
         )
         # what the agent delivers, on its clock (wall time live): the status's health figures
         self.rates = {name: RateMeter(window=cfg.rate_window) for name in ("camera", "imu", "tick")}
+        self._clock_is_driver = clock is None  # it starts again at each reset
         self.world_seed = int(cfg.world_seed)
         self.goal: np.ndarray | None = None
         self.applied: Command = STOP
@@ -176,6 +190,8 @@ class Agent:
         self._inbox: collections.deque[tuple[float, Any, Any]] = collections.deque()
         self.record_fault: str | None = None  # why the last recording stopped on its own, until the next one
         self._closed = False
+        self._building: _WorldBuild | None = None
+        self._background_builds = cfg.build_in_background
         self._bus: BusAdapter | None = None
         if bus is not None:
             self._bus = BusAdapter(
@@ -234,6 +250,11 @@ class Agent:
     @on_episode_end.setter
     def on_episode_end(self, callback: Callable[[EpisodeSummary], None] | None) -> None:
         self.files.on_end = callback
+
+    @property
+    def building_world(self) -> int | None:
+        """The seed of the world being built while the car is held still (None: none)."""
+        return None if self._building is None else self._building.seed
 
     @property
     def rejected_commands(self) -> int:
@@ -430,6 +451,8 @@ class Agent:
         if old is Mode.COLLECT and new is not Mode.COLLECT:
             self._end_episode("estop" if new is Mode.ESTOP else "mode_change")
             self.collector.stop()
+            if self._building is not None and self._building.collect:
+                self._building = None  # the driver may finish it: a later reset to it is quick
         if new is Mode.COLLECT and old is not Mode.COLLECT:
             self.record_fault = None
             if self.recording:
@@ -463,6 +486,26 @@ class Agent:
                 self._end_episode("world_reset")
                 self._next_collect_episode()
             return Reply(True, f"collect: episode ended, next one in world {self.world_seed}")
+        if seed is not None and self._build_first(int(seed)):
+            seed = int(seed)
+            self._building = _WorldBuild(seed=seed, then=lambda: self._log_reset(self._reset_now(seed)), collect=False)
+            return Reply(True, f"building world {seed}: the car is held still until it is swapped in")
+        self._building = None  # this reset replaces one still building
+        return self._reset_now(seed)
+
+    def _build_first(self, seed: int) -> bool:
+        """Whether the reset to world ``seed`` waits, ticking, for the driver to
+        build it (``prepare``/``ready``), instead of blocking the loop in ``reset``."""
+        prepare, ready = getattr(self.driver, "prepare", None), getattr(self.driver, "ready", None)
+        if not (self._background_builds and callable(prepare) and callable(ready)) or ready(seed):
+            return False
+        prepare(seed)
+        return True
+
+    def _log_reset(self, reply: Reply) -> None:
+        (log.info if reply.ok else log.error)("deferred reset: %s", reply.message)
+
+    def _reset_now(self, seed: int | None) -> Reply:
         recording = self.files.episode
         if recording is not None:
             self._end_episode("world_reset")
@@ -522,6 +565,8 @@ class Agent:
         self.watchdog.reset(self.driver.time)
         self._sync_stamps()
         self._status_due = self.driver.time
+        if self._clock_is_driver:  # rates counted on the clock before it went back would be wrong
+            self.rates = {name: RateMeter(window=self.config.rate_window) for name in self.rates}
 
     def _open_recording(self, *, kind: str, label: str, index: int | None = None) -> Path:
         return self.files.open(
@@ -537,12 +582,39 @@ class Agent:
     def _end_episode(self, ended_by: str) -> EpisodeSummary | None:
         return self.files.close(ended_by, now=self.driver.time, stamp_offset=self._offset)
 
+    def _swap_built_world(self) -> None:
+        build, self._building = self._building, None
+        assert build is not None
+        try:
+            build.then()
+        except OSError as exc:  # no room for the episode's file
+            self._recording_failed(exc)
+            return
+        if build.collect:
+            # what a lockstep reset at the end of the episode's last tick gives, however
+            # many ticks the build took: that tick's faults, the status at the new world's time 0
+            self.faults = build.faults
+            if self.driver.time >= self._status_due - EPS:
+                self._status_due = self.driver.time + self.config.status_period
+                s = self._stamp(self.driver.time)
+                self._emit(TOPICS.STATUS, status_message(self, s), s)
+
     def _begin_collect_episode(self) -> None:
+        upcoming = self.collector.peek(current_world=self.world_seed)
+        if not upcoming.same_world and self._build_first(upcoming.world_seed):
+            self._building = _WorldBuild(
+                seed=upcoming.world_seed, then=self._begin_collect_episode, collect=True, faults=list(self.faults)
+            )
+            return
         ep = self.collector.begin(current_world=self.world_seed, limits=self.driver.limits)
         # the next episode in the same world: back to the start pose (fast, and
         # the sim draws fresh sensor noise); a new world: build it for its seed
         self._reset_driver(None if ep.same_world else ep.world_seed)
         self._open_recording(kind="collect", label=ep.label, index=ep.index)
+        # the world after this one builds while this episode runs (its data do not depend on it)
+        after, prepare = self.collector.next_world(), getattr(self.driver, "prepare", None)
+        if after is not None and after != self.world_seed and callable(prepare):
+            prepare(after)
 
     def _next_collect_episode(self) -> None:
         if self.collector.done:
@@ -561,6 +633,8 @@ class Agent:
         cfg = self.config
         if self._bus is not None:
             self._bus.drain()
+        if self._building is not None and self.driver.ready(self._building.seed):
+            self._swap_built_world()  # before this tick counts: it is the new world's first
         now = self.clock()
         self.rates["tick"].add(now)
         while self._inbox:
@@ -572,14 +646,18 @@ class Agent:
                 self.gate.offer(message, now=arrived)
             if getattr(message, "__msgtype__", None) == TOPICS.CMD_TELEOP.typename:
                 self._write(TOPICS.CMD_TELEOP, message, self._stamp(self.driver.time))
-        if self.modes.mode is Mode.COLLECT and self.files.episode is None:
-            try:
+        try:
+            if self.modes.mode is Mode.COLLECT and self.files.episode is None and self._building is None:
                 self._begin_collect_episode()
-            except OSError as exc:  # no room for a new file
-                self._recording_failed(exc)
+        except OSError as exc:  # no room for a new file
+            self._recording_failed(exc)
         t = self.driver.time
         faults: list[str] = []
-        target = self._target(now, t, faults)
+        if self._building is not None:  # held still in the old world until the new one is swapped in
+            faults.append("building_world")
+            target = None
+        else:
+            target = self._target(now, t, faults)
         self.applied = self.shaper.stop() if target is None else self.shaper.apply(target)
         self.driver.send(self.applied)
         self._emit(TOPICS.CMD_APPLIED, drive_message(self.applied, self._stamp(t)), self._stamp(t))
@@ -592,7 +670,8 @@ class Agent:
         faults.extend(f"stale_{name}" for name in self.watchdog.stale(t, ahead=cfg.dt))
         self.faults = faults
         self._after_advance(t)
-        for fault in (self.navigator.fault, self.record_fault):
+        building = "building_world" if self._building is not None else None  # one that began in this tick too
+        for fault in (self.navigator.fault, self.record_fault, building):
             if fault is not None and fault not in faults:
                 faults.append(fault)
         t = self.driver.time  # a new collect episode may have reset the world
@@ -719,6 +798,8 @@ class Agent:
             self._bus.accepting = not self._closed
         start_steps = self.steps
         deadline = time.monotonic()
+        background = self._background_builds
+        self._background_builds = background or realtime  # a paced loop must not stop for a world build
         try:
             while not stop.is_set():
                 if seconds is not None and (self.steps - start_steps) * dt >= seconds - EPS:
@@ -732,6 +813,7 @@ class Agent:
                     elif lag < -1.0:  # far behind (a slow reset): do not try to catch up
                         deadline = time.monotonic()
         finally:
+            self._background_builds = background
             if self._bus is not None:
                 self._bus.accepting = False  # later requests get an error, not a race with close()
                 self._bus.loop_thread = None

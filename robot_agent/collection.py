@@ -85,20 +85,38 @@ class Collector:
         """The world of episode ``index``."""
         return self.world_seed + index // self.episodes_per_world
 
+    def peek(self, *, current_world: int) -> CollectEpisode:
+        """The episode :meth:`begin` would take now, without taking it (the agent
+        first has its world built when it is a new one)."""
+        i = self.next
+        seed = self.world_seed_for(i)
+        same_world = self._last == i - 1 and i % self.episodes_per_world != 0 and current_world == seed
+        return CollectEpisode(index=i, world_seed=seed, same_world=same_world)
+
+    def next_world(self) -> int | None:
+        """The world that the schedule builds next after the running episode's, if
+        it runs one (None: the schedule ends first): what to prepare meanwhile."""
+        if self._last is None:
+            return None
+        k = self.episodes_per_world
+        j = max(self.next, (self._last // k + 1) * k)  # the first episode to come in another world
+        if self.left is not None and j - self.next >= self.left:
+            return None
+        return self.world_seed_for(j)
+
     def begin(self, *, current_world: int, limits: CommandLimits) -> CollectEpisode:
         """Take the next episode; ``current_world``: the world the driver is in now."""
-        i = self.next
+        episode = self.peek(current_world=current_world)
+        i = episode.index
         self.next += 1
         if self.left is not None:
             self.left -= 1
-        seed = self.world_seed_for(i)
-        same_world = self._last == i - 1 and i % self.episodes_per_world != 0 and current_world == seed
         self._last = i
         self._yaw0 = None
         self._random = RandomCommands(
             limits, self.commands, seed=np.random.SeedSequence([self.command_seed, i]), dt=self.dt
         )
-        return CollectEpisode(index=i, world_seed=seed, same_world=same_world)
+        return episode
 
     def stop(self) -> None:
         """Collect mode left: no commands until the next :meth:`begin`."""
