@@ -175,3 +175,12 @@ def test_across_two_processes():
     finally:
         proc.wait(timeout=20)
     assert proc.returncode == 0
+
+
+def test_bench_bus_judges_each_topic_by_the_issues_targets():
+    from cropnav.robot_agent.wire.bench import meets_targets
+
+    camera, imu_topic = TOPICS.COLOR.name, TOPICS.IMU.name
+    assert meets_targets(camera, 0.4, 9.9) and not meets_targets(camera, 1.2, 3.0)
+    assert not meets_targets(camera, 0.4, 10.5)
+    assert meets_targets(imu_topic, 3.0, 4.9) and not meets_targets(imu_topic, 0.2, 5.5)  # the IMU: p99 only
