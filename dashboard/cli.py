@@ -51,7 +51,14 @@ BENCHES: dict[str, tuple[str, str]] = {
     "plan": ("cropnav.planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
     "dashboard": ("cropnav.dashboard.bench", "frame publication to browser paint latency"),
     "replay": ("cropnav.dashboard.bench_replay", "opening and seeking a 10-minute log"),
-    "agent": ("cropnav.robot_agent.bench_agent", "the live agent's camera, IMU and tick rates and e-stop under CPU load"),
+    "agent": (
+        "cropnav.robot_agent.bench_agent",
+        "the live agent's camera, IMU and tick rates and e-stop under CPU load",
+    ),
+    "reset": (
+        "cropnav.robot_agent.bench_reset",
+        "the control loop while a world is rebuilt: longest tick gap, blocking vs background",
+    ),
 }
 
 
