@@ -63,6 +63,23 @@ def _resolve(factory: str | Callable[..., Any]) -> Callable[..., Any]:
     return getattr(importlib.import_module(module), attr)
 
 
+def _driver_factory(args: argparse.Namespace) -> str | Callable[..., Any]:
+    """--driver with the learning-v2 options bound (a partial pickles for the --jobs and Ray workers)."""
+    if not args.continue_after and not args.randomise_appearance:
+        return args.driver
+    import functools
+
+    from .sim import TerminationParams
+    from .sim.course import AppearanceRanges
+
+    kw: dict[str, Any] = {}
+    if args.continue_after:
+        kw["termination_params"] = TerminationParams(continue_after=args.continue_after)
+    if args.randomise_appearance:
+        kw["appearance_ranges"] = AppearanceRanges()
+    return functools.partial(_resolve(args.driver), **kw)
+
+
 def _make_driver(factory: str | Callable[..., Any], world_seed: int) -> Any:
     return _resolve(factory)(world_seed=world_seed, realtime=False, render=True)
 
@@ -441,6 +458,19 @@ def build_parser():
         default=RandomCommandConfig.heading_gain,
         help="heading guard, rad of steering per rad of heading error (0: pure uniform random)",
     )
+    parser.add_argument(
+        "--continue-after",
+        type=nonnegative_float,
+        default=0.0,
+        metavar="S",
+        help="simulate S s past a collision or stall before the episode ends, so the data holds "
+        "'throttle on, car not moving' (docs/LEARNING.md; build such data with --hold-after-termination 0)",
+    )
+    parser.add_argument(
+        "--randomise-appearance",
+        action="store_true",
+        help="each world its own look, drawn from ranges that never come near two_months_later (docs/LEARNING.md)",
+    )
     parser.add_argument("--driver", default=DEFAULT_DRIVER, help=argparse.SUPPRESS)  # module:Class, for tests
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -479,7 +509,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             world_seed=args.world_seed,
             episodes_per_world=args.episodes_per_world,
             jobs=args.jobs,
-            driver=args.driver,
+            driver=_driver_factory(args),
             commands=commands,
             command_seed=args.command_seed,
             progress=not args.no_progress,

@@ -2,6 +2,8 @@
 
 import csv
 import json
+import subprocess
+import sys
 
 import pytest
 from fake_driver import StuckAfterOneSecond
@@ -79,3 +81,24 @@ def test_cli_parallel_jobs_give_the_same_episodes_as_one(tmp_path, capsys):
     # the same folder again is refused unless --overwrite
     assert main([*common, "--out", str(one)]) == 2
     assert main([*common, "--out", str(one), "--overwrite", "--jobs", "1"]) == 0
+
+
+def test_learning_v2_flags_reach_the_simulator(tmp_path):
+    # --continue-after and --randomise-appearance bind the driver's options (docs/LEARNING.md)
+    from cropnav.robot_agent import collect as collect_mod
+    from cropnav.robot_agent.sim import SimDriver
+
+    args = collect_mod.build_parser().parse_args(["--continue-after", "2.5", "--randomise-appearance"])
+    factory = collect_mod._driver_factory(args)
+    assert factory.func is SimDriver
+    assert factory.keywords["termination_params"].continue_after == 2.5
+    assert factory.keywords["appearance_ranges"] is not None
+    plain = collect_mod.build_parser().parse_args([])
+    assert collect_mod._driver_factory(plain) == collect_mod.DEFAULT_DRIVER
+    bad = subprocess.run(
+        [sys.executable, "-m", "cropnav.robot_agent.collect", "--continue-after", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "--continue-after" in bad.stderr and "Traceback" not in bad.stderr
