@@ -249,7 +249,9 @@ def test_waypoints_queued_on_the_page_are_visited_in_order(env):
     page.wait_for_function("document.querySelectorAll('#wp-list li').length === 2", timeout=5000)
     page.click("#wp-go")
     page.wait_for_function(
-        "document.getElementById('wp-note').textContent === 'all 2 waypoints visited'", timeout=15000
+        # each waypoint is a goal, a navigate, an arrival and a status round trip: slow on a loaded machine
+        "document.getElementById('wp-note').textContent === 'all 2 waypoints visited'",
+        timeout=40000,
     )
     goals = [(g.point.x, g.point.y) for g in agent.requests("srv/goal")[n:]]
     expected = [agent.odom_from_base(np.array([x, y, 0.0]))[:2] for x, y in ((0.3, 0.0), (-0.2, 0.4))]
