@@ -74,6 +74,12 @@ def navigating(agent):
         yield agent.last_plan
     finally:
         agent.planner.period = period
+        agent._halt()  # leave the agent as the next test expects it: idle, no goal
+        try:
+            agent.agent.set_mode("idle")
+            agent.agent.goal = None
+        finally:
+            agent._run()
 
 
 def wait_plan_applies(page, view) -> None:
