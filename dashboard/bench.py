@@ -38,6 +38,7 @@ from cropnav.robot_agent.wire import (
     stamp_seconds,
 )
 
+from .demo import agent_command
 from .headless import CHROMIUM_ARGS, free_port
 
 __all__ = ["main", "percentile", "latency_verdict"]
@@ -148,23 +149,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.agent == "synthetic":
             procs.append(
                 subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "cropnav.robot_agent.agent_main",
-                        "--driver",
+                    agent_command(
                         "synthetic",
-                        "--listen",
                         endpoint,
-                        "--model",
-                        "bicycle",
-                        "--samples",
-                        str(args.samples),
-                        "--threads",
-                        "1",
-                        "--record-dir",
-                        str(logdir),
-                    ],
+                        ["--samples", str(args.samples), "--threads", "1", "--record-dir", str(logdir)],
+                    ),
                     env=env,
                     stdout=subprocess.DEVNULL,
                     stderr=open(logdir / "agent.err", "w"),  # noqa: SIM115

@@ -17,6 +17,7 @@ import threading
 import time
 from pathlib import Path
 
+from .demo import agent_command
 from .headless import CHROMIUM_ARGS, WEBGL_ARGS, free_port
 
 # the screenshots include the 3D scene
@@ -221,27 +222,21 @@ def main(argv: list[str] | None = None) -> int:
         _sim_shots(args, out)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     import subprocess
-    import sys
     import tempfile
 
     agent = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cropnav.robot_agent.agent_main",
-            "--driver",
+        agent_command(
             "synthetic",
-            "--listen",
             endpoint,
-            "--model",
-            "bicycle",
-            "--samples",
-            str(args.samples),
-            "--log-level",
-            "WARNING",
-            "--record-dir",
-            tempfile.mkdtemp(prefix="cropnav-shots-"),
-        ]
+            [
+                "--samples",
+                str(args.samples),
+                "--log-level",
+                "WARNING",
+                "--record-dir",
+                tempfile.mkdtemp(prefix="cropnav-shots-"),
+            ],
+        )
     )
     app = create_app(connect=endpoint, viser_port=0)
     port = free_port()
