@@ -580,7 +580,18 @@ class Agent:
         )
 
     def _end_episode(self, ended_by: str) -> EpisodeSummary | None:
-        return self.files.close(ended_by, now=self.driver.time, stamp_offset=self._offset)
+        # the termination parameters that matter to the data set builder, where the
+        # driver has them (the simulator's continue_after, termination_seen)
+        params = getattr(self.driver, "term_params", None)
+        seen_fn = getattr(self.driver, "termination_seen", None)
+        seen = seen_fn() if callable(seen_fn) else None
+        return self.files.close(
+            ended_by,
+            now=self.driver.time,
+            stamp_offset=self._offset,
+            continue_after=float(getattr(params, "continue_after", 0.0) or 0.0),
+            termination_seen=None if seen is None else (getattr(seen[0], "value", str(seen[0])), float(seen[1])),
+        )
 
     def _swap_built_world(self) -> None:
         build, self._building = self._building, None

@@ -16,7 +16,11 @@ start pose (milliseconds; fresh sensor noise). Random commands are seeded by
 episode's data does not depend on ``--jobs``. An episode ends when the car is
 stuck, flipped, collided or off the map (``driver.termination()``), or after
 ``--seconds``; the next one starts from a reset. The random commands are
-described in :mod:`robot_agent.random_commands`.
+described in :mod:`robot_agent.random_commands`. With ``--continue-after S``
+the simulator goes on for S s past a collision or stall before it reports it;
+each episode's end metadata says so (``continue_after_s``, written by
+:mod:`robot_agent.recorder` from the driver's ``TerminationParams``), and
+``cropnav dataset build`` then appends no held pose to it.
 
 With ``--ray ADDRESS`` each world's episodes are one Ray task instead
 (:mod:`robot_agent.ray_tasks`: one CPU and ``--task-memory`` each, retried
@@ -69,8 +73,7 @@ def _driver_factory(args: argparse.Namespace) -> str | Callable[..., Any]:
         return args.driver
     import functools
 
-    from .sim import TerminationParams
-    from .sim.course import AppearanceRanges
+    from .sim import AppearanceRanges, TerminationParams
 
     kw: dict[str, Any] = {}
     if args.continue_after:
@@ -464,7 +467,8 @@ def build_parser():
         default=0.0,
         metavar="S",
         help="simulate S s past a collision or stall before the episode ends, so the data holds "
-        "'throttle on, car not moving' (docs/LEARNING.md; build such data with --hold-after-termination 0)",
+        "'throttle on, car not moving' (docs/LEARNING.md); each episode's end metadata records S "
+        "(continue_after_s), so `cropnav dataset build` appends no held pose to it",
     )
     parser.add_argument(
         "--randomise-appearance",
@@ -524,6 +528,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     idx = result.index
     ended = ", ".join(f"{k} {v}" for k, v in idx["ended_by"].items())
+    continued = [e for e in idx["episodes"] if e.get("continue_after_s", 0) > 0]
+    if continued:  # recorded in each episode's end metadata: `dataset build` holds no pose after them
+        ended += f" (simulated {continued[0]['continue_after_s']:g} s past each collision or stall)"
     size = sum(e["bytes"] for e in idx["episodes"]) / 1e6
     print(
         f"collected {idx['count']} episodes, {result.sim_seconds:.0f} sim s ({idx['frames']} frames, {size:.0f} MB) "

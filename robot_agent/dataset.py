@@ -61,9 +61,11 @@ __all__ = [
     "EpisodeReport",
     "Streams",
     "TOPIC_NAMES",
+    "after_termination",
     "build",
     "camera_from_log",
     "collect_inputs",
+    "continued_past_termination",
     "episode_samples",
     "filter_samples",
     "main",
@@ -113,7 +115,8 @@ class BuildConfig:
     val_fraction: float = 0.2  # recorded with the split (planner.data.split_indices)
     # s: an episode that ended stuck or in a collision goes on this long with the car
     # held where it stopped (planner.labels.hold_after_termination), so that windows run
-    # into the termination; 3 s = the horizon (every such window); 0 = off
+    # into the termination; 3 s = the horizon (every such window); 0 = off. Never for an
+    # episode whose log already holds the seconds after it (continued_past_termination)
     hold_after_termination: float = 3.0
 
 
@@ -491,16 +494,46 @@ TERMINATIONS_HELD = (
 )  # the car stays where it stopped (not off_map, flipped: no ground truth of that)
 
 
+def continued_past_termination(episode_end: dict[str, str]) -> bool:
+    """Whether the episode's driver simulated on past a collision or stall
+    (``continue_after_s`` > 0 in its end metadata, written by
+    ``robot_agent.recorder``), so that its log already holds the seconds after
+    the termination. A log without the field (written before it existed, or by
+    another tool) is a legacy one: False."""
+    value = (episode_end or {}).get("continue_after_s", "")
+    try:
+        return float(value) > 0 if value not in ("", None) else False
+    except (TypeError, ValueError):
+        return False
+
+
+def after_termination(episode_end: dict[str, str], cfg: BuildConfig, *, damaged: str = "") -> str:
+    """What follows the episode's end in its samples: ``"continued"`` (it ended
+    stuck or in a collision and its log holds the seconds after, simulated:
+    nothing is appended), ``"held"`` (it ended so, legacy log, intact, and
+    ``cfg.hold_after_termination`` > 0: the car held where it stopped), or
+    ``""`` (neither: another ending, a truncated log, or the hold off)."""
+    if (episode_end or {}).get("ended_by", "") not in TERMINATIONS_HELD:
+        return ""
+    if continued_past_termination(episode_end):
+        return "continued"
+    if cfg.hold_after_termination > 0 and not damaged:
+        return "held"
+    return ""
+
+
 def episode_samples(
-    streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = ""
+    streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = "", continued: bool = False
 ) -> tuple[Samples, dict[str, int]]:
     """Label one episode's streams: make_samples, then :func:`filter_samples`.
 
     With ``cfg.hold_after_termination`` an intact episode that ended by a
     termination in :data:`TERMINATIONS_HELD` is continued with the car held
-    (planner.labels.hold_after_termination) before labelling."""
+    (planner.labels.hold_after_termination) before labelling, unless
+    ``continued``: its driver simulated past the termination already
+    (:func:`continued_past_termination`), the log holds those seconds."""
     es = streams.streams
-    if cfg.hold_after_termination > 0 and ended_by in TERMINATIONS_HELD and not streams.damaged:
+    if cfg.hold_after_termination > 0 and ended_by in TERMINATIONS_HELD and not continued and not streams.damaged:
         es = hold_after_termination(es, cfg.hold_after_termination)
     raw = make_samples(es, config=label)
     frames = len(range(0, len(es.camera_stamps), max(int(label.stride), 1)))
@@ -617,6 +650,8 @@ class EpisodeReport:
     dropped: dict[str, int] = dataclasses.field(default_factory=dict)
     first_stamp: float | None = None  # s, log clock
     seconds: float = 0.0  # wall time spent
+    # after its collision or stall: "continued" (simulated, in the log), "held" (appended), "" (neither)
+    after_termination: str = ""
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -631,6 +666,11 @@ class EpisodeReport:
             + (f", world {self.world_seed}" if self.world_seed is not None else "")
             + (f" (dropped: {drops})" if drops else "")
         )
+        ended = self.episode_end.get("ended_by", "")
+        if self.after_termination == "continued":
+            s += f"; continued past its {ended} in the log ({self.episode_end.get('continue_after_s')} s simulated)"
+        elif self.after_termination == "held":
+            s += f"; held after its {ended}"
         if self.status == "truncated":
             s += f"; TRUNCATED, used up to the damage: {self.reason}"
         elif self.reason:
@@ -804,7 +844,14 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
                         f"camera_info changes within the episode ({streams.camera_changes} messages differ)"
                     )
                 _check_images(streams, cam)
-                samples, dropped = episode_samples(streams, label, cfg, ended_by=rep.episode_end.get("ended_by", ""))
+                rep.after_termination = after_termination(rep.episode_end, cfg, damaged=streams.damaged)
+                samples, dropped = episode_samples(
+                    streams,
+                    label,
+                    cfg,
+                    ended_by=rep.episode_end.get("ended_by", ""),
+                    continued=continued_past_termination(rep.episode_end),
+                )
             except EpisodeError as exc:
                 rep.status, rep.reason = "skipped", str(exc)
             else:
@@ -875,6 +922,9 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         "used": sum(r.samples > 0 for r in reports),
         "skipped": sum(r.status == "skipped" for r in reports),
         "truncated": sum(r.status == "truncated" for r in reports),
+        # after a collision or stall: simulated on in the log / a held pose appended (--hold-after-termination)
+        "continued": sum(r.status != "skipped" and r.after_termination == "continued" for r in reports),
+        "held": sum(r.status != "skipped" and r.after_termination == "held" for r in reports),
         "samples": int(index["count"]),
         "wall_seconds": round(wall, 2),
         "samples_per_second": round(index["count"] / wall, 1) if wall > 0 else None,
@@ -889,6 +939,13 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
+
+
+def _after_termination_counts(sm: dict) -> str:
+    return (
+        f"{sm.get('continued', 0)} episode(s) continued in the log (simulated), "
+        f"{sm.get('held', 0)} held (--hold-after-termination)"
+    )
 
 
 def _print_info(root: Path) -> int:
@@ -941,6 +998,8 @@ def _print_info(root: Path) -> int:
         )
     sm = md.get("summary")
     if sm:
+        if "continued" in sm:  # data sets built before the field: not said
+            print(f"after a collision or stall: {_after_termination_counts(sm)}")
         print(
             f"built in {sm['wall_seconds']} s ({sm['samples_per_second']} samples/s), "
             f"{sm['bytes_written'] / 1e6:.1f} MB"
@@ -1008,7 +1067,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
         f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
-        "0: off; see docs/DATASET.md)",
+        "0: off). Episodes whose log says the simulator went on past the termination "
+        "(collect --continue-after) are never held; see docs/DATASET.md",
     )
     b.add_argument(
         "--shard-size", type=positive_int, default=BuildConfig.shard_size, help="samples per shard (default 512)"
@@ -1067,7 +1127,8 @@ def main(argv: list[str] | None = None) -> int:
         f"({sm['skipped']} skipped, {sm['truncated']} truncated) to {args.out}: "
         f"{sm['bytes_written'] / 1e6:.1f} MB in {sm['wall_seconds']:.1f} s ({sm['samples_per_second']} samples/s); "
         f"test episode(s) {split['test_episodes']}, train/val/test {split['counts']['train']}/"
-        f"{split['counts']['val']}/{split['counts']['test']}"
+        f"{split['counts']['val']}/{split['counts']['test']}; after a collision or stall: "
+        + _after_termination_counts(sm)
     )
     return 0 if sm["samples"] else 1
 

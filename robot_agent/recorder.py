@@ -40,6 +40,7 @@ CSV_FIELDS = (
     "messages",
     "bytes",
     "ended_by",
+    "continue_after_s",
 )
 
 
@@ -59,6 +60,8 @@ class EpisodeSummary:
     bytes: int
     ended_by: str  # stuck, collision, flipped, off_map, time_limit, mode_change, estop, operator, world_reset, shutdown
     label: str = ""
+    # s the driver simulated past a collision or stall before reporting it (0: off, or a driver without it)
+    continue_after_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -177,25 +180,42 @@ class EpisodeRecorder:
         if self.episode is not None:
             self.episode.frames += 1
 
-    def close(self, ended_by: str, *, now: float, stamp_offset: float) -> EpisodeSummary | None:
+    def close(
+        self,
+        ended_by: str,
+        *,
+        now: float,
+        stamp_offset: float,
+        continue_after: float = 0.0,
+        termination_seen: tuple[str, float] | None = None,
+    ) -> EpisodeSummary | None:
         """Close the open episode (if any) at driver time ``now``; ``stamp_offset``:
-        log time minus driver time, kept in the file for readers."""
+        log time minus driver time, kept in the file for readers.
+        ``continue_after``: the seconds the driver simulates past a collision or
+        stall before it reports it (``TerminationParams.continue_after``);
+        ``termination_seen``: the termination condition the driver met, if any,
+        and its driver time (``SimDriver.termination_seen()``)."""
         ep, rec = self.episode, self.recorder
         self.episode = self.recorder = None
         if ep is None or rec is None:
             return None
         sim_seconds = now - ep.start
-        rec.close(
-            ended_by=ended_by,
-            extra={
-                "kind": ep.kind,
-                "episode_index": ep.index,
-                "frames": ep.frames,
-                "sim_seconds": f"{sim_seconds:.3f}",
-                "stamp_epoch_s": f"{stamp_offset:.6f}",
-                "dt": self.dt,
-            },
-        )
+        continue_after = max(0.0, float(continue_after))
+        extra: dict[str, Any] = {
+            "kind": ep.kind,
+            "episode_index": ep.index,
+            "frames": ep.frames,
+            "sim_seconds": f"{sim_seconds:.3f}",
+            "stamp_epoch_s": f"{stamp_offset:.6f}",
+            "dt": self.dt,
+            "continue_after_s": f"{continue_after:g}",
+        }
+        if termination_seen is not None:
+            kind, stamp = termination_seen
+            extra["termination_seen"] = kind
+            extra["termination_seen_stamp"] = f"{stamp + stamp_offset:.6f}"
+            extra["termination_seen_at_s"] = f"{stamp - ep.start:.3f}"
+        rec.close(ended_by=ended_by, extra=extra)
         summary = EpisodeSummary(
             index=ep.index,
             kind=ep.kind,
@@ -209,6 +229,7 @@ class EpisodeRecorder:
             bytes=ep.path.stat().st_size,
             ended_by=ended_by,
             label=ep.label,
+            continue_after_s=continue_after,
         )
         self.episodes.append(summary)
         log.info("episode %s %d ended by %s after %.1f s", ep.kind, ep.index, ended_by, sim_seconds)

@@ -4,7 +4,9 @@ Each is off by default; these tests check what each does when on."""
 
 from __future__ import annotations
 
+import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,8 +17,8 @@ from cropnav.planner.data import PhotometricAugment, ShardDataset
 from cropnav.planner.models import build_model, load_model, save_model
 from cropnav.planner.models.common import make_backbone
 from cropnav.robot_agent.driver import Command, Termination
-from cropnav.robot_agent.sim import CourseParams, SimDriver, TerminationParams
-from cropnav.robot_agent.sim.course import Appearance, AppearanceRanges
+from cropnav.robot_agent.random_commands import RandomCommandConfig
+from cropnav.robot_agent.sim import Appearance, AppearanceRanges, CourseParams, SimDriver, TerminationParams
 from cropnav.robot_agent.sim.scenarios import place_on_course
 
 torch.set_num_threads(1)  # as the other model tests: two threads on two loaded cores spin for seconds
@@ -123,6 +125,155 @@ def test_a_snapshot_keeps_a_pending_termination(drivers):
     assert drv.termination() is None and drv.termination_seen() is not None
     _drive(drv, Command(speed=2.0, steering=0.0), 5.0)
     assert (drv.termination(), drv.time) == end
+
+
+# --- 1b. the data set builder knows which episodes ran past their termination ----------
+
+# straight at 2 m/s into the tree ahead, whatever the seed: the collision of the tests above
+STRAIGHT = RandomCommandConfig(min_speed=2.0, max_speed=2.0, max_steering=0.0, stop_probability=0.0, heading_gain=0.0)
+LOG_FIELDS = ("actions", "dp", "dr", "bump", "positions", "stamp", "episode")
+CONTINUED_FIELDS = ("continue_after_s", "termination_seen", "termination_seen_stamp", "termination_seen_at_s")
+
+
+class TreeStartDriver(SimDriver):
+    """The real simulator on the small course, every episode starting 3 m before a tree, facing it
+    (``_at_a_tree``): what `cropnav collect --driver` builds, with the collision of the tests above."""
+
+    def __init__(self, **kw):
+        kw.setdefault("course_params", SMALL)
+        super().__init__(**kw)
+
+    def reset(self, *, seed=None):
+        super().reset(seed=seed)
+        _at_a_tree(self)
+
+
+def _legacy_copy(src, dst):
+    """A byte-level copy of an episode log whose end metadata lacks the termination fields:
+    a log recorded before they existed."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g)
+        header = reader.get_header()
+        w.start(profile=header.profile, library=header.library)
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, {k: v for k, v in m.metadata.items() if k not in CONTINUED_FIELDS})
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {
+            cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+            for cid, c in summary.channels.items()
+        }
+        for _, channel, message in reader.iter_messages(log_time_order=True):
+            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
+        w.finish()
+    return dst
+
+
+def _load(root):
+    info = json.loads((root / "index.json").read_text())
+    return {f: np.concatenate([np.load(root / s["dir"] / f"{f}.npy") for s in info["shards"]]) for f in LOG_FIELDS}
+
+
+@pytest.fixture(scope="module")
+def collision_logs(tmp_path_factory):
+    """One collection episode into the tree without continue_after, one with 3 s of it (the
+    driver bound by `cropnav collect --continue-after 3`'s own flag handling), and a copy of the
+    first as an older recorder wrote it (no termination fields)."""
+    from cropnav.robot_agent import collect as collect_mod
+
+    root = tmp_path_factory.mktemp("collisions")
+    kw = dict(episodes=1, seconds=12.0, world_seed=1, episodes_per_world=1, commands=STRAIGHT, progress=False)
+    off = collect_mod.collect(root / "off", driver=TreeStartDriver, **kw)
+    args = collect_mod.build_parser().parse_args(["--continue-after", "3", "--driver", f"{__name__}:TreeStartDriver"])
+    on = collect_mod.collect(root / "on", driver=collect_mod._driver_factory(args), **kw)
+    legacy = _legacy_copy(root / "off" / "episodes" / "ep_00000.mcap", root / "legacy.mcap")
+    return SimpleNamespace(
+        root=root,
+        off=root / "off" / "episodes" / "ep_00000.mcap",
+        on=root / "on" / "episodes" / "ep_00000.mcap",
+        legacy=legacy,
+        index_off=off.index,
+        index_on=on.index,
+    )
+
+
+def test_the_episode_log_says_it_was_simulated_past_its_collision(collision_logs):
+    from cropnav.robot_agent.wire import LogReader
+
+    on, off = LogReader(collision_logs.on), LogReader(collision_logs.off)
+    end_on, end_off = on.end_metadata, off.end_metadata
+    assert end_on["ended_by"] == end_off["ended_by"] == "collision"
+    assert end_on["continue_after_s"] == "3" and end_off["continue_after_s"] == "0"
+    assert end_on["termination_seen"] == end_off["termination_seen"] == "collision"
+    # the same collision, at the same time (nothing before it depends on the option), on the log's clock
+    seen_on, seen_off = float(end_on["termination_seen_stamp"]), float(end_off["termination_seen_stamp"])
+    epoch_on, epoch_off = float(end_on["stamp_epoch_s"]), float(end_off["stamp_epoch_s"])
+    assert seen_on - epoch_on == pytest.approx(seen_off - epoch_off, abs=1e-6)
+    assert float(end_on["termination_seen_at_s"]) == pytest.approx(float(end_off["termination_seen_at_s"]), abs=1e-6)
+    # reported on its tick without the option, 3 s of simulation later with it
+    assert 0.0 <= off.end_time - seen_off < 0.15
+    assert 3.0 - 0.05 <= on.end_time - seen_on < 3.2
+    assert float(end_on["sim_seconds"]) - float(end_off["sim_seconds"]) == pytest.approx(3.0, abs=0.11)
+    # the collect index says it per episode too
+    assert collision_logs.index_on["episodes"][0]["continue_after_s"] == 3.0
+    assert collision_logs.index_off["episodes"][0]["continue_after_s"] == 0.0
+    assert "continue_after_s" not in LogReader(collision_logs.legacy).end_metadata
+
+
+def test_the_builder_holds_only_the_episodes_that_stopped_at_their_collision(collision_logs, capsys):
+    from cropnav.robot_agent.dataset import BuildConfig, build, continued_past_termination, main
+
+    logs = [collision_logs.legacy, collision_logs.off, collision_logs.on]  # ids 0, 1, 2
+    small = ["--width", "56", "--height", "32", "--no-progress", "--test-episode", "none"]
+    mixed = collision_logs.root / "mixed"
+    assert main(["build", *map(str, logs), "-o", str(mixed), *small]) == 0  # --hold-after-termination 3, default
+    printed = capsys.readouterr().out
+    assert "1 episode(s) continued in the log (simulated), 2 held" in printed
+    assert "continued past its collision in the log (3 s simulated)" in printed
+    assert printed.count("held after its collision") == 2
+    index = json.loads((mixed / "index.json").read_text())
+    md = index["metadata"]
+    assert [s["after_termination"] for s in md["sources"]] == ["held", "held", "continued"]
+    assert md["summary"]["continued"] == 1 and md["summary"]["held"] == 2
+    assert md["build"]["hold_after_termination"] == 3.0
+    assert not continued_past_termination({"ended_by": "collision"})  # an older log: held as before
+    assert continued_past_termination(md["sources"][2]["episode_end"])
+    capsys.readouterr()
+    assert main(["info", str(mixed)]) == 0
+    assert (
+        "after a collision or stall: 1 episode(s) continued in the log (simulated), 2 held" in capsys.readouterr().out
+    )
+
+    # the same logs with no hold at all: the continued episode's samples are the same, the others lose theirs
+    plain = collision_logs.root / "plain"
+    cfg = BuildConfig(width=56, height=32, test_episode="none", hold_after_termination=0.0)
+    index0 = build(logs, plain, config=cfg, progress=False, echo=lambda *_: None)
+    assert index0["metadata"]["summary"]["continued"] == 1 and index0["metadata"]["summary"]["held"] == 0
+    a, b = _load(mixed), _load(plain)
+    n_mixed = [index["episodes"].get(str(i), 0) for i in range(3)]
+    n_plain = [index0["episodes"].get(str(i), 0) for i in range(3)]
+    # the held pose gives the ~2 s into the tree a future: without it, no window at all
+    assert n_mixed[0] == n_mixed[1] >= 10 and n_plain[0] == n_plain[1] == 0
+    assert n_mixed[2] == n_plain[2] >= 10
+    for f in LOG_FIELDS:
+        np.testing.assert_array_equal(a[f][a["episode"] == 2], b[f][b["episode"] == 2])
+
+    # the continued episode's last sample: throttle on, the car against the trunk, real physics
+    last = np.flatnonzero(a["episode"] == 2)[-1]
+    assert a["actions"][last][:, 0].min() > 1.0  # commanded 2 m/s all the window
+    assert np.ptp(a["positions"][last][:, 0]) < 0.3  # hardly moving
+    assert a["bump"][last][-3:].min() > 0  # the IMU shakes on after the collision
+    # the legacy episodes' last samples end in the held pose: no motion, a constant IMU
+    for ep in (0, 1):
+        held = np.flatnonzero(a["episode"] == ep)[-1]
+        assert a["actions"][held][:, 0].min() > 1.0  # the last command held
+        np.testing.assert_array_equal(a["positions"][held][-1], a["positions"][held][-2])
+        assert a["bump"][held][-1] == pytest.approx(0.0, abs=1e-12)
+    assert a["bump"][last][-1] > 1e-6
 
 
 # --- 2. appearance randomisation -----------------------------------------------------

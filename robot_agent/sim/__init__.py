@@ -15,6 +15,7 @@ from .car import LIMITS, CarParams  # noqa: E402
 from .course import (  # noqa: E402
     TERRAIN_TYPES,
     Appearance,
+    AppearanceRanges,
     Course,
     CourseParams,
     Tree,
@@ -27,6 +28,7 @@ __all__ = [
     "LIMITS",
     "TERRAIN_TYPES",
     "Appearance",
+    "AppearanceRanges",
     "CarParams",
     "Course",
     "CourseParams",
