@@ -49,6 +49,10 @@ BENCHES: dict[str, tuple[str, str]] = {
     ),
     "oracle": ("cropnav.robot_agent.oracle", "seconds per oracle plan (batched MuJoCo rollouts) for K = 32, 256, 1024"),
     "plan": ("cropnav.planner.bench_plan", "plan latency for K = 256, 1024, 4096 samples"),
+    "plan-size": (
+        "cropnav.dashboard.bench_plan_size",
+        "bytes of one K = 1024 plan: bus message, page JSON, page binary",
+    ),
     "dashboard": ("cropnav.dashboard.bench", "frame publication to browser paint latency"),
     "replay": ("cropnav.dashboard.bench_replay", "opening and seeking a 10-minute log"),
     "agent": (

@@ -113,15 +113,19 @@ class ClientSlot:
 
     def take(self) -> list[Any]:
         """Everything waiting, frames last (so that the overlay data is there first)."""
-        out: list[Any] = []
+        return [message for _, message in self.take_kinds()]
+
+    def take_kinds(self) -> list[tuple[str, Any]]:
+        """:meth:`take` with each message's kind: both frames and plans are bytes, and only frames count as frames."""
+        out: list[tuple[str, Any]] = []
         for kind in self.appended:
-            out.extend(self.appended[kind])
+            out.extend((kind, m) for m in self.appended[kind])
             self.appended[kind].clear()
         frame = self.pending.pop("frame", None)
-        out.extend(self.pending.values())
+        out.extend(self.pending.items())
         self.pending.clear()
         if frame is not None:
-            out.append(frame)
+            out.append(("frame", frame))
         self.event.clear()
         return out
 
@@ -275,7 +279,7 @@ class LiveState:
         self.tf: Any = None
         self.camera: CameraModel | None = None
         self.plan: Any = None  # PlanView
-        self.plan_json: dict[str, Any] | None = None
+        self.plan_message: bytes | None = None  # the binary plan message (overlay.plan_payload) the page has
         self.status: Any = None
         self.status_json: dict[str, Any] | None = None
         self.status_time: float | None = None  # monotonic receive time
@@ -543,10 +547,10 @@ class LiveState:
         self._notify("plan")
 
     def _publish_plan(self, view: Any) -> None:
-        payload = plan_payload(view, self.camera)
+        message = plan_payload(view, self.camera)
         with self.lock:
-            self.plan_json = payload
-        self.hub.post("plan", payload)
+            self.plan_message = message
+        self.hub.post("plan", message)
 
     def _on_status(self, msg: Any) -> None:
         t = stamp_seconds(msg.header.stamp)

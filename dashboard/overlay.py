@@ -12,10 +12,11 @@ frames, up to ~0.9 m at 1.5 m/s), so each frame taken after the car moved
 carries the plan re-projected from where the car is then
 (:func:`frame_overlay`, with :func:`motion_between` from odometry): the
 trajectories stay on the ground they were planned over. Pixels travel packed
-(:meth:`Pixels.packed`: int16 counts of 0.1 px, base64) so that a frame header
-with K = 1024 trajectories stays near 55 kB. The colour map (viridis, low cost
-dark, high cost yellow) is shared with the page (static/app.js has the same
-stops) and the 3D scene.
+(:meth:`Pixels.raw`: varint steps of 0.1 px counts; raw bytes in the binary
+plan message, base64 in a frame header's overlay, :meth:`Pixels.packed`) so
+that a frame header with K = 1024 trajectories stays near 40 kB and the plan
+message at 45-50 kB. The colour map (viridis, low cost dark, high cost yellow)
+is shared with the page (static/app.js has the same stops) and the 3D scene.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ import numpy as np
 from cropnav.planner.geometry import CameraModel
 from cropnav.robot_agent.wire import PlanView
 
+from .frames import decode_frame_header, encode_frame, finite_json
+
 __all__ = [
     "VIRIDIS",
     "CHOSEN_RGB",
@@ -45,12 +48,13 @@ __all__ = [
     "point_pixel",
     "goal_pixel",
     "plan_payload",
+    "decode_plan",
     "plan_arrays",
+    "plan_pixels",
     "frame_overlay",
     "draw_plan",
     "draw_runs",
     "motion_between",
-    "motion_json",
     "camera_json",
 ]
 
@@ -157,7 +161,16 @@ class Pixels:
         return out
 
     def packed(self) -> dict[str, Any]:
-        """The wire form: {k, n, px}, px base64 of the points in (k, n) order,
+        """The JSON form (a frame header's overlay): {k, n, px}, px the base64 of :meth:`raw`."""
+        K, N = self.counts.shape[:2]
+        return {"k": K, "n": N, "px": base64.b64encode(self.raw()).decode("ascii")}
+
+    @classmethod
+    def from_packed(cls, packed: dict[str, Any]) -> Pixels:
+        return cls.from_raw(base64.b64decode(packed["px"]), int(packed["k"]), int(packed["n"]))
+
+    def raw(self) -> bytes:
+        """The wire form: the points in (k, n) order,
         each a point not drawn (one byte, 0) or u then v as steps in counts
         from a reference point: after two drawn points, their straight
         continuation (2 p[n-1] - p[n-2]); else the last drawn point before it
@@ -166,13 +179,11 @@ class Pixels:
         3, ...) plus one, 7 bits a byte, low bits first, the top bit set on
         every byte but the last. Lossless; K = 1024 plans of 10 points take
         ~27 kB instead of 40 kB. static/app.js ``unpackRuns`` reads it."""
-        K, N = self.counts.shape[:2]
-        return {"k": K, "n": N, "px": base64.b64encode(_pack_counts(self.counts)).decode("ascii")}
+        return _pack_counts(self.counts)
 
     @classmethod
-    def from_packed(cls, packed: dict[str, Any]) -> Pixels:
-        K, N = int(packed["k"]), int(packed["n"])
-        return cls(_unpack_counts(base64.b64decode(packed["px"]), K, N))
+    def from_raw(cls, raw: bytes, k: int, n: int) -> Pixels:
+        return cls(_unpack_counts(bytes(raw), int(k), int(n)))
 
 
 def _pack_counts(counts: np.ndarray) -> bytes:
@@ -318,11 +329,6 @@ def motion_between(plan_pose, frame_pose, *, min_shift: float = 1e-3, min_turn: 
     return M
 
 
-def motion_json(M: np.ndarray | None) -> list[float] | None:
-    """The rows of M's upper 3x4 (the frame header's ``motion``)."""
-    return None if M is None else [round(float(x), 6) for x in M[:3, :].reshape(-1)]
-
-
 def frame_overlay(
     view: PlanView | None, camera: CameraModel | None, motion: np.ndarray | None
 ) -> dict[str, Any] | None:
@@ -365,25 +371,48 @@ def _finite(values: np.ndarray, digits: int = 4) -> list:
     )
 
 
-def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
-    """The JSON message the page draws: {type: 'plan', ...}.
+def plan_payload(view: PlanView, camera: CameraModel | None, *, index: int | None = None) -> bytes:
+    """The binary plan message the page draws (:func:`dashboard.frames.encode_frame`):
+    uint32 LE header length, the JSON header, then the per-sample arrays, raw
+    little-endian, one after another.
 
-    ``pixels`` (:meth:`Pixels.packed`) are the trajectories at the plan's
-    pose; null while the camera model is not known. The per-sample numbers
-    travel as base64 of little-endian arrays: ``total`` float32 (K,), the
-    colours; ``costs`` float16 (K, C), ``bump_max`` float16 (K,) and
-    ``command0`` float16 (K, 2), the hover table. static/app.js
-    ``unpackPlan`` and :func:`plan_arrays` read them (NaN: not finite). K =
-    1024: ~55 kB (it was ~115 kB as JSON lists).
+    The header holds the plan's scalars ({type: 'plan', stamp, model, K, H, dt,
+    cost_names, lo, hi, chosen, latency, goal_px, goal_base}, ``index`` the
+    log's plan number when the replay gives it), ``pixels`` {k, n} (null while
+    the camera model is not known: no pixels then) and ``buffers``: per array
+    {name, dtype, shape, offset, length}, offset and length in bytes from the
+    end of the header. The arrays: ``total`` float32 (K,), the colours;
+    ``costs`` float16 (K, C), ``bump_max`` float16 (K,) and ``command0`` float16
+    (K, 2), the hover table; ``pixels`` uint8, :meth:`Pixels.raw` of the
+    trajectories at the plan's pose. static/app.js ``unpackPlan`` and
+    :func:`decode_plan` read it (NaN, and float16 overflow, read as not finite).
+    K = 1024, H = 10: 45-50 kB (59-66 kB when the arrays travelled as base64 in
+    JSON, ~115 kB as JSON lists; measured by ``cropnav bench plan-size`` and
+    tests/test_plan_compact.py).
     """
     K = int(view.positions.shape[0])
     lo, hi = cost_range(view.total_cost)
-    pixels = None if camera is None else project_trajectories(camera, view.positions).packed()
+    pixels = None if camera is None else project_trajectories(camera, view.positions)
     goal_px = None if camera is None else point_pixel(camera, view.goal)
     bump = np.asarray(view.bumpiness, dtype=np.float64)
     bump_max = np.nanmax(bump, axis=1) if bump.ndim == 2 and bump.shape[1] and np.isfinite(bump).any() else np.zeros(K)
     command0 = view.commands[:, 0, :] if view.commands.size else np.full((K, 2), np.nan)
-    return {
+    arrays = [
+        ("total", _wire(view.total_cost, "<f4", (K,))),
+        ("costs", _wire(view.costs, "<f2", (K, len(view.cost_names)))),
+        ("bump_max", _wire(bump_max, "<f2", (K,))),
+        ("command0", _wire(command0, "<f2", (K, 2))),
+    ]
+    if pixels is not None:
+        # at plan time; frames after the car moved carry their own (frame_overlay)
+        arrays.append(("pixels", np.frombuffer(pixels.raw(), np.uint8)))
+    buffers, offset = [], 0
+    for name, a in arrays:
+        buffers.append(
+            {"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "length": a.nbytes}
+        )
+        offset += a.nbytes
+    header: dict[str, Any] = {
         "type": "plan",
         "stamp": view.stamp,
         "model": view.model,
@@ -391,40 +420,57 @@ def plan_payload(view: PlanView, camera: CameraModel | None) -> dict[str, Any]:
         "H": int(view.positions.shape[1]),
         "dt": view.dt,
         "cost_names": list(view.cost_names),
-        "costs": _b64(view.costs, "<f2"),
-        "total": _b64(view.total_cost, "<f4"),
         "lo": lo,
         "hi": hi,
         "chosen": int(view.chosen),
         "latency": view.latency,
-        "bump_max": _b64(bump_max, "<f2"),
-        "command0": _b64(command0, "<f2"),
-        "pixels": pixels,  # at plan time; frames after the car moved carry their own (frame_overlay)
         "goal_px": goal_px,
         "goal_base": _finite(view.goal),
+        "pixels": None if pixels is None else {"k": K, "n": int(pixels.counts.shape[1])},
+        "buffers": buffers,
     }
+    if index is not None:
+        header["index"] = int(index)
+    return encode_frame(finite_json(header), b"".join(a.tobytes() for _, a in arrays))
 
 
-def _b64(values: np.ndarray, dtype: str) -> str:
-    with np.errstate(over="ignore"):  # beyond float16: inf, which reads as not finite
-        return base64.b64encode(np.asarray(values, dtype=np.float64).astype(dtype).tobytes()).decode("ascii")
+def _wire(values: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float16: inf, which reads as not finite
+        return np.asarray(values, dtype=np.float64).astype(dtype).reshape(shape)
 
 
-def plan_arrays(payload: dict[str, Any]) -> dict[str, np.ndarray]:
-    """A plan payload's per-sample arrays as the page reads them: total (K,),
+def decode_plan(data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """A binary plan message's header and its arrays as sent (their dtypes and shapes)."""
+    header, payload = decode_frame_header(data)
+    if header.get("type") != "plan":
+        raise ValueError(f"not a plan message: type {header.get('type')!r}")
+    arrays = {}
+    for b in header["buffers"]:
+        off, n = int(b["offset"]), int(b["length"])
+        if off < 0 or off + n > len(payload):
+            raise ValueError(f"plan message: buffer {b['name']!r} past the payload's {len(payload)} bytes")
+        arrays[b["name"]] = np.frombuffer(
+            payload, dtype=b["dtype"], count=n // np.dtype(b["dtype"]).itemsize, offset=off
+        ).reshape(b["shape"])
+    return header, arrays
+
+
+def plan_arrays(data: bytes) -> dict[str, np.ndarray]:
+    """A plan message's per-sample arrays as the page reads them: total (K,),
     costs (K, C), bump_max (K,), command0 (K, 2), float64, NaN where not finite."""
-    K, C = int(payload["K"]), len(payload["cost_names"])
+    _, arrays = decode_plan(data)
+    out = {}
+    for name in ("total", "costs", "bump_max", "command0"):
+        a = arrays[name].astype(np.float64)
+        out[name] = np.where(np.isfinite(a), a, np.nan)
+    return out
 
-    def read(name: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-        a = np.frombuffer(base64.b64decode(payload[name]), dtype=dtype).astype(np.float64).reshape(shape)
-        return np.where(np.isfinite(a), a, np.nan)
 
-    return {
-        "total": read("total", "<f4", (K,)),
-        "costs": read("costs", "<f2", (K, C)),
-        "bump_max": read("bump_max", "<f2", (K,)),
-        "command0": read("command0", "<f2", (K, 2)),
-    }
+def plan_pixels(data: bytes) -> Pixels | None:
+    """A plan message's trajectories at the plan's pose, as the page unpacks them (None: no camera then)."""
+    header, arrays = decode_plan(data)
+    p = header["pixels"]
+    return None if p is None else Pixels.from_raw(arrays["pixels"].tobytes(), p["k"], p["n"])
 
 
 # --- drawing into an image (clips) ---------------------------------------------------------

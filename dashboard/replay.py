@@ -5,9 +5,11 @@ No Zenoh bus: the replay reads files only. The page is the live dashboard's
 no WebSocket, and static/replay.js drives it: it asks the server for the frame
 at a log time (``GET /api/replay/frame?t=``), which answers with the same
 binary frame message the live stream sends, its JSON header carrying the
-latest plan, status and camera at that time, the path actually driven in the
-next 3 s (projected into the image, the paper's Fig. 7) and the actual
-bumpiness beside the plan's predicted. Play, pause, step and speed live in
+latest status and camera at that time, the path actually driven in the next
+3 s (projected into the image, the paper's Fig. 7) and the actual bumpiness
+beside the plan's predicted, and the latest plan, when the page does not have
+it yet, as the live binary plan message after the JPEG
+(:func:`dashboard.frames.attached_plan`). Play, pause, step and speed live in
 the browser, which asks for frames by time ("as fast as possible" asks for
 the next frame as soon as the previous one is painted).
 
@@ -243,7 +245,7 @@ class Replay:
         self.session = session
         self.name = name
         self._camera: tuple[tuple[int, int], CameraModel] | None = None
-        self._plans: dict[int, dict[str, Any]] = {}
+        self._plans: dict[tuple[int, int], bytes] = {}  # binary plan messages by (plan index, camera)
         self.lock = threading.Lock()
         # what the 3D scene reads (the LiveState interface it uses), when there is one
         self.view = SceneView(self)
@@ -381,7 +383,9 @@ class Replay:
         self._camera = (key, cam)
         return cam
 
-    def plan_at(self, t: float, cam: CameraModel | None) -> tuple[int, Any, dict[str, Any] | None]:
+    def plan_at(self, t: float, cam: CameraModel | None) -> tuple[int, Any, bytes | None]:
+        """The latest plan at t: its index (-1: none yet), its PlanView and its
+        binary message (:func:`dashboard.overlay.plan_payload`, with the index)."""
         s = self.session
         i = s.index_at("plan", t)
         if i < 0:
@@ -393,8 +397,7 @@ class Replay:
         key = (i, id(cam))
         cached = self._plans.get(key)
         if cached is None:
-            cached = plan_payload(view, cam)
-            cached["index"] = i
+            cached = plan_payload(view, cam, index=i)
             if len(self._plans) > 16:
                 self._plans.clear()
             self._plans[key] = cached
@@ -425,7 +428,7 @@ class Replay:
             speed = math.copysign(math.hypot(v.x, v.y), v.x) if math.isfinite(v.x) else 0.0
         status_i = s.index_at("status", t)
         status = s.decode("status", status_i) if status_i >= 0 else None
-        plan_i, view, plan_json = self.plan_at(t, cam)
+        plan_i, view, plan_message = self.plan_at(t, cam)
         extras: dict[str, Any] = {
             "t": t,
             "t_frame": t_frame,
@@ -434,7 +437,6 @@ class Replay:
             "camera": camera_json(cam),
             "status": _status_payload(status) if status is not None else None,
             "plan_index": plan_i,
-            "plan": plan_json if plan_i != have_plan else None,
         }
         # the truth needs the log after t: a damaged chunk there costs only the truth
         if future:
@@ -480,7 +482,9 @@ class Replay:
         )
         if self.scene_enabled:
             self.view.update(t, fi, color_jpeg, cam, pose, view, status)
-        return encode_frame(header, color_jpeg if depth_jpeg is None else depth_jpeg)
+        # the plan, when the page does not have it yet, after the JPEG (frames.attached_plan)
+        plan = plan_message if plan_i != have_plan else None
+        return encode_frame(header, color_jpeg if depth_jpeg is None else depth_jpeg, plan=plan)
 
     def depth_jpeg(self, di: int) -> bytes | None:
         return depth_view_jpeg(decode_depth(self.session.decode("depth", di)))
@@ -651,12 +655,13 @@ class Replay:
         bgr = cv2.imdecode(np.asarray(s.decode("color", fi).data, dtype=np.uint8), cv2.IMREAD_COLOR)
         img = cv2.resize(bgr, (bgr.shape[1] * scale, bgr.shape[0] * scale), interpolation=cv2.INTER_LINEAR)
         cam = self.camera_at(t)
-        _, view, payload = self.plan_at(t, cam)
-        if payload is not None and cam is not None:
-            # the pixels the page is sent for this frame: the plan's own, or re-projected (frame_overlay)
-            colors = cost_colors(np.asarray(view.total_cost, float), payload["lo"], payload["hi"])
+        _, view, _ = self.plan_at(t, cam)
+        if view is not None and cam is not None:
+            # the pixels the page is sent for this frame: the plan's own, or re-projected (frame_overlay),
+            # in the page's colours (its colour bar spans the plan's cost_range, as cost_colors' does)
+            colors = cost_colors(np.asarray(view.total_cost, float))
             pixels = project_trajectories(cam, view.positions, motion=self.plan_motion(view, self.session.pose_at(t)))
-            draw_plan(img, pixels, colors, payload["chosen"], scale=scale)
+            draw_plan(img, pixels, colors, int(view.chosen), scale=scale)
         if future and cam is not None:
             draw_runs(img, self.future_json(t, cam)["runs"], FUTURE_BGR, 3, scale=scale, outline=6)
         text = f"t {t - s.start_time:7.2f} s  frame {fi}"

@@ -718,9 +718,11 @@ def create_app(
                 _dumps({"type": "hello", "client": client, "robot": robot, "viser_port": scene.port if scene else None})
             )
             slot.put("control", control.as_dict())
-            for message in (live.camera_json(), live.status_json, live.plan_json):
+            for message in (live.camera_json(), live.status_json):
                 if message is not None:
                     slot.put(message["type"], message)
+            if live.plan_message is not None:
+                slot.put("plan", live.plan_message)  # binary (overlay.plan_payload)
             slot.put("series", {"type": "series", "reset": True, "data": live.series_history()})
             with live.lock:
                 entries = list(live.log)
@@ -775,10 +777,11 @@ def _sanitize(value: Any) -> Any:
 async def _send_loop(websocket: WebSocket, slot) -> None:
     while True:
         await slot.event.wait()
-        for message in slot.take():
-            if isinstance(message, (bytes, bytearray)):
+        for kind, message in slot.take_kinds():
+            if isinstance(message, (bytes, bytearray)):  # a camera frame or a plan
                 await websocket.send_bytes(message)
-                slot.sent_frames += 1
+                if kind == "frame":
+                    slot.sent_frames += 1
             else:
                 await websocket.send_text(_dumps(message))
 

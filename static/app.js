@@ -137,7 +137,7 @@
     };
     ws.onmessage = (ev) => {
       if (typeof ev.data === "string") onJson(JSON.parse(ev.data));
-      else onFrame(ev.data);
+      else onBinary(ev.data);
     };
   }
   function send(obj) {
@@ -145,11 +145,24 @@
   }
 
   const decoder = new TextDecoder();
-  let decoding = 0;
-  function onFrame(buf) {
+  // dashboard/frames.py: a binary message is a uint32 LE header length, the
+  // JSON header, its payload; the header's type says which: "frame" (a camera
+  // frame, its JPEG) or "plan" (overlay.plan_payload, its arrays)
+  function readHeader(buf) {
     const n = new DataView(buf).getUint32(0, true);
-    const header = JSON.parse(decoder.decode(new Uint8Array(buf, 4, n)));
-    const blob = new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" });
+    return { header: JSON.parse(decoder.decode(new Uint8Array(buf, 4, n))), start: 4 + n };
+  }
+  function onBinary(buf) {
+    const m = readHeader(buf);
+    if (m.header.type === "plan") onPlan(buf, m);
+    else onFrame(buf, m);
+  }
+  let decoding = 0;
+  function onFrame(buf, m) {
+    const { header, start } = m || readHeader(buf);
+    // a replayed frame may carry the plan message after its JPEG: plan_bytes long
+    const end = buf.byteLength - (header.plan_bytes || 0);
+    const blob = new Blob([new Uint8Array(buf, start, end - start)], { type: "image/jpeg" });
     decoding++;
     createImageBitmap(blob).then((bmp) => {
       decoding--;
@@ -175,16 +188,6 @@
       case "camera":
         state.camera = m;
         resizeCanvas();
-        break;
-      case "plan":
-        unpackPlan(m);
-        m.polylines = m.planPolylines = m.pixels ? unpackRuns(m.pixels) : null;
-        state.plan = m;
-        if (state.pinned >= m.K) state.pinned = -1;
-        state.hover = -1;
-        drawColorbar();
-        updateTrajInfo();
-        requestDraw(false);
         break;
       case "status": {
         const was = state.plan ? planApplies(state.plan) : null;
@@ -229,6 +232,19 @@
         for (const f of state.fieldHooks) f(m.data || {}, !!m.reset);
         break;
     }
+  }
+
+  // a binary plan message (overlay.plan_payload): live from the WebSocket, in
+  // replay after the frame's JPEG (replay.js)
+  function onPlan(buf, m) {
+    const { header, start } = m || readHeader(buf);
+    const p = unpackPlan(header, buf, start);
+    state.plan = p;
+    if (state.pinned >= p.K) state.pinned = -1;
+    state.hover = -1;
+    drawColorbar();
+    updateTrajInfo();
+    requestDraw(false);
   }
 
   // --- the agent's events: arrival, failure (with its reason), e-stop --------------------
@@ -335,20 +351,21 @@
   // message carries its trajectories' pixels at the plan's time; a frame taken
   // after the car moved carries them re-projected from where the car is then
   // (header.overlay, for the plan whose stamp it names), so that they stay on
-  // the ground they were planned over. Both come packed: {k, n, px}, px the
-  // base64 of k * n * 2 little-endian int16 counts of 0.1 px (u, v), -32768
-  // where a point is not drawn (behind the camera); a trajectory is drawn as
-  // its runs of consecutive drawn points (Pixels.runs in overlay.py).
-  function unpackRuns(o) {
-    // Pixels.packed in overlay.py: per point a varint 0 (not drawn) or u then v
+  // the ground they were planned over. Both come packed (Pixels.raw in
+  // overlay.py): k trajectories of n points, counts of 0.1 px (u, v), the raw
+  // bytes in the plan message, their base64 (o.px) in a frame header's
+  // overlay; a point behind the camera is not drawn, and a trajectory is drawn
+  // as its runs of consecutive drawn points (Pixels.runs in overlay.py).
+  function unpackRuns(o, bytes) {
+    // Pixels.raw in overlay.py: per point a varint 0 (not drawn) or u then v
     // as varint zigzag+1 steps from a reference (after two drawn points their
     // straight continuation, else the last drawn point, else the previous
     // trajectory's first drawn point, else 0, 0), in counts of 0.1 px
-    const bin = atob(o.px), n = bin.length, out = [];
+    const bin = bytes || Uint8Array.from(atob(o.px), (c) => c.charCodeAt(0)), n = bin.length, out = [];
     let i = 0, anchor = [0, 0];
     const varint = () => {
       let v = 0, mul = 1, b;
-      do { b = bin.charCodeAt(i++); v += (b & 127) * mul; mul *= 128; } while (b & 128 && i < n);
+      do { b = bin[i++]; v += (b & 127) * mul; mul *= 128; } while (b & 128 && i < n);
       return v;
     };
     const step = (code) => { const z = code - 1; return z & 1 ? -(z + 1) / 2 : z / 2; };
@@ -376,30 +393,31 @@
     }
     return out;
   }
-  // overlay.py plan_payload: the per-sample numbers as base64 little-endian
-  // arrays (total float32, costs/bump_max/command0 float16), read into lists
-  // with null where not finite
-  function unpackPlan(m) {
-    if (typeof m.total !== "string") return; // already read
-    const bytes = (b64) => { const s = atob(b64), a = new Uint8Array(s.length); for (let i = 0; i < s.length; i++) a[i] = s.charCodeAt(i); return new DataView(a.buffer); };
+  // overlay.py plan_payload: the header's scalars, and its buffers
+  // ({name, dtype, shape, offset, length}, from the end of the header) read
+  // from the message: total float32, costs/bump_max/command0 float16 as lists
+  // with null where not finite, pixels (Pixels.raw) as each trajectory's runs
+  function unpackPlan(header, buf, start) {
+    const p = { ...header };
+    delete p.buffers;
     const half = (h) => {
       const e = (h >> 10) & 31, f = h & 1023, sg = h & 0x8000 ? -1 : 1;
       return e === 31 ? null : sg * (e === 0 ? f * 2 ** -24 : (1 + f / 1024) * 2 ** (e - 15));
     };
-    const f16 = (b64, w, flat) => {
-      const d = bytes(b64), out = [];
-      for (let k = 0; k < m.K; k++) {
-        const row = [];
-        for (let c = 0; c < w; c++) row.push(half(d.getUint16(2 * (k * w + c), true)));
-        out.push(flat ? row[0] : row);
-      }
-      return out;
+    const READ = {
+      "<f4": [4, (d, i) => { const x = d.getFloat32(4 * i, true); return isFinite(x) ? x : null; }],
+      "<f2": [2, (d, i) => half(d.getUint16(2 * i, true))],
     };
-    const t = bytes(m.total);
-    m.total = Array.from({ length: t.byteLength / 4 }, (_, k) => { const x = t.getFloat32(4 * k, true); return isFinite(x) ? x : null; });
-    m.costs = f16(m.costs, m.cost_names.length, false);
-    m.bump_max = f16(m.bump_max, 1, true);
-    m.command0 = f16(m.command0, 2, false);
+    const bytes = {};
+    for (const b of header.buffers) {
+      if (b.name === "pixels") { bytes.pixels = new Uint8Array(buf, start + b.offset, b.length); continue; }
+      const [size, get] = READ[b.dtype], d = new DataView(buf, start + b.offset, b.length);
+      const flat = Array.from({ length: b.length / size }, (_, i) => get(d, i));
+      const w = b.shape[1]; // (K,): a list; (K, W): a list of rows
+      p[b.name] = b.shape.length > 1 ? Array.from({ length: b.shape[0] }, (_, k) => flat.slice(k * w, (k + 1) * w)) : flat;
+    }
+    p.polylines = p.planPolylines = p.pixels && bytes.pixels ? unpackRuns(p.pixels, bytes.pixels) : null;
+    return p;
   }
   function applyOverlay(header) {
     const p = state.plan;
@@ -1305,7 +1323,7 @@
   state.canvasPixel = (x, y) => Array.from(ctx.getImageData(Math.round(x), Math.round(y), 1, 1).data);
 
   // the handlers replay.js drives
-  window.__cropnav = { onJson, onFrame, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene, fitCanvas };
+  window.__cropnav = { onJson, onFrame, onPlan, notify, api, requestDraw, fmt, esc, viridis, setPill, addSeries, drawPlots, setScene, fitCanvas };
 
   updateControl();
   updateWaypoints();

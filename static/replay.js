@@ -1,8 +1,10 @@
 // cropnav replay: drives the dashboard page (app.js) from a recorded log.
 // The server (dashboard/replay.py) answers GET /api/replay/frame?t= with the
 // live stream's binary frame message; its header's `replay` field carries the
-// latest plan, status and camera at t, the path actually driven in the next
-// 3 s and the plan's truth. Play, pause, step and speed live here: frames are
+// latest status and camera at t, the path actually driven in the next 3 s and
+// the plan's truth, and the latest plan, when the page does not have it yet,
+// follows the JPEG as the live binary plan message (header.plan_bytes long).
+// Play, pause, step and speed live here: frames are
 // asked for by time, one request in flight, the newest wish wins.
 "use strict";
 
@@ -202,7 +204,8 @@
     R.t = t; R.header = header; R.extras = x; R.future = x.future || null; R.truth = x.truth || null;
     if (x.camera && (!D.camera || D.camera.width !== x.camera.width || D.camera.fx !== x.camera.fx)) C.onJson(x.camera);
     if (x.plan_index !== R.planIndex) {
-      if (x.plan) C.onJson(x.plan);
+      // the plan the page does not have yet: the live binary plan message, after the JPEG
+      if (header.plan_bytes) C.onPlan(buf.slice(buf.byteLength - header.plan_bytes));
       else if (x.plan_index < 0) { D.plan = null; }
       R.planIndex = x.plan_index;
     }

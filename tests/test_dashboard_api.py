@@ -4,6 +4,7 @@ WebSocket stream and its latest-only fan-out."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -15,7 +16,7 @@ from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import free_endpoint, wait_for
 
 from cropnav.dashboard.live import ClientSlot, decode_frame_header
-from cropnav.dashboard.overlay import Pixels, cost_colors, plan_arrays, plan_payload
+from cropnav.dashboard.overlay import cost_colors, decode_plan, plan_arrays, plan_payload, plan_pixels
 from cropnav.robot_agent.synthetic_driver import ground_depth
 from cropnav.robot_agent.wire import plan_view
 
@@ -242,15 +243,16 @@ def test_plan_payload_is_the_plan_projected(stack):
     payload = plan_payload(view, agent.camera)
     uv, ok = agent.camera.project_base(view.positions[view.chosen])
     assert ok.all()
-    assert np.allclose(np.array(Pixels.from_packed(payload["pixels"]).runs()[view.chosen][0]), uv, atol=0.06)
-    assert payload["chosen"] == view.chosen and payload["K"] == view.positions.shape[0]
+    assert np.allclose(np.array(plan_pixels(payload).runs()[view.chosen][0]), uv, atol=0.06)
+    header = decode_plan(payload)[0]
+    assert header["type"] == "plan" and header["chosen"] == view.chosen and header["K"] == view.positions.shape[0]
     arrays = plan_arrays(payload)  # the page's numbers, as it reads them
     assert arrays["total"].tolist() == pytest.approx(view.total_cost.tolist(), rel=1e-4)
     assert arrays["costs"][0].tolist() == pytest.approx(view.costs[0].tolist(), rel=1e-3, abs=1e-4)
     colors = cost_colors(view.total_cost)
     assert tuple(colors[int(np.argmin(view.total_cost))]) == (0x44, 0x01, 0x54)
     assert tuple(colors[int(np.argmax(view.total_cost))]) == (0xFD, 0xE7, 0x25)
-    json.dumps(payload, allow_nan=False)
+    json.dumps(header, allow_nan=False)
 
 
 def test_the_websocket_streams_frames_plan_status_and_series(stack):
@@ -263,9 +265,13 @@ def test_the_websocket_streams_frames_plan_status_and_series(stack):
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not (len(frames) >= 5 and {"plan", "status", "series", "hello"} <= kinds):
             m = ws.recv(timeout=2)
-            if isinstance(m, bytes):
-                header, jpeg = decode_frame_header(m)
-                assert jpeg[:2] == b"\xff\xd8"
+            if isinstance(m, bytes):  # a camera frame or a plan: the header's type says which
+                header, payload = decode_frame_header(m)
+                if header["type"] == "plan":
+                    kinds.add("plan")
+                    assert plan_arrays(m)["total"].shape == (header["K"],)
+                    continue
+                assert header["type"] == "frame" and payload[:2] == b"\xff\xd8"
                 frames.append(header)
             else:
                 kinds.add(json.loads(m)["type"])
@@ -273,7 +279,7 @@ def test_the_websocket_streams_frames_plan_status_and_series(stack):
         depth_header = None
         while time.monotonic() < deadline + 3 and depth_header is None:
             m = ws.recv(timeout=2)
-            if isinstance(m, bytes) and decode_frame_header(m)[0]["kind"] == "depth":
+            if isinstance(m, bytes) and decode_frame_header(m)[0].get("kind") == "depth":
                 depth_header = decode_frame_header(m)[0]
     assert {"hello", "plan", "status", "series", "camera", "control"} <= kinds
     seqs = [f["seq"] for f in frames]
@@ -301,6 +307,39 @@ def test_a_slow_client_gets_the_latest_frame_not_a_queue():
     assert len([m for m in out if isinstance(m, dict) and m["type"] == "series"]) == 50
     assert slot.dropped_frames == 49
     assert slot.take() == []
+
+
+def test_the_send_loop_sends_plans_as_binary_and_counts_only_camera_frames():
+    import asyncio
+
+    from cropnav.dashboard.server import _send_loop
+
+    class Socket:  # what the loop sends through (Starlette's WebSocket has the same two methods)
+        def __init__(self):
+            self.sent = []
+
+        async def send_bytes(self, data):
+            self.sent.append(data)
+
+        async def send_text(self, text):
+            self.sent.append(json.loads(text))
+
+    async def run():
+        slot, ws = ClientSlot("count01"), Socket()
+        sender = asyncio.create_task(_send_loop(ws, slot))
+        for i in range(3):
+            slot.put("plan", b"plan%d" % i)
+            slot.put("frame", b"frame%d" % i)
+            slot.put("status", {"type": "status", "i": i})
+            await asyncio.sleep(0.02)
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await sender
+        return slot, ws.sent
+
+    slot, sent = asyncio.run(run())
+    assert [m for m in sent if isinstance(m, bytes)] == [b"plan0", b"frame0", b"plan1", b"frame1", b"plan2", b"frame2"]
+    assert slot.sent_frames == 3 and slot.dropped_frames == 0
 
 
 def test_other_sites_cannot_drive(env):

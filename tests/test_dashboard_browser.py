@@ -13,7 +13,7 @@ from browser import chromium, eventually, offline_page, require_chromium
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import wait_for
 
-from cropnav.dashboard.overlay import cost_colors
+from cropnav.dashboard.overlay import cost_colors, decode_plan, plan_arrays, plan_pixels
 from cropnav.robot_agent.synthetic_driver import ground_depth
 from cropnav.robot_agent.wire import plan_view
 
@@ -363,6 +363,31 @@ def test_the_on_screen_stick_drives_and_its_release_stops(env):
     assert wait_for(lambda: any(t.drive.speed > 0 for t in agent.teleops()), 5), agent.teleops()
     page.mouse.up()
     assert wait_for(lambda: agent.teleops()[-1].drive.speed == 0.0, 3)
+
+
+def test_the_page_reads_the_binary_plan_message_as_the_server_does(env):
+    """The plan reaches the page as one binary WebSocket message (overlay.plan_payload):
+    the page's numbers and trajectories are the server's decoding of those bytes."""
+    agent, open_page, app = env
+    page = open_page()
+    with navigating(agent) as plan:
+        view = plan_view(plan)
+        wait_plan_applies(page, view)
+        message = app.state.live.plan_message
+        header = decode_plan(message)[0]
+        assert header["stamp"] == pytest.approx(view.stamp) and header["K"] == view.positions.shape[0]
+        got = page.evaluate(
+            """() => { const p = __dash.plan;
+            return { K: p.K, chosen: p.chosen, lo: p.lo, hi: p.hi, total: p.total, costs: p.costs,
+                     bump_max: p.bump_max, command0: p.command0, runs: p.planPolylines, buffers: 'buffers' in p }; }"""
+        )
+    want = plan_arrays(message)
+    for name in ("total", "costs", "bump_max", "command0"):
+        page_values = np.array(got[name], dtype=np.float64)  # null (not finite) reads as NaN
+        np.testing.assert_array_equal(page_values, want[name], err_msg=name)
+    assert got["runs"] == plan_pixels(message).runs()
+    assert {k: got[k] for k in ("K", "chosen", "lo", "hi")} == {k: header[k] for k in ("K", "chosen", "lo", "hi")}
+    assert not got["buffers"]
 
 
 def test_the_overlay_stays_on_the_ground_as_the_car_drives_between_plans(env):

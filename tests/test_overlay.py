@@ -14,15 +14,18 @@ from wire_helpers import free_endpoint
 
 from cropnav.dashboard import overlay as overlay_mod
 from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
-from cropnav.dashboard.frames import decode_frame_header, encode_frame, frame_header
+from cropnav.dashboard.frames import attached_plan, decode_frame_header, encode_frame, frame_header
 from cropnav.dashboard.logs import LogSession
 from cropnav.dashboard.overlay import (
     CHOSEN_RGB,
     PIXEL_LIMIT,
     Pixels,
+    decode_plan,
     frame_overlay,
     motion_between,
+    plan_arrays,
     plan_payload,
+    plan_pixels,
     project_polyline,
     project_trajectories,
 )
@@ -225,12 +228,12 @@ def test_live_frames_carry_the_plan_reprojected_from_the_cars_pose():
         assert frame(10.0)["overlay"] is None and frame(10.0)["motion"] is None  # not moved: the plan's own pixels hold
         odom(10.3, 0.6)
         h = frame(10.3)
-        assert h["kind"] == "color" and h["overlay"]["plan"] == live.plan_json["stamp"] == 10.0
+        assert h["kind"] == "color" and h["overlay"]["plan"] == decode_plan(live.plan_message)[0]["stamp"] == 10.0
         view = live.plan
         expected = project_trajectories(cam, view.positions - [0.6, 0.0, 0.0])
         np.testing.assert_array_equal(Pixels.from_packed(h["overlay"]).counts, expected.counts)
         np.testing.assert_array_equal(
-            Pixels.from_packed(live.plan_json["pixels"]).counts, project_trajectories(cam, view.positions).counts
+            plan_pixels(live.plan_message).counts, project_trajectories(cam, view.positions).counts
         )
         assert set(h) == {"type", "kind", "seq", "stamp", "recv", "format", "speed", "goal_px", "motion", "overlay"}
         # the depth view's header comes from the same builder, with the same overlay
@@ -254,11 +257,19 @@ def replay(tmp_path_factory):
 
 def test_a_replayed_frame_carries_the_plan_reprojected_and_the_clip_draws_those_points(replay, monkeypatch):
     t = T0 + 1.1  # 0.35 s after the plan logged at T0 + 0.75: the car drove on 0.35 m
-    header, jpeg = decode_frame_header(replay.frame(t, seq=3))
-    assert jpeg[:2] == b"\xff\xd8" and header["seq"] == 3 and "replay" in header
+    data = replay.frame(t, seq=3)
+    header, jpeg = decode_frame_header(data)
+    assert jpeg[:2] == b"\xff\xd8" and jpeg[-2:] == b"\xff\xd9" and header["seq"] == 3 and "replay" in header
     live_keys = {"type", "kind", "seq", "stamp", "recv", "format", "speed", "goal_px", "motion", "overlay"}
-    assert set(header) == live_keys | {"replay"}  # the live header plus the replay's fields
-    plan = header["replay"]["plan"]
+    # the live header plus the replay's fields, and the plan message after the JPEG (the page has none yet)
+    assert set(header) == live_keys | {"replay", "plan_bytes"}
+    plan_bytes = attached_plan(data)
+    assert len(plan_bytes) == header["plan_bytes"] and data.endswith(plan_bytes)
+    plan = decode_plan(plan_bytes)[0]
+    assert plan["index"] == header["replay"]["plan_index"]
+    # a plan the page has is not sent again
+    again = replay.frame(t, seq=4, have_plan=plan["index"])
+    assert attached_plan(again) is None and "plan_bytes" not in decode_frame_header(again)[0]
     sent = Pixels.from_packed(header["overlay"])
     assert header["overlay"]["plan"] == plan["stamp"] == pytest.approx(T0 + 0.75)
     view = plan_view(replay.session.decode("plan", plan["index"]))
@@ -267,7 +278,7 @@ def test_a_replayed_frame_carries_the_plan_reprojected_and_the_clip_draws_those_
     assert shift == pytest.approx(SPEED * (t - plan["stamp"]), abs=0.02)
     expected = project_trajectories(log_camera(), view.positions - [shift, 0.0, 0.0])
     assert np.abs(sent.counts.astype(int) - expected.counts).max() <= 1
-    assert not np.array_equal(sent.counts, Pixels.from_packed(plan["pixels"]).counts)  # it did move on the image
+    assert not np.array_equal(sent.counts, plan_pixels(plan_bytes).counts)  # it did move on the image
 
     drawn = []
     real = overlay_mod.draw_plan
@@ -291,8 +302,9 @@ def test_a_k1024_frame_header_stays_bounded():
     """With K = 1024 the plan message was ~381 kB (pixels as JSON lists and the
     positions the page re-projected) and a frame header ~230 B; then the plan
     message was ~115 kB and a frame taken after the car moved ~55 kB (int16
-    pixels); now, pixels as varint steps and the numbers as binary arrays,
-    ~65 kB and ~40 kB for these paths (one that did not move stays ~250 B)."""
+    pixels); then, pixels as varint steps and the numbers as base64 arrays,
+    ~65 kB and ~40 kB for these paths (one that did not move stays ~250 B);
+    now the plan is one binary message, ~45 kB (59 kB as base64 JSON)."""
     cam = camera_model(CarParams())
     view = plan_view(_plan_msg(12.0, _arcs(1024, spread=0.5)))
     M = np.eye(4)
@@ -309,8 +321,8 @@ def test_a_k1024_frame_header_stays_bounded():
     )
     size = len(json.dumps(h, separators=(",", ":")))
     assert size < 42_000, size  # the packed pixels in base64, and little else
-    plan = len(json.dumps(plan_payload(view, cam), separators=(",", ":")))
-    assert plan < 67_000, plan
+    plan = len(plan_payload(view, cam))
+    assert plan < 52_000, plan
 
 
 # --- the page draws what it is sent ------------------------------------------------------------
@@ -346,10 +358,18 @@ def test_the_replay_page_draws_exactly_the_points_the_frame_header_carries(tmp_p
             replay = Replay(LogSession(tmp_path / "ep.mcap", background=False), "ep.mcap")
             for t in (T0 + 1.1, T0 + 2.4):  # between plans, the car driving on
                 assert page.evaluate("t => window.__replay.seek(t)", t)
-                header = decode_frame_header(replay.frame(t, seq=1))[0]
+                data = replay.frame(t, seq=1)
+                header = decode_frame_header(data)[0]
                 drawn = page.evaluate("__dash.drawn")
                 assert drawn["seq"] == page.evaluate("__dash.header.seq") and drawn["plan"] == header["overlay"]["plan"]
                 assert drawn["polylines"] == Pixels.from_packed(header["overlay"]).runs()
+                # the plan came after the JPEG as the live binary message, and the page read it as the server does
+                plan = page.evaluate("({...__dash.plan, polylines: null})")
+                assert plan["index"] == header["replay"]["plan_index"] and plan["planPolylines"] == (
+                    plan_pixels(attached_plan(data)).runs()
+                )
+                for name, want in plan_arrays(attached_plan(data)).items():
+                    np.testing.assert_array_equal(np.array(plan[name], dtype=np.float64), want, err_msg=name)
             assert page.outside == [] and not page.console_errors, (page.outside, page.console_errors)
             page.context.close()
     finally:

@@ -1,6 +1,7 @@
 """The compact Plan (issue 15 item 5): the bus message and the page's plan
-payload at K = 1024 are a fraction of their old size, and give the plan back
-within their quantisation; logs recorded with the older layouts still read."""
+payload (one binary WebSocket message) at K = 1024 are a fraction of their
+old size, and give the plan back within their quantisation; logs recorded
+with the older layouts still read."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from cropnav.dashboard.overlay import Pixels, plan_arrays, plan_payload, project_trajectories
+from cropnav.dashboard.bench_plan_size import json_form
+from cropnav.dashboard.frames import decode_frame_header, encode_frame
+from cropnav.dashboard.overlay import decode_plan, plan_arrays, plan_payload, plan_pixels, project_trajectories
 from cropnav.robot_agent.sim.car import CarParams, camera_model
 from cropnav.robot_agent.wire import plan_message, plan_view
 from cropnav.robot_agent.wire._types import MSG_DIR, deserialize, serialize
@@ -116,14 +119,52 @@ def test_the_page_payload_is_compact_and_reads_back():
     a = _plan()
     v = plan_view(_message(a))
     payload = plan_payload(v, cam)
-    text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
-    assert len(text) < 70_000, len(text)  # was ~115 kB of JSON lists (these paths: ~66 kB)
-    back = plan_arrays(json.loads(text))
+    assert isinstance(payload, bytes)
+    # one binary WebSocket message: was ~115 kB of JSON lists, then ~66 kB with base64 arrays (these paths)
+    assert len(payload) <= 60_000, len(payload)
+    assert len(payload) < 0.8 * len(json.dumps(json_form(payload), separators=(",", ":")))
+    header, arrays = decode_frame_header(payload)[0], decode_plan(payload)[1]
+    assert header["type"] == "plan" and "kind" not in header  # what the page routes on: not a camera frame
+    assert (header["K"], header["H"], header["chosen"], header["cost_names"]) == (1024, 10, 7, NAMES)
+    json.dumps(header, allow_nan=False)
+    # every buffer is named with its dtype, shape, offset and length, and they tile the payload
+    end = 0
+    for b in header["buffers"]:
+        assert b["offset"] == end and b["length"] == arrays[b["name"]].nbytes
+        assert list(arrays[b["name"]].shape) == b["shape"] and arrays[b["name"]].dtype.str == b["dtype"]
+        end += b["length"]
+    assert len(payload) == 4 + len(json.dumps(header, separators=(",", ":")).encode()) + end
+    back = plan_arrays(payload)
     np.testing.assert_array_equal(back["total"], v.total_cost)
     np.testing.assert_allclose(back["costs"], v.costs, rtol=1e-3)
     np.testing.assert_allclose(back["bump_max"], v.bumpiness.max(axis=1), rtol=1e-3)
     np.testing.assert_allclose(back["command0"], v.commands[:, 0], rtol=1e-3, atol=1e-4)
     # the pixels are the projection, losslessly
-    np.testing.assert_array_equal(
-        Pixels.from_packed(payload["pixels"]).counts, project_trajectories(cam, v.positions).counts
-    )
+    np.testing.assert_array_equal(plan_pixels(payload).counts, project_trajectories(cam, v.positions).counts)
+
+
+def test_a_plan_before_the_camera_model_has_no_pixels_and_non_finite_numbers_read_as_nan():
+    a = _plan(K=6, H=4)
+    a["costs"][2, 1] = 1e6  # beyond float16: inf on the wire, not finite on the page
+    v = plan_view(_message(a, chosen=1))
+    payload = plan_payload(v, None, index=3)
+    header, arrays = decode_plan(payload)
+    assert header["pixels"] is None and "pixels" not in arrays and plan_pixels(payload) is None
+    assert header["goal_px"] is None and header["index"] == 3
+    back = plan_arrays(payload)
+    assert np.isnan(back["costs"][2, 1]) and np.isfinite(np.delete(back["costs"].ravel(), 2 * 4 + 1)).all()
+    assert back["total"].shape == (6,) and back["command0"].shape == (6, 2)
+    with pytest.raises(ValueError, match="not a plan"):
+        decode_plan(encode_frame({"type": "frame", "kind": "color"}, b"\xff\xd8"))
+
+
+def test_bench_plan_size_prints_the_bus_json_and_binary_sizes(capsys):
+    from cropnav.dashboard import bench_plan_size
+
+    assert bench_plan_size.main(["--model", "bicycle", "--samples", "256"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    sizes = {}
+    for key, label in (("bus", "bus Plan message (CDR)"), ("json", "old JSON"), ("binary", "binary")):
+        (line,) = [x for x in lines if label in x]
+        sizes[key] = int(line.split()[-2])
+    assert 0 < sizes["binary"] < 0.8 * sizes["json"] and sizes["bus"] > 0, sizes

@@ -11,8 +11,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
+from cropnav.dashboard.frames import attached_plan
 from cropnav.dashboard.live import decode_frame_header
 from cropnav.dashboard.logs import LogError, LogLibrary, LogSession
+from cropnav.dashboard.overlay import decode_plan
 from cropnav.dashboard.replay import create_replay_app
 from cropnav.robot_agent.wire import LogReader, msgdef
 
@@ -193,9 +195,11 @@ def test_a_log_written_by_another_tool_opens(tmp_path):
     # and the replay serves its frames (no camera model, plan or status in it: no overlay, no HUD)
     with TestClient(create_replay_app(path), base_url="http://127.0.0.1") as c:
         assert c.post("/api/replay/open", json={"name": "foreign.mcap"}).status_code == 200
-        header, jpeg = decode_frame_header(c.get("/api/replay/frame", params={"t": 51.05}).content)
+        data = c.get("/api/replay/frame", params={"t": 51.05}).content
+        header, jpeg = decode_frame_header(data)
         x = header["replay"]
-        assert x["index"] == 10 and x["camera"] is None and x["plan"] is None and x["status"] is None
+        assert x["index"] == 10 and x["camera"] is None and x["plan_index"] == -1 and x["status"] is None
+        assert attached_plan(data) is None
         assert abs(header["speed"] - 1.0) < 1e-9 and len(x["future"]["points"]) >= 19 and x["future"]["runs"] == []
         assert c.get("/api/replay/series", params={"wait": 10}).json()["ready"]
         gif = c.get("/api/replay/clip", params={"start": 50.0, "end": 50.5})
@@ -249,16 +253,17 @@ def test_api_lists_opens_and_serves_frames(client):
         assert r.status_code == 200
         header, jpeg = decode_frame_header(r.content)
         x = header["replay"]
-        assert header["seq"] == 7 and x["index"] == want_index and jpeg[:2] == b"\xff\xd8"
+        assert header["seq"] == 7 and x["index"] == want_index and jpeg[:2] == b"\xff\xd8" and jpeg[-2:] == b"\xff\xd9"
         assert x["camera"]["width"] == 336 and x["status"]["mode"] == "navigate"
         if t > T0 + 0.3:
-            assert x["plan"]["K"] == 8 and x["plan_index"] == int((t - T0 - 0.25) // 0.5)
+            plan = decode_plan(attached_plan(r.content))[0]  # the live binary plan message, after the JPEG
+            assert plan["K"] == 8 and plan["index"] == x["plan_index"] == int((t - T0 - 0.25) // 0.5)
             assert x["truth"]["chosen_error"]["steps"] >= 1
         if t < T0 + 5:
             assert x["future"]["runs"] and x["future"]["complete"]
     # a plan the page already has is not sent again
     r = client.get("/api/replay/frame", params={"t": T0 + 2.25, "have_plan": 4})
-    assert decode_frame_header(r.content)[0]["replay"]["plan"] is None
+    assert attached_plan(r.content) is None and decode_frame_header(r.content)[0]["replay"]["plan_index"] == 4
     st = client.get("/api/replay/state", params={"t": T0 + 2.25}).json()["topics"]
     assert st["color"]["index"] == 22 and st["plan"]["index"] == 4
 
