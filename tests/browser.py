@@ -68,6 +68,13 @@ def offline_page(browser, *, viewport=(1400, 900)):
     return page
 
 
+def assert_clean(page) -> None:
+    """The checks every browser test ends with: the page reached nothing beyond
+    127.0.0.1 and had no script error."""
+    assert page.outside == [], f"the page tried to reach {page.outside}"
+    assert not [e for e in page.console_errors if "favicon" not in e], page.console_errors
+
+
 def eventually(check, *, timeout: float = 10.0, interval: float = 0.05):
     """Run ``check`` (which asserts) until it passes or ``timeout`` s pass,
     then re-raise its last failure. What the canvas shows settles one paint

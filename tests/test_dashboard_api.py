@@ -12,6 +12,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from dashboard_under_test import BROWSER_A, reset, take
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import free_endpoint, wait_for
 
@@ -20,7 +21,7 @@ from cropnav.dashboard.overlay import cost_colors, decode_plan, plan_arrays, pla
 from cropnav.robot_agent.synthetic_driver import ground_depth
 from cropnav.robot_agent.wire import plan_view
 
-A = {"X-Client-Id": "browserA1"}
+A = BROWSER_A
 B = {"X-Client-Id": "browserB2"}
 
 
@@ -34,19 +35,9 @@ def stack():
 @pytest.fixture
 def env(stack):
     agent, http, app = stack
-    agent.clear()
-    app.state.control.set(None)
+    reset(agent, app)
     yield agent, http, app
-    agent.clear()
-
-
-def take(http, headers=A) -> dict:
-    """Take control: the headers that carry the capability from now on."""
-    r = http.post("/api/control/take", json={}, headers=headers)
-    assert r.status_code == 200, r.text
-    cap = r.json()["capability"]
-    assert isinstance(cap, str) and len(cap) >= 32
-    return {**headers, "X-Control": cap}
+    reset(agent, app)
 
 
 def post(http, path, body=None, headers=A, raw=None):

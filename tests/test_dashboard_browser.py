@@ -5,12 +5,11 @@ says, goals by click, keys that drive and stop, e-stop, refusals shown."""
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from browser import chromium, eventually, offline_page, require_chromium
-from fake_agent import FakeAgent, running_dashboard
+from browser import eventually
+from dashboard_under_test import canvas_point, live_pages, live_stack, navigating, pixel
 from wire_helpers import wait_for
 
 from cropnav.dashboard.overlay import cost_colors, decode_plan, plan_arrays, plan_pixels
@@ -22,64 +21,15 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def stack():
-    require_chromium()
-    with FakeAgent() as agent, running_dashboard(agent.endpoint) as (base, app), chromium() as browser:
-        yield agent, base, app, browser
+    with live_stack() as stack:
+        yield stack
 
 
 @pytest.fixture
 def env(stack):
-    agent, base, app, browser = stack
-    agent.clear()
-    app.state.control.set(None)
-    pages = []
-
-    def open_page(init_script: str | None = None):
-        page = offline_page(browser)
-        if init_script:
-            page.add_init_script(init_script)
-        page.goto(base + "/")
-        page.wait_for_function(
-            "window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000
-        )
-        pages.append(page)
-        return page
-
-    yield agent, open_page, app
-    for page in pages:
-        assert page.outside == [], f"the page tried to reach {page.outside}"
-        assert not [e for e in page.console_errors if "favicon" not in e], page.console_errors
-        page.context.close()
-    agent.clear()
-
-
-@contextmanager
-def navigating(agent):
-    """The agent navigates towards a goal 8 m ahead on one plan and makes no other
-    (its planner's period is made endless), so that the page draws that plan as
-    the one that applies while a test may move the car under it. Yields the plan."""
-    agent._halt()
-    period = agent.planner.period
-    try:
-        a, before = agent.agent, agent.last_plan
-        a.step()  # a pose first: the goal is given in base_link
-        assert a.set_goal((8.0, 0.0, 0.0), frame_id="base_link").ok
-        agent.planner.period = 1e6
-        assert a.set_mode("navigate").ok
-        a.step()
-        assert agent.last_plan is not before, "the agent published no plan"
-    finally:
-        agent._run()
-    try:
-        yield agent.last_plan
-    finally:
-        agent.planner.period = period
-        agent._halt()  # leave the agent as the next test expects it: idle, no goal
-        try:
-            agent.agent.set_mode("idle")
-            agent.agent.goal = None
-        finally:
-            agent._run()
+    agent, _, app, _ = stack
+    with live_pages(stack) as open_page:
+        yield agent, open_page, app
 
 
 def wait_plan_applies(page, view) -> None:
@@ -90,16 +40,6 @@ def wait_plan_applies(page, view) -> None:
 
 def _close(got: np.ndarray, expected: np.ndarray, tol: float) -> None:
     assert np.abs(got - expected).max() < tol, (got, expected)
-
-
-def canvas_point(page, u: float, v: float) -> tuple[float, float]:
-    """Viewport coordinates of image pixel (u, v) on the camera canvas."""
-    box = page.locator("#camera").bounding_box()
-    return box["x"] + (u + 0.5) / 336 * box["width"], box["y"] + (v + 0.5) / 188 * box["height"]
-
-
-def pixel(page, u: float, v: float) -> np.ndarray:
-    return np.array(page.evaluate("([u, v]) => __dash.canvasPixel(...__dash.imageToCanvas(u, v))", [u, v])[:3])
 
 
 def test_the_page_shows_frames_that_change(env):

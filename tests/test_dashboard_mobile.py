@@ -13,9 +13,8 @@ import time
 
 import numpy as np
 import pytest
-from browser import eventually, offline_page
-from test_dashboard_browser import canvas_point, stack  # noqa: F401 - stack: the fake agent, the dashboard, Chromium
-from test_replay_browser import running_replay
+from browser import assert_clean, eventually, offline_page
+from dashboard_under_test import canvas_point, live_pages, live_stack, running_replay
 from wire_helpers import wait_for
 
 from cropnav.dashboard.bench_replay import make_log
@@ -87,29 +86,17 @@ class Fingers:
         self._send("touchEnd")
 
 
+@pytest.fixture(scope="module")
+def stack():
+    with live_stack() as stack:
+        yield stack
+
+
 @pytest.fixture
-def touch(stack):  # noqa: F811 - the imported fixture
+def touch(stack):
     """open_page(viewport): the live page in a fresh touch-screen context of that size."""
-    agent, base, app, browser = stack
-    agent.clear()
-    app.state.control.set(None)
-    pages = []
-
-    def open_page(viewport):
-        page = offline_page(TouchScreen(browser), viewport=viewport)
-        page.goto(base + "/")
-        page.wait_for_function(
-            "window.__dash && window.__dash.frames >= 2 && window.__dash.plan !== null", timeout=10000
-        )
-        pages.append(page)
-        return page
-
-    yield agent, open_page
-    for page in pages:
-        assert page.outside == [], f"the page tried to reach {page.outside}"
-        assert not [e for e in page.console_errors if "favicon" not in e], page.console_errors
-        page.context.close()
-    agent.clear()
+    with live_pages(stack, browser=TouchScreen(stack[3])) as open_page:
+        yield stack[0], lambda viewport: open_page(viewport=viewport)
 
 
 def layout(page) -> dict:
@@ -218,7 +205,7 @@ def test_a_finger_on_the_stick_drives_a_second_changes_nothing_and_lifting_stops
     agent, open_page = touch
     page = open_page(viewport)
     page.locator("#pad").scroll_into_view_if_needed()
-    scroll_y = page.evaluate("scrollY")
+    pad_top = page.evaluate("document.getElementById('pad').getBoundingClientRect().top")
     box = page.locator("#pad").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     fingers = Fingers(page)
@@ -238,7 +225,9 @@ def test_a_finger_on_the_stick_drives_a_second_changes_nothing_and_lifting_stops
     assert all(t.drive.speed > 0 and abs(t.drive.steering_angle) < 0.05 for t in agent.teleops()[n - 1 :]), (
         agent.teleops()[n - 1 :]
     )
-    assert page.evaluate("scrollY") == scroll_y  # dragging the stick does not scroll the page
+    # dragging the stick does not scroll the page: the stick stays under the finger. (Not scrollY: a notice
+    # added above it, such as the one for taking control, moves scrollY by its height through scroll anchoring.)
+    assert page.evaluate("document.getElementById('pad').getBoundingClientRect().top") == pytest.approx(pad_top, abs=1)
     # lifting the driving finger stops: the zero goes in the same event, and the agent has it within its deadman
     page.evaluate("""() => { window.__lift = null;
         document.getElementById('pad').addEventListener('pointerup', () => {
@@ -368,7 +357,7 @@ def test_the_hud_frame_rate_is_the_cameras_even_after_the_page_stalled(touch):
     assert max(rates) > 3.0, seen
 
 
-def test_the_replay_page_fits_a_phone(stack, tmp_path):  # noqa: F811
+def test_the_replay_page_fits_a_phone(stack, tmp_path):
     browser = stack[3]
     make_log(tmp_path / "ep.mcap", seconds=3.0, t0=1000.0)
     with running_replay(tmp_path) as (base, _):
@@ -382,5 +371,21 @@ def test_the_replay_page_fits_a_phone(stack, tmp_path):  # noqa: F811
         for selector in ("#camera", "#rp-timeline", "#rp-play"):
             box = page.locator(selector).bounding_box()
             assert box["x"] >= 0 and box["x"] + box["width"] <= PHONE[0], (selector, box)
-        assert page.outside == [] and page.console_errors == [], (page.outside, page.console_errors)
+        assert_clean(page)
         page.context.close()
+
+
+@pytest.mark.parametrize("viewport", [pytest.param((360, 740), id="phone-360"), *DEVICES])
+def test_what_the_agent_reports_never_moves_the_page(touch, viewport):
+    """The texts that change with the agent (the health pill, who holds control, the
+    notices) keep the layout where it is: the stick stays under the finger."""
+    agent, open_page = touch
+    page = open_page(viewport)
+    where = "() => [document.getElementById('topbar').offsetHeight, document.getElementById('pad').offsetTop]"
+    before = page.evaluate(where)
+    page.evaluate("""() => {
+        document.getElementById('agent-health').textContent = 'agent: camera 6.2 Hz (expected 10), plan 3.2 s old';
+        document.getElementById('control-state').textContent = 'you are driving (this browser holds control)';
+        for (let i = 0; i < 5; i++) __cropnav.notify('info', 'a notice that is long enough to wrap on a phone screen ' + i);
+    }""")
+    assert page.evaluate(where) == before

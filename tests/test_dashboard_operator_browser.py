@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from browser import chromium, eventually, offline_page, require_chromium
-from fake_agent import FakeAgent, running_dashboard
+from browser import eventually
+from dashboard_under_test import canvas_point, live_pages, live_stack, navigating, pixel, take_control
 from wire_helpers import wait_for
 
 from cropnav.robot_agent.wire import plan_view
@@ -23,68 +22,15 @@ MAGENTA = np.array([255, 0, 170])
 
 @pytest.fixture(scope="module")
 def stack():
-    require_chromium()
-    with FakeAgent() as agent, running_dashboard(agent.endpoint) as (base, app), chromium() as browser:
-        yield agent, base, app, browser
+    with live_stack() as stack:
+        yield stack
 
 
 @pytest.fixture
 def env(stack):
-    agent, base, app, browser = stack
-    agent.clear()
-    app.state.control.set(None)
-    app.state.waypoints.clear()
-    pages = []
-
-    def open_page():
-        page = offline_page(browser)
-        page.goto(base + "/?scene=0")
-        page.wait_for_function("window.__dash && __dash.frames >= 2 && __dash.plan !== null", timeout=10000)
-        pages.append(page)
-        return page
-
-    yield agent, open_page, app
-    for page in pages:
-        assert page.outside == [], f"the page tried to reach {page.outside}"
-        assert not [e for e in page.console_errors if "favicon" not in e], page.console_errors
-        page.context.close()
-    app.state.waypoints.clear()
-    agent.clear()
-
-
-@contextmanager
-def navigating(agent, goal=(8.0, 0.0, 0.0)):
-    """Navigate on one plan and no other (the planner's period made endless)."""
-    agent._halt()
-    period = agent.planner.period
-    try:
-        a, before = agent.agent, agent.last_plan
-        a.step()
-        assert a.set_goal(goal, frame_id="base_link").ok
-        agent.planner.period = 1e6
-        assert a.set_mode("navigate").ok
-        a.step()
-        assert agent.last_plan is not before
-    finally:
-        agent._run()
-    try:
-        yield agent.last_plan
-    finally:
-        agent.planner.period = period
-
-
-def pixel(page, u, v):
-    return np.array(page.evaluate("([u, v]) => __dash.canvasPixel(...__dash.imageToCanvas(u, v))", [u, v])[:3])
-
-
-def canvas_point(page, u, v):
-    box = page.locator("#camera").bounding_box()
-    return box["x"] + (u + 0.5) / 336 * box["width"], box["y"] + (v + 0.5) / 188 * box["height"]
-
-
-def take_control(page):
-    page.click("#take")
-    page.wait_for_function("__dash.holds()", timeout=10000)
+    agent, _, app, _ = stack
+    with live_pages(stack, query="?scene=0") as open_page:
+        yield agent, open_page, app
 
 
 def test_the_pill_is_green_when_all_is_well_and_red_with_the_reason_when_the_agent_stops(env):

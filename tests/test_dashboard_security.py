@@ -15,8 +15,8 @@ import time
 import httpx
 import numpy as np
 import pytest
+from dashboard_under_test import running_replay, take
 from fake_agent import FakeAgent, running_dashboard
-from test_dashboard_api import take
 from wire_helpers import free_endpoint, wait_for
 
 TOKEN = "s3cret-token-for-tests-0123456789"
@@ -349,7 +349,6 @@ def replay_folder(tmp_path_factory):
 
 
 def test_replay_beyond_loopback_needs_the_token(replay_folder):
-    from test_replay_browser import running_replay
 
     with running_replay(replay_folder, token=TOKEN, allowed_hosts=["*"]) as (base, _):
         for path in ("/", "/api/logs", "/api/replay/frame?t=1000.5", "/api/openapi.json"):
@@ -481,7 +480,6 @@ def test_no_500_on_the_live_server_and_nothing_changes(xenv):
 
 def test_no_500_on_the_replay_server(replay_folder):
     pytest.importorskip("schemathesis")
-    from test_replay_browser import running_replay
 
     with running_replay(replay_folder) as (base, _):
         httpx.post(base + "/api/replay/open", json={"name": "ep.mcap"}, headers=A, timeout=10)

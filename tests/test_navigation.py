@@ -24,6 +24,8 @@ torch.set_num_threads(1)
 
 
 def _planner(k: int = 128, **kw) -> NavigationPlanner:
+    # a fixed K: under load the anytime budget would plan with fewer samples than the tests count
+    kw.setdefault("budget_share", None)
     cfg = NavigationConfig(samples=SamplerConfig(num_samples=k), **kw)
     return NavigationPlanner(KinematicBicycle(wheelbase=0.5), config=cfg, name="bicycle")
 

@@ -4,18 +4,13 @@ the path actually driven is drawn; 'predict here' draws trajectories; play."""
 
 from __future__ import annotations
 
-import contextlib
-import threading
-
 import numpy as np
 import pytest
-from browser import chromium, eventually, offline_page, require_chromium
-from fake_agent import free_port
-from wire_helpers import wait_for
+from browser import assert_clean, chromium, eventually, offline_page, require_chromium
+from dashboard_under_test import running_replay
 
 from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
 from cropnav.dashboard.logs import LogSession
-from cropnav.dashboard.replay import create_replay_app
 from cropnav.robot_agent.wire import plan_view
 
 pytestmark = pytest.mark.browser
@@ -23,23 +18,6 @@ pytestmark = pytest.mark.browser
 T0 = 1000.0
 SKY = np.array([90, 140, 210])
 MAGENTA = np.array([255, 0, 170])
-
-
-@contextlib.contextmanager
-def running_replay(folder, **kw):
-    import uvicorn
-
-    app = create_replay_app(folder, **kw)
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, name="replay-under-test", daemon=True)
-    thread.start()
-    try:
-        assert wait_for(lambda: server.started, 20), "the replay server did not start"
-        yield f"http://127.0.0.1:{port}", app
-    finally:
-        server.should_exit = True
-        thread.join(15)
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +60,7 @@ def page(stack):
     p.goto(base + "/?log=ep.mcap")
     p.wait_for_function("window.__replay && window.__replay.ready && window.__replay.frames >= 1", timeout=15000)
     yield p
-    assert p.outside == [], f"the page tried to reach {p.outside}"
-    assert not [e for e in p.console_errors if "favicon" not in e], p.console_errors
+    assert_clean(p)
     p.context.close()
 
 
