@@ -813,6 +813,10 @@ class LiveState:
             mode=None if not s or not s.get("connected") else s.get("mode"),
             plan_age=self.plan_age(),
             faults=[] if not s else list(s.get("faults") or ()),
+            imu_hz=None if not s else s.get("imu_hz"),
+            imu_nominal=TOPICS.IMU.rate_hz,
+            tick_hz=None if not s else s.get("tick_hz"),
+            tick_nominal=TOPICS.CMD_APPLIED.rate_hz,  # the applied command goes out every tick
         )
         ident = self.identity
         out["identity"] = ident["state"]
@@ -862,6 +866,7 @@ def depth_view_jpeg(depth: np.ndarray) -> bytes | None:
 AGENT_SILENT_S = 2.5  # no status (2 Hz) for this long: the agent is silent
 PLAN_LATE_S = 2.0  # navigating with no plan for this long (plans come at 2 Hz): amber
 CAMERA_LOW = 0.5  # of the nominal rate: below it, amber
+RATE_LOW = 0.5  # the agent's loop and IMU rates: below this share of nominal, amber
 RED_FAULTS = ("stale_", "termination:", "planner_error")
 
 
@@ -873,10 +878,16 @@ def health_of(
     mode: str | None,
     plan_age: float,
     faults: list[str],
+    imu_hz: float | None = None,
+    imu_nominal: float | None = None,
+    tick_hz: float | None = None,
+    tick_nominal: float | None = None,
 ) -> dict[str, Any]:
     """One health verdict from the agent's liveness, the camera's rate (from its
-    stamps), the plan's age while navigating and the faults: ``level`` ok, warn or
-    bad (the worst reason), ``text`` the pill's words, ``reasons`` for its hover."""
+    stamps), the IMU and loop rates the agent counts (its status; an agent that
+    counts none sends 0 for all), the plan's age while navigating and the
+    faults: ``level`` ok, warn or bad (the worst reason), ``text`` the pill's
+    words, ``reasons`` for its hover."""
     reasons: list[tuple[str, str]] = []
     if math.isinf(agent_age):
         reasons.append(("bad", "no status from the agent yet"))
@@ -886,6 +897,11 @@ def health_of(
         reasons.append(("bad", "no camera frames" + ("" if camera_hz is None else " for over a second")))
     elif camera_nominal and camera_hz < CAMERA_LOW * camera_nominal:
         reasons.append(("warn", f"camera at {camera_hz:.1f} Hz (expected {camera_nominal:g} Hz)"))
+    if tick_hz:  # 0 or None: the agent does not count its rates (older agents, logs)
+        if tick_nominal and tick_hz < RATE_LOW * tick_nominal:
+            reasons.append(("warn", f"loop at {tick_hz:.1f} Hz (expected {tick_nominal:g} Hz)"))
+        if imu_hz is not None and imu_nominal and imu_hz < RATE_LOW * imu_nominal:
+            reasons.append(("warn", f"IMU at {imu_hz:.0f} Hz (expected {imu_nominal:g} Hz)"))
     if mode == "navigate" and plan_age > PLAN_LATE_S:
         reasons.append(
             ("warn", "navigating without a plan yet" if math.isinf(plan_age) else f"last plan {plan_age:.1f} s old")
@@ -928,6 +944,11 @@ def status_payload(s: Any, *, collection: dict[str, Any]) -> dict[str, Any]:
         "goal": [_r(s.goal.x), _r(s.goal.y), _r(s.goal.z)],
         "bumpiness": _r(s.bumpiness),
         "plan_latency": _r(s.plan_latency),
+        # as the agent counts them (0: it does not; a log from before them has none)
+        "camera_hz": _r(getattr(s, "camera_hz", 0.0), 2),
+        "imu_hz": _r(getattr(s, "imu_hz", 0.0), 2),
+        "tick_hz": _r(getattr(s, "tick_hz", 0.0), 2),
+        "plan_age": _r(getattr(s, "plan_age", 0.0), 3),
         "world_seed": int(s.world_seed),
         "episodes": int(s.episodes),
         "collection": collection,

@@ -552,6 +552,15 @@ def create_app(
         if control.teleop:
             zero_teleop()  # belt and braces: the holder's last word is zero
         reply = ask(SERVICES.ESTOP, empty_request())
+        live = live_of()
+        if live.identity["state"] == "refused":
+            # sent all the same (a wrongly refused agent must still stop), but an
+            # "ok" from a process that is not the agent proves nothing
+            detail = f"not the expected agent at {', '.join(live.endpoints)}: {live.identity['detail']}"
+            return JSONResponse(
+                {"ok": False, "detail": f"e-stop sent, but the robot may not have stopped: {detail}"},
+                status_code=503,
+            )
         if reply.ok:
             control.teleop = False
         return _reply_response(reply)

@@ -19,7 +19,6 @@ and K, ``bicycle`` among the models allowed. Weights are random unless
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -416,7 +415,9 @@ def _main_step(args, models) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="cropnav bench plan", description=__doc__.split("\n\n")[0])
+    from .cli_args import ArgumentParser, nonnegative_int, positive_float, positive_int, usage_error
+
+    p = ArgumentParser(prog="cropnav bench plan", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--models",
         nargs="+",
@@ -425,11 +426,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="models to time (bicycle: the kinematic bicycle, with --step only)",
     )
     p.add_argument("--weights", nargs="*", default=[], help="model files to time instead of fresh models")
-    p.add_argument("--ks", type=int, nargs="+", default=[256, 1024, 4096])
-    p.add_argument("--horizon", type=int, default=10)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0 = leave torch's default)")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--ks", type=positive_int, nargs="+", default=[256, 1024, 4096])
+    p.add_argument("--horizon", type=positive_int, default=10)
+    p.add_argument("--threads", type=nonnegative_int, default=2, help="torch CPU threads (0 = leave torch's default)")
+    p.add_argument("--repeats", type=positive_int, default=5)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument(
         "--set",
         dest="overrides",
@@ -443,10 +444,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="also time Crop-LSTM without the 1x1 channel reduction (576 channels)",
     )
-    p.add_argument("--train-batch", type=int, default=0, help="also time one training step at this batch size")
+    p.add_argument(
+        "--train-batch", type=nonnegative_int, default=0, help="also time one training step at this batch size"
+    )
     p.add_argument(
         "--budget",
-        type=float,
+        type=positive_float,
         nargs="?",
         const=0.15,
         default=None,
@@ -455,8 +458,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "the agent's 0.3 of its 0.5 s period) under --busy busy-loop processes, at most the "
         "largest --ks",
     )
-    p.add_argument("--busy", type=int, nargs="+", default=[0, 1, 2], help="busy-loop processes beside --budget")
-    p.add_argument("--plans", type=int, default=12, help="plans per case with --budget")
+    p.add_argument(
+        "--busy", type=nonnegative_int, nargs="+", default=[0, 1, 2], help="busy-loop processes beside --budget"
+    )
+    p.add_argument("--plans", type=positive_int, default=12, help="plans per case with --budget")
     p.add_argument(
         "--parts",
         action="store_true",
@@ -476,9 +481,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     overrides = {}
     for it in args.overrides:
-        k, _, v = it.partition("=")
-        overrides[k] = json.loads(v)
-    device = torch.device(args.device)
+        k, eq, v = it.partition("=")
+        try:
+            if not eq or not k:
+                raise ValueError
+            overrides[k] = json.loads(v)
+        except ValueError:
+            return usage_error(p.prog, f"--set: {it!r} is not KEY=VALUE with a JSON value (e.g. image_width=168)")
+    try:
+        device = torch.device(args.device)
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as exc:
+        return usage_error(p.prog, f"--device {args.device!r}: {exc}")
 
     models: list[tuple[str, Any]] = []
     if args.weights:

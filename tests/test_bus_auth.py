@@ -22,9 +22,9 @@ from pathlib import Path
 
 import httpx
 import pytest
+from dashboard_under_test import take
 from fake_agent import FakeAgent, running_dashboard
 from fake_driver import FakeDriver
-from test_dashboard_api import take
 from wire_helpers import free_endpoint, wait_for
 
 from cropnav.robot_agent.agent import Agent, AgentConfig
@@ -368,6 +368,9 @@ def test_the_dashboard_refuses_a_squatter_on_the_agents_port(answer):
                 "/api/teleop", json={"seq": 1, "speed": 1.0, "steering": 0.0}, headers={"X-Client-Id": "browserB2"}
             )
             assert r.status_code in (409, 503)
+            # e-stop still goes out (stopping is always safe), but its answer does not claim it worked
+            r = http.post("/api/estop", json={}, headers={"X-Client-Id": "browserB2"})
+            assert r.status_code == 503 and "may not have stopped" in r.json()["detail"], r.text
             reason = state["identity"]["detail"]
             assert ("cannot prove the agent's key" if answer == "forged" else "no agent key") in reason, reason
             time.sleep(0.5)

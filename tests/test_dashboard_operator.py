@@ -11,6 +11,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from dashboard_under_test import reset, take
 from fake_agent import FakeAgent, running_dashboard
 from wire_helpers import wait_for
 
@@ -178,6 +179,14 @@ def test_health_combines_liveness_camera_rate_plan_age_and_faults():
     assert h["level"] == "bad" and h["text"] == "agent: silent 3 s" and "fault stale_camera" in h["reasons"]
     assert health_of(**{**ok, "faults": ["deadman"]})["level"] == "warn"
     assert health_of(**{**ok, "mode": "estop"})["reasons"] == ["e-stop latched"]
+    # the agent's own loop and IMU rates (its status): 0 means it does not count them
+    rates = dict(imu_hz=100.0, imu_nominal=100.0, tick_hz=10.0, tick_nominal=10.0)
+    assert health_of(**ok, **rates)["level"] == "ok"
+    assert health_of(**ok, **{**rates, "tick_hz": 0.0, "imu_hz": 0.0})["level"] == "ok"
+    h = health_of(**ok, **{**rates, "tick_hz": 3.2})
+    assert h["level"] == "warn" and h["text"] == "agent: loop at 3.2 Hz (expected 10 Hz)"
+    h = health_of(**ok, **{**rates, "imu_hz": 20.0})
+    assert h["level"] == "warn" and h["reasons"] == ["IMU at 20 Hz (expected 100 Hz)"]
 
 
 def test_the_queue_visits_in_order_and_pauses_on_a_failure():
@@ -234,18 +243,9 @@ def stack():
 @pytest.fixture
 def env(stack):
     agent, http, app = stack
-    agent.clear()
-    app.state.control.set(None)
-    app.state.waypoints.clear()
+    reset(agent, app)
     yield agent, http, app
-    app.state.waypoints.clear()
-    agent.clear()
-
-
-def take(http, headers=A) -> dict:
-    r = http.post("/api/control/take", json={}, headers=headers)
-    assert r.status_code == 200, r.text
-    return {**headers, "X-Control": r.json()["capability"]}
+    reset(agent, app)
 
 
 def test_every_topic_is_listed_with_its_rate_and_the_inspector_stays_small(env):
@@ -306,7 +306,7 @@ def test_the_health_message_has_a_level_its_reasons_and_the_cameras_rate(env):
 
 def test_a_goal_keeps_its_heading_on_the_dashboard(env):
     agent, http, app = env
-    H = take(http)
+    H = take(http, A)
     r = http.post("/api/goal", json={"x": 4.0, "y": 3.0, "yaw": math.pi / 2}, headers=H)
     assert r.status_code == 200 and r.json()["goal"]["yaw"] == pytest.approx(math.pi / 2)
     live = app.state.live
@@ -335,7 +335,7 @@ def test_a_goal_keeps_its_heading_on_the_dashboard(env):
 
 def test_waypoints_are_visited_in_order_by_navigate(env):
     agent, http, app = env
-    H = take(http)
+    H = take(http, A)
     # the car is pinned: waypoints within its arrival radius (1 m) are reached at once
     for x, y in ((0.3, 0.0), (-0.2, 0.4)):
         r = http.post("/api/waypoints", json={"x": x, "y": y, "frame": "base_link"}, headers=H)
@@ -356,7 +356,7 @@ def test_waypoints_are_visited_in_order_by_navigate(env):
 
 def test_the_queue_pauses_on_estop_and_keeps_its_waypoints(env):
     agent, http, app = env
-    H = take(http)
+    H = take(http, A)
     for x in (5.0, 6.0):  # out of reach of the pinned car
         assert http.post("/api/waypoints", json={"x": x, "y": 0.0, "frame": "base_link"}, headers=H).status_code == 200
     assert http.post("/api/waypoints/go", json={}, headers=H).status_code == 200
@@ -378,7 +378,7 @@ def test_a_zero_after_an_estop_is_no_error(env):
     """The page sends zeros after its keys let go; after an e-stop the agent obeys
     nobody here, and a zero must not ask for teleop (the refusal was shown as an error)."""
     agent, http, app = env
-    H = take(http)
+    H = take(http, A)
     assert http.post("/api/teleop", json={"seq": 1, "speed": 0.5, "steering": 0.0}, headers=H).status_code == 200
     assert http.post("/api/estop", json={}, headers=H).status_code == 200
     n = len(agent.requests("srv/set_mode"))
