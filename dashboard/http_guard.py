@@ -269,6 +269,14 @@ def guard(
 
     @app.middleware("http")
     async def same_origin_only(request: Request, call_next):
+        # a page on another site may not make the browser fetch the API (an <img> of a
+        # clip renders one): browsers say so in Sec-Fetch-Site; following a link to the
+        # page itself (a document navigation, not under /api) stays possible
+        fetch_site = request.headers.get("sec-fetch-site")
+        if fetch_site == "cross-site" and (
+            request.url.path.startswith("/api") or request.headers.get("sec-fetch-mode") != "navigate"
+        ):
+            return JSONResponse({"ok": False, "detail": "cross-site request refused"}, status_code=403)
         if request.method == "POST":
             origin = request.headers.get("origin")
             if origin and origin.split("://", 1)[-1] != request.headers.get("host", ""):

@@ -360,6 +360,23 @@ def test_replay_beyond_loopback_needs_the_token(replay_folder):
             assert c.post("/api/replay/open", json={"name": "ep.mcap"}, headers=A).status_code == 200
 
 
+def test_another_site_cannot_make_the_browser_fetch_the_api(replay_folder):
+    # on loopback without a token: an <img src="http://127.0.0.1:PORT/api/replay/clip?..."> on any web page
+    with running_replay(replay_folder) as (base, _), httpx.Client(base_url=base, timeout=10) as c:
+        cross = {"Sec-Fetch-Site": "cross-site", "Sec-Fetch-Mode": "no-cors", "Sec-Fetch-Dest": "image"}
+        for path in ("/api/logs", "/api/replay/clip?format=gif", "/static/replay.js"):
+            r = c.get(path, headers=cross)
+            assert r.status_code == 403 and "cross-site" in r.json()["detail"], (path, r.text)
+        assert (
+            c.get("/api/logs", headers={"Sec-Fetch-Site": "same-origin", "Sec-Fetch-Mode": "cors"}).status_code == 200
+        )
+        assert c.get("/api/logs").status_code == 200  # no such header: not a browser's cross-site fetch
+        # following a link to the page from elsewhere still opens it
+        nav = {"Sec-Fetch-Site": "cross-site", "Sec-Fetch-Mode": "navigate", "Sec-Fetch-Dest": "document"}
+        assert c.get("/", headers=nav).status_code == 200
+        assert c.get("/api/logs", headers=nav).status_code == 403
+
+
 def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkeypatch):
     from fastapi.testclient import TestClient
 
