@@ -309,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             page.wait_for_timeout(3500)
             shot("#inspector", "inspector.png")
             page.mouse.move(5, 5)
+            page.evaluate("window.scrollTo(0, 0)")  # scrolled down to the inspector, the header would cover it
             page.check("#depth-toggle")
             page.wait_for_function("__dash.header.kind === 'depth'", timeout=5000)
             page.wait_for_timeout(300)
