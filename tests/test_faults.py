@@ -1,7 +1,8 @@
 """Faults as tests (issue #14 item 6): what the agent does when a part fails.
 
 - the teleop client dies, freezes, or its bus link is cut: the deadman stops
-  the car within 0.5 s;
+  the car within 0.5 s; so does a `cropnav dashboard` process (over HTTPS
+  with a token) killed or frozen while an operator drives through it;
 - the agent restarts: the dashboard's API shows it again within 2 s;
 - the camera stalls in navigate: the car stops (stale_camera);
 - the model returns NaN: the car stops, the faults say why;
@@ -17,6 +18,7 @@ import dataclasses
 import errno
 import os
 import signal
+import ssl
 import subprocess
 import sys
 import textwrap
@@ -26,7 +28,8 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from fake_agent import FakeAgent, running_dashboard
+from dashboard_under_test import BROWSER_A, take
+from fake_agent import FakeAgent, free_port, running_dashboard
 from fake_driver import FakeDriver
 from wire_helpers import free_endpoint, wait_for
 
@@ -91,6 +94,74 @@ def test_the_deadman_stops_the_car_when_the_teleop_client_dies_freezes_or_loses_
             child.send_signal(signal.SIGCONT)
             child.kill()
         child.wait()
+        agent.close()
+
+
+def _self_signed(folder) -> tuple[str, str]:
+    """A certificate for 127.0.0.1 and its key (openssl, which .ci/setup installs)."""
+    cert, key = str(folder / "cert.pem"), str(folder / "key.pem")
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", cert, "-days", "1"]
+        + ["-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )
+    return cert, key
+
+
+def _answers(http) -> bool:
+    try:
+        http.get("/api/state")
+        return True
+    except httpx.HTTPError:
+        return False
+
+
+@pytest.mark.parametrize("how", ["kill", "freeze"])
+def test_the_deadman_stops_the_car_when_the_dashboard_process_dies_or_freezes_during_teleop(how, tmp_path):
+    # the real `cropnav dashboard` process, served over HTTPS with a token (its TLS entrance checked on the way)
+    endpoint = free_endpoint()
+    agent = FakeAgent(endpoint, deadman=0.5).start()
+    cert, key = _self_signed(tmp_path)
+    port, token = free_port(), "fault-test-token-0123456789abcdef"
+    command = [sys.executable, "-m", "cropnav.dashboard.cli", "dashboard", "--connect", endpoint]
+    command += ["--port", str(port), "--no-scene", "--token", token, "--tls-cert", cert, "--tls-key", key]
+    dashboard = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with httpx.Client(
+            base_url=f"https://127.0.0.1:{port}", verify=ssl.create_default_context(cafile=cert), timeout=5
+        ) as http:
+            assert wait_for(lambda: _answers(http), 30), "the dashboard did not serve HTTPS"
+            assert http.get("/api/state").status_code == 401  # the token, over TLS too
+            auth = {**BROWSER_A, "Authorization": f"Bearer {token}"}
+
+            def verified() -> bool:
+                s = http.get("/api/state", headers=auth).json()
+                return s["identity"]["state"] == "verified" and s["status"] is not None
+
+            assert wait_for(verified, 15), "the dashboard never verified the agent"
+            h = take(http, auth)
+            assert http.post("/api/mode", json={"mode": "teleop"}, headers=h).status_code == 200
+            seq, until = 0, time.monotonic() + 10
+            while agent.agent.applied.speed <= 0 and time.monotonic() < until:
+                seq += 1
+                r = http.post("/api/teleop", json={"seq": seq, "speed": 1.0, "steering": 0.0}, headers=h)
+                assert r.status_code == 200, r.text
+                time.sleep(0.05)
+            assert agent.agent.applied.speed > 0, "teleop through the dashboard never drove"
+            seq += 1
+            assert http.post("/api/teleop", json={"seq": seq, "speed": 1.0, "steering": 0.0}, headers=h).is_success
+        gone = time.monotonic()
+        dashboard.send_signal(signal.SIGKILL if how == "kill" else signal.SIGSTOP)
+        assert wait_for(lambda: agent.agent.applied.speed == 0.0, 3, 0.01)
+        stopped = time.monotonic() - gone
+        assert stopped <= 0.5 + 0.1, f"stopped {stopped:.2f} s after the dashboard {how}"  # + one tick's phase
+        assert wait_for(lambda: "deadman" in agent.agent.faults, 1)
+    finally:
+        if dashboard.poll() is None:
+            dashboard.send_signal(signal.SIGCONT)
+            dashboard.kill()
+        dashboard.wait()
         agent.close()
 
 
