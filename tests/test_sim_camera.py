@@ -116,3 +116,131 @@ def test_appearance_variant_looks_different():
     assert np.array_equal(base.ground_truth().position, later.ground_truth().position)
     base.close()
     later.close()
+
+
+def _spec_built_tiles(course, lod_steps):
+    """The ground tiles as MuJoCo's compiler makes them from each tile's own
+    vertices, triangles and texture coordinates (how the render model was built
+    before its tiles shared one placeholder mesh per level): per level, (tiles,
+    vertices, 3) positions and normals in the world frame, texture coordinates
+    and (tiles, 3, triangles, 3) face indices."""
+    import mujoco
+
+    from cropnav.robot_agent.sim.world import _tile_faces
+
+    p, h = course.params, course.heights
+    xmin, xmax, ymin, ymax = course.bounds
+    T = p.tile
+    cells = int(round(T / course.res))
+    na, nb = int(round((xmax - xmin) / T)), int(round((ymax - ymin) / T))
+    spec = mujoco.MjSpec()
+    for a in range(na):
+        for b in range(nb):
+            cx, cy = xmin + (a + 0.5) * T, ymin + (b + 0.5) * T
+            for lod, step in enumerate(lod_steps):
+                sub = h[b * cells : b * cells + cells + 1 : step, a * cells : a * cells + cells + 1 : step]
+                n = sub.shape[0]
+                X, Y = np.meshgrid(
+                    xmin + (a * cells + np.arange(n) * step) * course.res,
+                    ymin + (b * cells + np.arange(n) * step) * course.res,
+                )
+                me = spec.add_mesh(name=f"t{a}_{b}_{lod}")
+                me.uservert = np.stack([X - cx, Y - cy, sub.astype(np.float64)], -1).ravel().tolist()
+                me.userface = _tile_faces(n).ravel().tolist()
+                me.usertexcoord = (
+                    np.stack([(X - xmin) / (xmax - xmin), (Y - ymin) / (ymax - ymin)], -1).ravel().tolist()
+                )
+                me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+                g = spec.worldbody.add_geom(
+                    type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"t{a}_{b}_{lod}", pos=[cx, cy, 0]
+                )
+                g.name = f"t{a}_{b}_{lod}"
+                g.contype = g.conaffinity = 0
+    m = spec.compile()
+    geoms = [
+        [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"t{a}_{b}_{lod}") for a in range(na) for b in range(nb)]
+        for lod in range(len(lod_steps))
+    ]
+    return [_tiles_in_world(m, g) for g in geoms]
+
+
+def _tiles_in_world(m, geoms):
+    import mujoco
+
+    V, N, UV, F = [], [], [], []
+    for g in geoms:
+        k = m.geom_dataid[g]
+        R = np.empty(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[g])
+        R = R.reshape(3, 3)
+        v = slice(m.mesh_vertadr[k], m.mesh_vertadr[k] + m.mesh_vertnum[k])
+        nn = slice(m.mesh_normaladr[k], m.mesh_normaladr[k] + m.mesh_normalnum[k])
+        t = slice(m.mesh_texcoordadr[k], m.mesh_texcoordadr[k] + m.mesh_texcoordnum[k])
+        f = slice(m.mesh_faceadr[k], m.mesh_faceadr[k] + m.mesh_facenum[k])
+        V.append(m.mesh_vert[v].astype(np.float64) @ R.T + m.geom_pos[g])
+        N.append(m.mesh_normal[nn].astype(np.float64) @ R.T)
+        UV.append(m.mesh_texcoord[t].copy())
+        F.append(np.stack([m.mesh_face[f], m.mesh_facenormal[f], m.mesh_facetexcoord[f]]))
+    return np.stack(V), np.stack(N), np.stack(UV), np.stack(F)
+
+
+def test_ground_tiles_are_the_meshes_the_compiler_would_make(drv):
+    """The render model's tiles (one placeholder mesh per level, each tile's
+    vertices, normals and texture coordinates written in after compiling) are,
+    in the world frame, the meshes MuJoCo's compiler makes from each tile's
+    own data: the same triangles and texture coordinates, vertices and normals
+    within float32 rounding (the compiler moves a mesh to its centroid and
+    principal axes, so the stored floats differ)."""
+    from cropnav.robot_agent.sim.world import LOD_STEPS
+
+    rw = drv._render_world
+    ref = _spec_built_tiles(drv.course, LOD_STEPS)
+    for lod in range(len(LOD_STEPS)):
+        v, n, uv, f = _tiles_in_world(rw.model, rw.tile_geoms[:, lod])
+        rv, rn, ruv, rf = ref[lod]
+        assert np.array_equal(f, rf) and np.array_equal(uv, ruv)
+        assert np.abs(v - rv).max() < 1e-6  # m
+        assert np.abs(n - rn).max() < 1e-5
+        assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-6)
+
+
+def test_a_pooled_gl_context_draws_the_same_frames(monkeypatch):
+    """A closed renderer's EGL context goes to a pool and the next renderer
+    (another world's too) is made in it: the frames are the same bit for bit
+    as from a fresh context; the pool stays bounded."""
+    import os
+
+    from cropnav.robot_agent.sim import sensors
+
+    if os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        pytest.skip("the pool is for EGL contexts")
+    monkeypatch.setattr(sensors, "_gl_pool", [])
+
+    def views(d):
+        d.place(2.0, 0.3, 0.2)
+        return [d.render_view(), d.render_view(lod=1), d.render_view(size=(160, 90))]
+
+    a = SimDriver(world_seed=3, course_params=PARAMS)
+    b = SimDriver(world_seed=4, course_params=PARAMS)
+    try:
+        fresh = views(a)
+        gl = a._renderer.gl
+        a._close_renderer()
+        assert sensors._gl_pool == [gl]
+        other = views(b)  # world 4 drawn in world 3's context
+        assert b._renderer.gl is gl and sensors._gl_pool == []
+        b._close_renderer()
+        again = views(a)  # and world 3 again, after world 4
+        assert a._renderer.gl is gl
+        for (r0, d0), (r1, d1) in zip(fresh, again):
+            assert np.array_equal(r0, r1) and np.array_equal(d0, d1)
+        assert np.abs(other[0][0].astype(float) - fresh[0][0]).mean() > 1  # another world, really drawn
+        a.close()
+        b.close()
+        c = SimDriver(world_seed=5, course_params=PARAMS)
+        c.advance(0.1)
+        c.close()
+        assert len(sensors._gl_pool) <= sensors._GL_POOL_SIZE
+    finally:
+        a.close()
+        b.close()

@@ -160,3 +160,30 @@ def test_worlds_are_the_same_bit_for_bit_as_before_the_speed_up(family, seed):
     tex = _texture.__wrapped__(c, ap)
     assert tex.shape == (*reversed(texture_size(c)), 3) and tex.dtype == np.uint8
     assert (digest(c.heights), digest(c.types), digest(tex)) == _DIGESTS[(family, seed)]
+
+
+def test_texture_from_noise_drawn_beforehand_is_the_same():
+    """The texture's random fields drawn ahead (course.texture_noise, as the
+    driver does on a second thread while the course is generated), given as
+    they are or as a future, paint the same texture bit for bit; noise of
+    another world or look is refused."""
+    import concurrent.futures
+
+    from cropnav.robot_agent.sim.course import _texture, course_shape, texture_noise
+
+    c = generate_course(5, SMALL)
+    assert course_shape(5, SMALL) == c.shape
+    ap = Appearance.two_months_later()
+    want = _texture.__wrapped__(c, ap)
+    _texture.cache_clear()
+    assert np.array_equal(ground_texture(c, ap, noise=texture_noise(5, ap, SMALL)), want)
+    _texture.cache_clear()
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(texture_noise, 5, ap, SMALL)
+        assert np.array_equal(ground_texture(c, ap, noise=fut), want)
+    _texture.cache_clear()
+    with pytest.raises(ValueError, match="texture noise"):
+        ground_texture(c, ap, noise=texture_noise(6, ap, SMALL))
+    with pytest.raises(ValueError, match="texture noise"):
+        ground_texture(c, ap, noise=texture_noise(5, Appearance(), SMALL))
+    assert np.array_equal(ground_texture(c, ap), want)  # nothing left behind

@@ -278,3 +278,20 @@ def test_a_prepared_world_is_built_off_the_caller_and_is_the_same_world():
         assert d.world_seed == 1 and (1, threading.main_thread().name) in builds
     finally:
         d.close()
+
+
+def test_a_world_build_reports_its_stages(capsys):
+    """build_timing: every stage's (wall s, CPU s) of the current world's build
+    (``cropnav bench sim --worlds N`` prints their medians); the renderer is
+    made with a world prepared in the background, not with the first."""
+    from cropnav.robot_agent.sim import bench
+
+    first, builds = bench.build_worlds(7, 1, SMALL)
+    stages = {k for k, _ in bench.STAGES}
+    assert set(builds[0]) == stages and set(first) == stages - {"renderer"}
+    for t in (first, builds[0]):
+        assert all(len(v) == 2 and min(v) >= 0 for v in t.values())
+        assert t["total"][0] >= t["course"][0] and t["total"][0] >= t["render_model"][0]
+    bench._print_builds(first, builds)
+    out = capsys.readouterr().out
+    assert "renderer (GL context, MjrContext)" in out and "total wall per world" in out

@@ -18,9 +18,11 @@ touching the physics.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -35,9 +37,12 @@ __all__ = [
     "TERRAIN_PHYSICS",
     "TERRAIN_TYPES",
     "TerrainPhysics",
+    "TextureNoise",
     "Tree",
+    "course_shape",
     "generate_course",
     "ground_texture",
+    "texture_noise",
     "texture_size",
 ]
 
@@ -450,28 +455,36 @@ class _Along:
         self.shape = np.shape(left)
         n = len(xp)
         j = np.searchsorted(xp, x, side="right") - 1
-        self.below = j < 0
-        self.above = j >= n - 1
+        # the few points at or beyond the ends, or exactly on a sample (there
+        # interp returns the sample itself): indices, not masks over every point
+        self.below = np.flatnonzero(j < 0)
+        self.above = np.flatnonzero(j >= n - 1)
         self.j = np.clip(j, 0, n - 2)
-        self.exact = xp[self.j] == x
-        self.dx = x - xp[self.j]
+        at = xp[self.j]
+        self.exact = np.flatnonzero(at == x)
+        self.dx = x - at
         self.right = ~np.asarray(left).ravel()
+        self.jr = self.j + n * self.right  # into both sides' table
         self.n = n
         self.dxp = np.diff(xp)
 
     def __call__(self, fp: np.ndarray, fp_right: np.ndarray | None = None) -> np.ndarray:
-        j = self.j
         slope = (fp[1:] - fp[:-1]) / self.dxp  # numpy's interp's slopes
-        if fp_right is not None:  # both sides in one table, indexed per point
+        if fp_right is None:
+            j = self.j
+            first, last = fp[0], fp[self.n - 1]
+        else:  # both sides in one table, indexed per point
             slope = np.concatenate([slope, [0.0], (fp_right[1:] - fp_right[:-1]) / self.dxp])
             fp = np.concatenate([fp, fp_right])
-            j = j + self.n * self.right
+            j = self.jr
+            r = self.right
+            first = np.where(r[self.below], fp_right[0], fp[0])
+            last = np.where(r[self.above], fp[-1], fp[self.n - 1])
         lo = fp[j]
         out = slope[j] * self.dx + lo
-        out = np.where(self.exact, lo, out)
-        first = fp[0] if fp_right is None else np.where(self.right, fp_right[0], fp[0])
-        last = fp[self.n - 1] if fp_right is None else np.where(self.right, fp[-1], fp[self.n - 1])
-        out = np.where(self.below, first, np.where(self.above, last, out))
+        out[self.exact] = lo[self.exact]
+        out[self.above] = last
+        out[self.below] = first
         return out.astype(np.float32).reshape(self.shape)
 
 
@@ -540,11 +553,12 @@ def generate_course(seed: int = 0, params: CourseParams | None = None) -> Course
     return _generate(int(seed), params or CourseParams())
 
 
-@functools.lru_cache(maxsize=4)
-def _generate(seed: int, p: CourseParams) -> Course:
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED_C0]))
+def _course_rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, 0x5EED_C0]))
 
-    # -- centreline -----------------------------------------------------------
+
+def _centreline(rng: np.random.Generator, p: CourseParams):
+    """The course's first draws: arc length, heading and centreline every ``ds``."""
     ds = 0.1
     s = np.arange(-p.behind, p.length + 12.0 + 1e-9, ds)
     wiggle = np.zeros_like(s)
@@ -560,17 +574,40 @@ def _generate(seed: int, p: CourseParams) -> Course:
     cx -= cx[k0]
     cy -= cy[k0]
     s = s - s[k0]
-    centerline = np.stack([cx, cy], axis=1)
+    return ds, s, heading, cx, cy
 
-    # -- grid -------------------------------------------------------------
+
+def _grid_box(p: CourseParams, cx: np.ndarray, cy: np.ndarray) -> tuple[float, float, float, float, int, int]:
+    """The map around a centreline: (xmin, xmax, ymin, ymax) on tile multiples, and its vertices (nx, ny)."""
     T = p.tile
     xmin = math.floor((cx.min() - p.margin) / T) * T
     xmax = math.ceil((cx.max() + p.margin * 0.25) / T) * T
     ymin = math.floor((cy.min() - p.margin) / T) * T
     ymax = math.ceil((cy.max() + p.margin) / T) * T
+    nx = int(round((xmax - xmin) / p.res)) + 1
+    ny = int(round((ymax - ymin) / p.res)) + 1
+    return xmin, xmax, ymin, ymax, nx, ny
+
+
+def course_shape(seed: int, params: CourseParams | None = None) -> tuple[int, int]:
+    """(ny, nx): the height field's shape of course ``seed``, from its centreline
+    alone (a few milliseconds, without generating the course)."""
+    p = params or CourseParams()
+    _, _, _, cx, cy = _centreline(_course_rng(int(seed)), p)
+    return _grid_box(p, cx, cy)[5:3:-1]
+
+
+@functools.lru_cache(maxsize=4)
+def _generate(seed: int, p: CourseParams) -> Course:
+    rng = _course_rng(seed)
+
+    # -- centreline -----------------------------------------------------------
+    ds, s, heading, cx, cy = _centreline(rng, p)
+    centerline = np.stack([cx, cy], axis=1)
+
+    # -- grid -------------------------------------------------------------
+    xmin, xmax, ymin, ymax, nx, ny = _grid_box(p, cx, cy)
     res = p.res
-    nx = int(round((xmax - xmin) / res)) + 1
-    ny = int(round((ymax - ymin) / res)) + 1
     gx = xmin + np.arange(nx) * res
     gy = ymin + np.arange(ny) * res
 
@@ -586,11 +623,12 @@ def _generate(seed: int, p: CourseParams) -> Course:
     del labels
     X = gx[None, :].astype(np.float32)
     Y = gy[:, None].astype(np.float32)
-    px = X - cx[nearest].astype(np.float32)
-    py = Y - cy[nearest].astype(np.float32)
-    hc = np.cos(heading[nearest]).astype(np.float32)
-    hs = np.sin(heading[nearest]).astype(np.float32)
-    S = s[nearest].astype(np.float32) + px * hc + py * hs
+    # per centreline sample, then gathered (the same values as computed per vertex)
+    px = X - cx.astype(np.float32)[nearest]
+    py = Y - cy.astype(np.float32)[nearest]
+    hc = np.cos(heading).astype(np.float32)[nearest]
+    hs = np.sin(heading).astype(np.float32)[nearest]
+    S = s.astype(np.float32)[nearest] + px * hc + py * hs
     D = -px * hs + py * hc
     del px, py, hc, hs
 
@@ -880,18 +918,67 @@ def _remap(field: np.ndarray, mx: np.ndarray, my: np.ndarray, nearest: bool = Fa
     return cv2.remap(field, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def ground_texture(course: Course, appearance: Appearance | None = None) -> np.ndarray:
+@dataclasses.dataclass(frozen=True, eq=False)
+class TextureNoise:
+    """The random fields :func:`ground_texture` paints with: a function of the
+    course's seed, the look's ``texture_seed`` and the texture's size only, so
+    they can be drawn while the course is generated (:func:`texture_noise`)."""
+
+    seed: int
+    texture_seed: int
+    size: tuple[int, int]  # (width, height) in texels
+    fields: tuple[np.ndarray, ...]  # n1, n2, n4, n8 (flat, float32), white (height, width)
+
+
+def texture_noise(seed: int, appearance: Appearance | None = None, params: CourseParams | None = None) -> TextureNoise:
+    """The ground texture's random fields for course ``seed`` (``params``) and
+    ``appearance``, without the course (its size comes from the centreline)."""
+    p = params or CourseParams()
+    ny, nx = course_shape(seed, p)
+    return _draw_texture_noise(int(seed), (appearance or Appearance()).texture_seed, _texture_size(nx, ny, p))
+
+
+def _draw_texture_noise(seed: int, texture_seed: int, size: tuple[int, int]) -> TextureNoise:
+    W, H = size
+    rng = np.random.default_rng(np.random.SeedSequence([seed, texture_seed, 0x7E47]))
+    shape = (H, W)
+    n1 = rng.standard_normal(shape).astype(np.float32).ravel()
+    n2 = _noise2d(rng, shape, 2.0).ravel()
+    n4 = _noise2d(rng, shape, 5.0).ravel()
+    n8 = _noise2d(rng, shape, 14.0).ravel()
+    white = rng.standard_normal(shape).astype(np.float32)
+    return TextureNoise(seed, texture_seed, (W, H), (n1, n2, n4, n8, white))
+
+
+_given_noise = threading.local()  # ground_texture's noise, for _texture on this thread
+
+
+def ground_texture(
+    course: Course,
+    appearance: Appearance | None = None,
+    *,
+    noise: TextureNoise | concurrent.futures.Future | None = None,
+) -> np.ndarray:
     """The ground colour, (ny_t, nx_t, 3) uint8, row i / column j covering
-    y0 + (i + 0.5) * texel, x0 + (j + 0.5) * texel (row 0 is the map's y min)."""
-    return _texture(course, appearance or Appearance())
+    y0 + (i + 0.5) * texel, x0 + (j + 0.5) * texel (row 0 is the map's y min).
+    ``noise``: its random fields drawn beforehand (:func:`texture_noise`, or a
+    future of them; waited for after the layers are resampled), the same
+    texture as without. Cached: the last few courses and looks."""
+    _given_noise.value = noise
+    try:
+        return _texture(course, appearance or Appearance())
+    finally:
+        _given_noise.value = None
 
 
 def texture_size(course: Course) -> tuple[int, int]:
     """(width, height) in texels of :func:`ground_texture` (known before it is painted)."""
     ny, nx = course.shape
-    return int(round((nx - 1) * course.res / course.params.texel)), int(
-        round((ny - 1) * course.res / course.params.texel)
-    )
+    return _texture_size(nx, ny, course.params)
+
+
+def _texture_size(nx: int, ny: int, p: CourseParams) -> tuple[int, int]:
+    return int(round((nx - 1) * p.res / p.texel)), int(round((ny - 1) * p.res / p.texel))
 
 
 @functools.lru_cache(maxsize=4)
@@ -904,7 +991,6 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
     p = course.params
     tex = p.texel
     W, H = texture_size(course)
-    rng = np.random.default_rng(np.random.SeedSequence([course.seed, ap.texture_seed, 0x7E47]))
     mx, my = _texel_maps(W, H, tex / course.res)
     L = course.layers
     area = _remap(L["area"], mx, my, nearest=True).ravel()
@@ -915,11 +1001,18 @@ def _texture(course: Course, ap: Appearance) -> np.ndarray:
     del mx, my
 
     shape = (H, W)
-    n1 = rng.standard_normal(shape).astype(np.float32).ravel()
-    n2 = _noise2d(rng, shape, 2.0).ravel()
-    n4 = _noise2d(rng, shape, 5.0).ravel()
-    n8 = _noise2d(rng, shape, 14.0).ravel()
-    white = rng.standard_normal(shape).astype(np.float32)
+    noise = getattr(_given_noise, "value", None)
+    if isinstance(noise, concurrent.futures.Future):
+        noise = noise.result()
+    if noise is None:
+        noise = _draw_texture_noise(course.seed, ap.texture_seed, (W, H))
+    elif (noise.seed, noise.texture_seed, noise.size) != (course.seed, ap.texture_seed, (W, H)):
+        raise ValueError(
+            f"texture noise of seed {noise.seed}, texture seed {noise.texture_seed}, size {noise.size} "
+            f"for course {course.seed}, texture seed {ap.texture_seed}, size {(W, H)}"
+        )
+    n1, n2, n4, n8, white = noise.fields
+    del noise
     col = np.empty((3, H * W), np.float32)
 
     def paint(idx, base, f):

@@ -43,6 +43,7 @@ from .course import (
     Course,
     CourseParams,
     generate_course,
+    texture_noise,
 )
 from .sensors import CameraRenderer, ImuModel, SensorParams, VioModel
 
@@ -138,6 +139,8 @@ class _World:
     render: worldmod.RenderWorld | None
     renderer: CameraRenderer | None = None  # made on the prepare thread, ready to draw
     appearance: Appearance | None = None
+    # stage -> (wall s, CPU s of the thread that ran it); "total": wall and the whole process's CPU
+    timing: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
 
 
 class SimDriver(Driver):
@@ -187,6 +190,8 @@ class SimDriver(Driver):
         self._pending: tuple[int, concurrent.futures.Future[_World]] | None = None
         self.course: Course
         self.timing = {"physics": 0.0, "sensors": 0.0, "sim_time": 0.0, "wall": 0.0}
+        # the current world's build: stage -> (wall s, CPU s), see _make_world
+        self.build_timing: dict[str, tuple[float, float]] = {}
         self.reset(seed=world_seed)
 
     # ------------------------------------------------------------------ setup
@@ -241,20 +246,37 @@ class SimDriver(Driver):
     def _make_world(self, seed: int) -> _World:
         """Everything a world needs that depends only on its seed and the
         parameters (no driver state: it may run on the prepare thread)."""
-        course = generate_course(seed, self.course_params)
-        physics = worldmod.build_physics(course, self.car_params)
+        timing: dict[str, tuple[float, float]] = {}
+        timed = worldmod.timed
+        w0, c0 = _time.perf_counter(), _time.process_time()
         ranges = self.appearance_ranges
         appearance = self.appearance if ranges is None else Appearance.for_world(seed, ranges=ranges)
-        render = worldmod.build_render(course, appearance, self.car_params) if self.render_enabled else None
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cropnav-noise") as pool:
+            # the ground texture's random fields need only the seeds and the map's
+            # size: drawn on a second core while the course is generated here
+            noise = (
+                pool.submit(timed, timing, "noise", texture_noise, seed, appearance, self.course_params)
+                if self.render_enabled
+                else None
+            )
+            course = timed(timing, "course", generate_course, seed, self.course_params)
+            physics = timed(timing, "physics", worldmod.build_physics, course, self.car_params)
+            render = None
+            if self.render_enabled:
+                render = worldmod.build_render(course, appearance, self.car_params, noise=noise, timing=timing)
         renderer = None
         if render is not None and threading.current_thread() is not threading.main_thread():
-            # the GL context and its upload of the meshes and the texture (a
-            # third of a second) off the loop too, where the backend allows
-            renderer = CameraRenderer(render, self.camera.width, self.camera.height, self._hfov)
+            # the GL context and its upload of the meshes and the texture off the
+            # loop too, where the backend allows
+            renderer = timed(
+                timing, "renderer", CameraRenderer, render, self.camera.width, self.camera.height, self._hfov
+            )
             if not renderer.detach():
                 renderer.close()
                 renderer = None
-        return _World(seed, course, physics, render, renderer, appearance)
+                del timing["renderer"]
+        timing["total"] = (_time.perf_counter() - w0, _time.process_time() - c0)
+        return _World(seed, course, physics, render, renderer, appearance, timing)
 
     def _build(self, seed: int) -> None:
         pending, self._pending = self._pending, None
@@ -281,6 +303,7 @@ class SimDriver(Driver):
         self._n0 = self.car_params.mass * 9.81 / 4
         self._render_world = built.render
         self._renderer = built.renderer
+        self.build_timing = built.timing
 
     def place(
         self,

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
+import threading
 import time
 import weakref
 
@@ -143,6 +145,52 @@ def _gl_context_class():
     return GLContext
 
 
+# EGL contexts that closed renderers leave for the next ones (a new world's):
+# llvmpipe compiles its shaders for a context once, and a renderer made in a
+# used context takes half the CPU time (0.14 s instead of 0.28 s, docs/SIM.md).
+# Two: a world prepared in the background renders while the last one still does.
+_GL_POOL_SIZE = 2
+_gl_pool: list = []
+_gl_pool_lock = threading.Lock()
+
+
+def _egl_context_class():
+    if os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        return None
+    from mujoco.egl import GLContext
+
+    return GLContext
+
+
+def _take_gl(width: int, height: int):
+    """A GL context, current on this thread: a pooled one where there is one
+    (EGL's take no size), else a new one."""
+    cls = _egl_context_class()
+    gl = None
+    if cls is not None:
+        with _gl_pool_lock:
+            gl = _gl_pool.pop() if _gl_pool else None
+    if gl is None:
+        gl = _gl_context_class()(width, height)
+    gl.make_current()
+    return gl
+
+
+def _keep_gl(gl) -> bool:
+    """Put a context whose renderer is freed (current on this thread) in the
+    pool, released from this thread; False where it is not kept."""
+    cls = _egl_context_class()
+    if cls is None or not isinstance(gl, cls) or sys.is_finalizing():
+        return False
+    with _gl_pool_lock:
+        if len(_gl_pool) >= _GL_POOL_SIZE:
+            return False
+        if not _release_egl():
+            return False
+        _gl_pool.append(gl)
+    return True
+
+
 class CameraRenderer:
     """Offscreen RGB-D rendering of the render model from the car's camera.
 
@@ -156,8 +204,7 @@ class CameraRenderer:
         self.hfov = hfov
         m = world.model
         self.data = mujoco.MjData(m)
-        self.gl = _gl_context_class()(m.vis.global_.offwidth, m.vis.global_.offheight)
-        self.gl.make_current()
+        self.gl = _take_gl(m.vis.global_.offwidth, m.vis.global_.offheight)
         self.con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
         self.con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
@@ -266,6 +313,9 @@ def _free_gl(con, gl) -> None:
         con.free()
     except Exception:
         pass
+    else:
+        if _keep_gl(gl):  # for the next renderer
+            return
     try:
         gl.free()
     except Exception:

@@ -15,13 +15,15 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import hashlib
 import math
+import time
 
 import mujoco
 import numpy as np
 
 from . import car as carmod
-from .course import Appearance, Course, ground_texture, texture_size
+from .course import Appearance, Course, TextureNoise, ground_texture, texture_size
 
 __all__ = ["PhysicsWorld", "RenderWorld", "build_physics", "build_render"]
 
@@ -154,18 +156,39 @@ def _rgb(v) -> str:
 
 
 def build_render(
-    course: Course, appearance: Appearance, car: carmod.CarParams, *, max_width: int = 1280, max_height: int = 720
+    course: Course,
+    appearance: Appearance,
+    car: carmod.CarParams,
+    *,
+    max_width: int = 1280,
+    max_height: int = 720,
+    noise: TextureNoise | concurrent.futures.Future | None = None,
+    timing: dict[str, tuple[float, float]] | None = None,
 ) -> RenderWorld:
+    """The render model; ``noise``: the ground texture's random fields drawn
+    beforehand (course.texture_noise, or a future of them). ``timing`` gets
+    (wall s, CPU s of its thread) of "texture" (painting, on a worker thread,
+    its wait for ``noise`` included), "render_model" (the model, here) and
+    "texture_wait" (here, for the painting)."""
     ap = appearance
+    timing = {} if timing is None else timing
     # the texture is painted on a worker thread while the model compiles here
-    # (numpy, OpenCV and MuJoCo's compiler release the GIL): the two take
-    # about as long, and a world is built in the time of the longer
+    # (numpy, OpenCV and MuJoCo's compiler release the GIL)
     with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cropnav-texture") as pool:
-        painting = pool.submit(ground_texture, course, ap)
+        painting = pool.submit(timed, timing, "texture", ground_texture, course, ap, noise=noise)
         try:
-            return _build_render(course, ap, car, painting, max_width=max_width, max_height=max_height)
+            return _build_render(course, ap, car, painting, timing, max_width=max_width, max_height=max_height)
         finally:
             painting.cancel()
+
+
+def timed(timing: dict[str, tuple[float, float]], name: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, its wall time and its thread's CPU time put in ``timing[name]``."""
+    w, c = time.perf_counter(), time.thread_time()
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        timing[name] = (time.perf_counter() - w, time.thread_time() - c)
 
 
 def _build_render(
@@ -173,12 +196,13 @@ def _build_render(
     ap: Appearance,
     car: carmod.CarParams,
     painting: concurrent.futures.Future,
+    timing: dict[str, tuple[float, float]],
     *,
     max_width: int,
     max_height: int,
 ) -> RenderWorld:
+    w0, c0 = time.perf_counter(), time.thread_time()
     p = course.params
-    h = course.heights
     xmin, xmax, ymin, ymax = course.bounds
     T = p.tile
     na, nb = int(round((xmax - xmin) / T)), int(round((ymax - ymin) / T))
@@ -248,48 +272,41 @@ def _build_render(
 </worldbody>
 </mujoco>"""
     spec = mujoco.MjSpec.from_string(xml)
-    # ground: mesh tiles (fine and coarse) with texture coordinates into the one ground texture
-    faces = {lod: _tile_faces(cells // step + 1) for lod, step in enumerate(LOD_STEPS)}
-    W_m, H_m = xmax - xmin, ymax - ymin
-    centres, names = [], []
-    for a in range(na):
-        for bb in range(nb):
-            k = len(centres)
-            cx, cy = xmin + (a + 0.5) * T, ymin + (bb + 0.5) * T
-            centres.append((cx, cy))
-            j0, i0 = a * cells, bb * cells
-            for lod, step in enumerate(LOD_STEPS):
-                sub = h[i0 : i0 + cells + 1 : step, j0 : j0 + cells + 1 : step].astype(np.float64)
-                n = sub.shape[0]
-                gx = xmin + (j0 + np.arange(n) * step) * course.res
-                gy = ymin + (i0 + np.arange(n) * step) * course.res
-                X, Y = np.meshgrid(gx, gy)
-                vert = np.empty((n, n, 3))
-                vert[..., 0], vert[..., 1], vert[..., 2] = X - cx, Y - cy, sub
-                uv = np.empty((n, n, 2))
-                uv[..., 0], uv[..., 1] = (X - xmin) / W_m, (Y - ymin) / H_m
-                me = spec.add_mesh(name=f"tile{k}_{lod}")
-                me.uservert = vert.ravel().tolist()
-                me.userface = faces[lod]
-                me.usertexcoord = uv.ravel().tolist()
-                me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-                g = spec.worldbody.add_geom()
-                g.name = f"tile{k}_{lod}"
-                g.type = mujoco.mjtGeom.mjGEOM_MESH
-                g.meshname = f"tile{k}_{lod}"
-                g.material = "ground"
-                g.pos = [cx, cy, 0.0]
-                g.contype = 0
-                g.conaffinity = 0
-                g.group = HIDDEN_GROUP
-            names.append(k)
+    # ground: mesh tiles (fine and coarse) with texture coordinates into the one
+    # ground texture. Every tile of a level of detail has the same triangles, so
+    # each refers to one placeholder mesh file: MuJoCo processes it once per
+    # process (its mesh cache) instead of every tile of every world, and the
+    # tile's own vertices, normals and texture coordinates are written into the
+    # compiled model afterwards (_fill_tiles).
+    layout = _tile_layout(cells, course.res, T)
+    spec.assets = layout.assets
+    centres = [(xmin + (a + 0.5) * T, ymin + (bb + 0.5) * T) for a in range(na) for bb in range(nb)]
+    names = list(range(len(centres)))
+    for lod in range(len(LOD_STEPS)):  # all fine meshes, then all coarse: one block each in mesh_vert
+        for k in names:
+            me = spec.add_mesh(name=f"tile{k}_{lod}")
+            me.file = layout.files[lod]
+            me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    for k, (cx, cy) in enumerate(centres):
+        for lod in range(len(LOD_STEPS)):
+            g = spec.worldbody.add_geom()
+            g.name = f"tile{k}_{lod}"
+            g.type = mujoco.mjtGeom.mjGEOM_MESH
+            g.meshname = f"tile{k}_{lod}"
+            g.material = "ground"
+            g.pos = [cx, cy, 0.0]
+            g.contype = 0
+            g.conaffinity = 0
+            g.group = HIDDEN_GROUP
     m = spec.compile()
-    tex = painting.result()
     G = mujoco.mjtObj.mjOBJ_GEOM
+    tile_geoms = np.array([[mujoco.mj_name2id(m, G, f"tile{k}_{lod}") for lod in range(2)] for k in names], np.int64)
+    _fill_tiles(m, course, layout, na, nb, tile_geoms)
+    timing["render_model"] = (time.perf_counter() - w0, time.thread_time() - c0)
+    tex = timed(timing, "texture_wait", painting.result)
     tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "ground")
     adr = m.tex_adr[tid]
     m.tex_data[adr : adr + tex.size] = tex.reshape(-1)
-    tile_geoms = np.array([[mujoco.mj_name2id(m, G, f"tile{k}_{lod}") for lod in range(2)] for k in names], np.int64)
     tree_geoms = [[mujoco.mj_name2id(m, G, n) for n in names] for names in tree_geom_names]
     return RenderWorld(
         model=m,
@@ -301,11 +318,163 @@ def _build_render(
     )
 
 
-@functools.lru_cache(maxsize=len(LOD_STEPS))
-def _tile_faces(n: int) -> list[int]:
-    """The triangles of an n x n vertex tile (the same for every tile and course)."""
+def _tile_faces(n: int) -> np.ndarray:
+    """The triangles (F, 3) of an n x n vertex tile (the same for every tile and course)."""
     a_ = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-    return np.stack([a_, a_ + 1, a_ + n + 1, a_, a_ + n + 1, a_ + n], axis=1).ravel().tolist()
+    return np.stack([a_, a_ + 1, a_ + n + 1, a_, a_ + n + 1, a_ + n], axis=1).reshape(-1, 3).astype(np.int32)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _TileLayout:
+    """The tiles' triangles per level of detail, and a placeholder mesh file of
+    each (a flat tile with those triangles) that every tile's mesh refers to."""
+
+    cells: int  # physics cells along a tile's side
+    sizes: tuple[int, ...]  # vertices along a tile's side, per level
+    faces: tuple[np.ndarray, ...]  # (F, 3) int32 per level
+    files: tuple[str, ...]
+    assets: dict[str, bytes]
+
+
+@functools.lru_cache(maxsize=4)
+def _tile_layout(cells: int, res: float, tile: float) -> _TileLayout:
+    sizes, faces, files, assets = [], [], [], {}
+    for step in LOD_STEPS:
+        n = cells // step + 1
+        f = _tile_faces(n)
+        g = np.arange(n) * (step * res) - 0.5 * tile
+        X, Y = np.meshgrid(g, g)
+        vert = np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3).astype(np.float32)
+        normal = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (n * n, 1))
+        uv = np.stack([(X / tile + 0.5), (Y / tile + 0.5)], axis=-1).reshape(-1, 2).astype(np.float32)
+        # MuJoCo's binary .msh: counts of vertices, normals, texture coordinates, faces; then the arrays
+        data = b"".join(
+            [np.array([n * n, n * n, n * n, len(f)], np.int32).tobytes(), vert.tobytes(), normal.tobytes()]
+            + [uv.tobytes(), f.tobytes()]
+        )
+        # named by its content: MuJoCo's mesh cache is keyed by the file name
+        name = f"cropnav_tile_{n}_{hashlib.sha1(data).hexdigest()[:12]}.msh"
+        sizes.append(n)
+        faces.append(f)
+        files.append(name)
+        assets[name] = data
+    return _TileLayout(cells, tuple(sizes), tuple(faces), tuple(files), assets)
+
+
+def _fill_tiles(
+    m: mujoco.MjModel, course: Course, layout: _TileLayout, na: int, nb: int, tile_geoms: np.ndarray
+) -> None:
+    """Write each tile's vertices (its heights), normals and texture coordinates
+    into the compiled render model, in place of the placeholder's: the tile's
+    vertices in its own frame (the geom at the tile centre, not rotated), the
+    normals as MuJoCo's compiler makes them (:func:`_vertex_normals`), and the
+    geoms' bounds from them. Only drawing reads these meshes: the tiles collide
+    with nothing and nothing casts rays at the render model (the meshes' BVH and
+    convex hull stay the placeholder's). The compiler would also have moved each
+    mesh to its centroid and principal axes; drawn, the two differ by float32
+    rounding of the vertices (1e-7 m: a few edge pixels, docs/SIM.md)."""
+    h = course.heights
+    xmin, xmax, ymin, ymax = course.bounds
+    W_m, H_m = xmax - xmin, ymax - ymin
+    T = course.params.tile
+    cells, res = layout.cells, course.res
+    cx = xmin + (np.arange(na) + 0.5) * T
+    cy = ymin + (np.arange(nb) + 0.5) * T
+    for lod, step in enumerate(LOD_STEPS):
+        n = layout.sizes[lod]
+        geoms = tile_geoms[:, lod]
+        meshes = m.geom_dataid[geoms]
+        nv, nf = n * n, len(layout.faces[lod])
+        # the meshes are one block, in tile order, with the placeholder's triangles
+        v0, n0, t0, f0 = (
+            int(a[meshes[0]]) for a in (m.mesh_vertadr, m.mesh_normaladr, m.mesh_texcoordadr, m.mesh_faceadr)
+        )
+        k = np.arange(len(meshes))
+        if not (
+            np.array_equal(m.mesh_vertadr[meshes], v0 + nv * k)
+            and np.array_equal(m.mesh_normaladr[meshes], n0 + nv * k)
+            and np.array_equal(m.mesh_texcoordadr[meshes], t0 + nv * k)
+            and np.array_equal(m.mesh_faceadr[meshes], f0 + nf * k)
+            and (m.mesh_vertnum[meshes] == nv).all()
+            and (m.mesh_normalnum[meshes] == nv).all()
+            and (m.mesh_texcoordnum[meshes] == nv).all()
+            and (m.mesh_facenum[meshes] == nf).all()
+        ):
+            raise RuntimeError("MuJoCo laid out the ground tiles' meshes unexpectedly")
+        block = slice(f0, f0 + nf * len(meshes))
+        want = np.tile(layout.faces[lod], (len(meshes), 1))
+        for arr in (m.mesh_face, m.mesh_facenormal, m.mesh_facetexcoord):
+            if not np.array_equal(arr[block], want):
+                raise RuntimeError("MuJoCo reordered the ground tiles' triangles")
+        # vertex (i, j) of tile (a, b): physics vertex (b * cells + i * step, a * cells + j * step),
+        # computed as the tiles always were (float64, then float32 in the model)
+        js = np.arange(na)[:, None] * cells + np.arange(n)[None, :] * step  # (na, n) columns
+        is_ = np.arange(nb)[:, None] * cells + np.arange(n)[None, :] * step  # (nb, n) rows
+        gx = xmin + js * res
+        gy = ymin + is_ * res
+        vert = np.empty((na, nb, n, n, 3))
+        vert[..., 0] = (gx - cx[:, None])[:, None, None, :]
+        vert[..., 1] = (gy - cy[:, None])[None, :, :, None]
+        vert[..., 2] = h[is_[None, :, :, None], js[:, None, None, :]]
+        uv = np.empty((na, nb, n, n, 2))
+        uv[..., 0] = ((gx - xmin) / W_m)[:, None, None, :]
+        uv[..., 1] = ((gy - ymin) / H_m)[None, :, :, None]
+        normal = _vertex_normals(vert)
+        m.mesh_vert[v0 : v0 + nv * len(meshes)] = vert.reshape(-1, 3)
+        m.mesh_normal[n0 : n0 + nv * len(meshes)] = normal.reshape(-1, 3)
+        m.mesh_texcoord[t0 : t0 + nv * len(meshes)] = uv.reshape(-1, 2)
+        m.mesh_pos[meshes] = 0.0
+        m.mesh_quat[meshes] = (1.0, 0.0, 0.0, 0.0)
+        m.geom_pos[geoms] = np.stack([np.repeat(cx, nb), np.tile(cy, na), np.zeros(na * nb)], axis=1)
+        m.geom_quat[geoms] = (1.0, 0.0, 0.0, 0.0)
+        v = vert.reshape(na * nb, nv, 3)
+        lo, hi = v.min(axis=1), v.max(axis=1)
+        m.geom_aabb[geoms] = np.concatenate([0.5 * (lo + hi), 0.5 * (hi - lo)], axis=1)
+        m.geom_size[geoms] = 0.5 * (hi - lo)
+        m.geom_rbound[geoms] = np.sqrt((v * v).sum(axis=2).max(axis=1))
+
+
+def _vertex_normals(vert: np.ndarray) -> np.ndarray:
+    """Vertex normals (..., n, n, 3) of grid tiles (..., n, n, 3) triangulated as
+    :func:`_tile_faces`, the way MuJoCo's compiler makes a mesh's normals when
+    none are given: the sum of the faces' normals weighted by their areas,
+    less the faces more than acos(0.8) off that sum, normalised."""
+    v = np.moveaxis(vert, -1, 0)  # components first: (3, ..., n, n)
+    v00, v01, v10, v11 = v[..., :-1, :-1], v[..., :-1, 1:], v[..., 1:, :-1], v[..., 1:, 1:]
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+    def unit(c: np.ndarray) -> np.ndarray:
+        return c / np.maximum(np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), 1e-300)
+
+    diag = v11 - v00
+    ca = cross(v01 - v00, diag)  # triangle (a, a + 1, a + n + 1): its normal times twice its area
+    cb = cross(diag, v10 - v00)  # triangle (a, a + n + 1, a + n)
+
+    def spread(fa, fb) -> np.ndarray:  # each triangle's share to its three corners
+        out = np.zeros(v.shape)
+        out[..., :-1, :-1] += fa[0] + fb[0]  # a, in both triangles
+        out[..., :-1, 1:] += fa[1]
+        out[..., 1:, 1:] += fa[2] + fb[1]  # a + n + 1, in both
+        out[..., 1:, :-1] += fb[2]
+        return out
+
+    total = spread((ca, ca, ca), (cb, cb, cb))
+    un, ua, ub = unit(total), unit(ca), unit(cb)
+
+    def off(u: np.ndarray, c: np.ndarray, corner: np.ndarray) -> np.ndarray:
+        return c * ((u[0] * corner[0] + u[1] * corner[1] + u[2] * corner[2]) < 0.8)
+
+    u00, u01, u10, u11 = un[..., :-1, :-1], un[..., :-1, 1:], un[..., 1:, :-1], un[..., 1:, 1:]
+    total -= spread(
+        (off(ua, ca, u00), off(ua, ca, u01), off(ua, ca, u11)), (off(ub, cb, u00), off(ub, cb, u11), off(ub, cb, u10))
+    )
+    length = np.sqrt(total[0] * total[0] + total[1] * total[1] + total[2] * total[2])
+    flat = length <= 1e-15
+    total /= np.where(flat, 1.0, length)
+    total[:, flat] = np.array([0.0, 0.0, 1.0])[:, None]
+    return np.moveaxis(total, 0, -1)
 
 
 def lod_groups(
