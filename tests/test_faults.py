@@ -85,16 +85,25 @@ def test_the_deadman_stops_the_car_when_the_teleop_client_dies_freezes_or_loses_
         else:
             gone = time.monotonic()
             child.send_signal(signal.SIGKILL if how == "kill" else signal.SIGSTOP)
-        assert wait_for(lambda: agent.agent.applied.speed == 0.0, 3, 0.01)
-        stopped = time.monotonic() - gone
-        assert stopped <= 0.5 + 0.1, f"stopped {stopped:.2f} s after the client went"  # + one tick's phase
-        assert wait_for(lambda: "deadman" in agent.agent.faults, 1) and agent.agent.mode is Mode.TELEOP
+        _assert_deadman_stops(agent, gone, "the client went")
+        assert agent.agent.mode is Mode.TELEOP
     finally:
-        if child.poll() is None:
-            child.send_signal(signal.SIGCONT)
-            child.kill()
-        child.wait()
-        agent.close()
+        _end(child, agent)
+
+
+def _assert_deadman_stops(agent: FakeAgent, gone: float, what: str) -> None:
+    assert wait_for(lambda: agent.agent.applied.speed == 0.0, 3, 0.01)
+    stopped = time.monotonic() - gone
+    assert stopped <= 0.5 + 0.1, f"stopped {stopped:.2f} s after {what}"  # + one tick's phase
+    assert wait_for(lambda: "deadman" in agent.agent.faults, 1)
+
+
+def _end(process: subprocess.Popen, agent: FakeAgent) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGCONT)  # a frozen one too
+        process.kill()
+    process.wait()
+    agent.close()
 
 
 def _self_signed(folder) -> tuple[str, str]:
@@ -153,16 +162,9 @@ def test_the_deadman_stops_the_car_when_the_dashboard_process_dies_or_freezes_du
             assert http.post("/api/teleop", json={"seq": seq, "speed": 1.0, "steering": 0.0}, headers=h).is_success
         gone = time.monotonic()
         dashboard.send_signal(signal.SIGKILL if how == "kill" else signal.SIGSTOP)
-        assert wait_for(lambda: agent.agent.applied.speed == 0.0, 3, 0.01)
-        stopped = time.monotonic() - gone
-        assert stopped <= 0.5 + 0.1, f"stopped {stopped:.2f} s after the dashboard {how}"  # + one tick's phase
-        assert wait_for(lambda: "deadman" in agent.agent.faults, 1)
+        _assert_deadman_stops(agent, gone, f"the dashboard's {how}")
     finally:
-        if dashboard.poll() is None:
-            dashboard.send_signal(signal.SIGCONT)
-            dashboard.kill()
-        dashboard.wait()
-        agent.close()
+        _end(dashboard, agent)
 
 
 def test_the_dashboard_shows_a_restarted_agent_within_2s():
