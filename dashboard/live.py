@@ -349,13 +349,17 @@ class LiveState:
 
         return deliver
 
+    def not_the_agent(self) -> str:
+        """Why what answers is refused (while the identity is "refused")."""
+        return f"not the expected agent at {', '.join(self.endpoints)}: {self.identity['detail']}"
+
     def identity_refusal(self) -> str | None:
         """Why whatever answers is not (yet) the agent this dashboard expects; None when verified."""
         ident = self.identity
         if ident["state"] == "verified":
             return None
         if ident["state"] == "refused":
-            return f"not the expected agent at {', '.join(self.endpoints)}: {ident['detail']}; nothing was sent"
+            return f"{self.not_the_agent()}; nothing was sent"
         return f"the agent is not verified yet ({ident['detail']}): nothing was sent"
 
     def _set_identity(self, state: str, detail: str) -> None:
@@ -865,8 +869,7 @@ def depth_view_jpeg(depth: np.ndarray) -> bytes | None:
 
 AGENT_SILENT_S = 2.5  # no status (2 Hz) for this long: the agent is silent
 PLAN_LATE_S = 2.0  # navigating with no plan for this long (plans come at 2 Hz): amber
-CAMERA_LOW = 0.5  # of the nominal rate: below it, amber
-RATE_LOW = 0.5  # the agent's loop and IMU rates: below this share of nominal, amber
+RATE_LOW = 0.5  # the camera's, the agent loop's and the IMU's: below this share of nominal, amber
 RED_FAULTS = ("stale_", "termination:", "planner_error")
 
 
@@ -895,7 +898,7 @@ def health_of(
         reasons.append(("bad", f"agent silent for {agent_age:.0f} s"))
     if camera_hz is None or camera_hz == 0:
         reasons.append(("bad", "no camera frames" + ("" if camera_hz is None else " for over a second")))
-    elif camera_nominal and camera_hz < CAMERA_LOW * camera_nominal:
+    elif camera_nominal and camera_hz < RATE_LOW * camera_nominal:
         reasons.append(("warn", f"camera at {camera_hz:.1f} Hz (expected {camera_nominal:g} Hz)"))
     if tick_hz:  # 0 or None: the agent does not count its rates (older agents, logs)
         if tick_nominal and tick_hz < RATE_LOW * tick_nominal:

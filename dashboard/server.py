@@ -556,9 +556,8 @@ def create_app(
         if live.identity["state"] == "refused":
             # sent all the same (a wrongly refused agent must still stop), but an
             # "ok" from a process that is not the agent proves nothing
-            detail = f"not the expected agent at {', '.join(live.endpoints)}: {live.identity['detail']}"
             return JSONResponse(
-                {"ok": False, "detail": f"e-stop sent, but the robot may not have stopped: {detail}"},
+                {"ok": False, "detail": f"e-stop sent, but the robot may not have stopped: {live.not_the_agent()}"},
                 status_code=503,
             )
         if reply.ok:

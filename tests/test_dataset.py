@@ -10,10 +10,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 from planner_synthetic import poses_streams, simulate_episode
+from wire_helpers import copy_log
 
 from cropnav.planner.data import ShardDataset, split_indices
 from cropnav.planner.labels import LabelConfig, make_samples
@@ -85,30 +85,6 @@ def full(sim_episode, tmp_path_factory):
     out = tmp_path_factory.mktemp("full") / "data"
     index = build([sim_episode.path], out, progress=False, echo=lambda *_: None)
     return SimpleNamespace(out=out, index=index, data=load(out))
-
-
-def copy_log(src: Path, dst: Path, *, keep=lambda topic, t: True) -> Path:
-    """A byte-level copy of an MCAP log (same schemas, channels, metadata) without some messages."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        w = McapWriter(g)
-        header = reader.get_header()
-        w.start(profile=header.profile, library=header.library)
-        for m in reader.iter_metadata():
-            w.add_metadata(m.name, dict(m.metadata))
-        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channel_ids = {
-            cid: w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], c.metadata)
-            for cid, c in summary.channels.items()
-        }
-        for _, channel, message in reader.iter_messages(log_time_order=True):
-            if keep(channel.topic, message.log_time * 1e-9):
-                w.add_message(
-                    channel_ids[channel.id], message.log_time, message.data, message.publish_time, message.sequence
-                )
-        w.finish()
-    return dst
 
 
 def rewrite_with_mcap_ros2(src: Path, dst: Path, *, edit=None, jitter_ns: int = 2_000_000) -> Path:

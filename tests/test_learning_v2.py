@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from planner_synthetic import make_camera, write_synthetic_dataset
+from wire_helpers import copy_log
 
 from cropnav.planner.data import PhotometricAugment, ShardDataset
 from cropnav.planner.models import build_model, load_model, save_model
@@ -149,28 +150,9 @@ class TreeStartDriver(SimDriver):
 
 
 def _legacy_copy(src, dst):
-    """A byte-level copy of an episode log whose end metadata lacks the termination fields:
+    """A copy of an episode log whose end metadata lacks the termination fields:
     a log recorded before they existed."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        w = Writer(g)
-        header = reader.get_header()
-        w.start(profile=header.profile, library=header.library)
-        for m in reader.iter_metadata():
-            w.add_metadata(m.name, {k: v for k, v in m.metadata.items() if k not in CONTINUED_FIELDS})
-        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channels = {
-            cid: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
-            for cid, c in summary.channels.items()
-        }
-        for _, channel, message in reader.iter_messages(log_time_order=True):
-            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
-        w.finish()
-    return dst
+    return copy_log(src, dst, metadata=lambda md: {k: v for k, v in md.items() if k not in CONTINUED_FIELDS})
 
 
 def _load(root):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -59,3 +60,32 @@ def vio(t: float = 1.52) -> VioPose:
         linear_velocity=np.array([1.2, 0.0, 0.0]),
         angular_velocity=np.array([0.0, 0.0, 0.4]),
     )
+
+
+def copy_log(src: Path, dst: Path, *, keep=lambda topic, t: True, metadata=dict) -> Path:
+    """A byte-level copy of an MCAP log (same schemas and channels) with only the messages
+    ``keep(topic, t)`` takes and each metadata record passed through ``metadata`` (a log
+    "from another tool", or one from before some fields existed)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g)
+        header = reader.get_header()
+        w.start(profile=header.profile, library=header.library)
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, metadata(m.metadata))
+        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channel_ids = {
+            cid: w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id], c.metadata)
+            for cid, c in summary.channels.items()
+        }
+        for _, channel, message in reader.iter_messages(log_time_order=True):
+            if keep(channel.topic, message.log_time * 1e-9):
+                w.add_message(
+                    channel_ids[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+                )
+        w.finish()
+    return dst
