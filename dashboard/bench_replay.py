@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.log and not Path(args.log).is_file():
         return usage_error("cropnav bench replay", f"--log {args.log}: no such file")
     from .logs import LogSession
-    from .replay import Replay
+    from .replay_view import Replay
 
     tmp = None
     if args.log:

@@ -44,7 +44,7 @@ def frame_header(
     map); ``motion`` (4x4 or None) base_link's motion from the plan's time to
     the frame's, and ``overlay`` the plan re-projected with it
     (:func:`dashboard.overlay.frame_overlay`); ``replay`` what a replayed frame
-    adds (dashboard/replay.py). Non-finite numbers become null (JSON has none).
+    adds (dashboard/replay_view.py). Non-finite numbers become null (JSON has none).
     """
     header: dict[str, Any] = {
         "type": "frame",

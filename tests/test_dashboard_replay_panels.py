@@ -120,17 +120,17 @@ def test_predict_and_clip_show_progress_and_can_be_cancelled(page, stack):
     app = stack[1]
     assert page.evaluate("__replay.open('a.mcap')")
     # a clip of the whole log, slowed so that its progress can be seen and cancelled
-    import cropnav.dashboard.replay as replay_mod
+    from cropnav.dashboard import replay_clips
 
-    original = replay_mod.Replay.render
+    original = replay_clips.render
 
-    def slow(self, *a, **kw):
+    def slow(*a, **kw):
         import time
 
         time.sleep(0.05)
-        return original(self, *a, **kw)
+        return original(*a, **kw)
 
-    replay_mod.Replay.render = slow
+    replay_clips.render = slow
     try:
         page.evaluate("document.getElementById('rp-export').open = true")
         page.fill("#rp-clip-start", "0")
@@ -147,7 +147,7 @@ def test_predict_and_clip_show_progress_and_can_be_cancelled(page, stack):
         )
         assert page.locator("#rp-clip-progress").is_hidden()
     finally:
-        replay_mod.Replay.render = original
+        replay_clips.render = original
     # predict here, with a model that takes 3 s to load: progress, then Cancel drops it
     store = app.state.models
 

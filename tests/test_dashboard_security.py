@@ -381,13 +381,14 @@ def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkey
     from fastapi.testclient import TestClient
 
     import cropnav.dashboard.replay as replay
+    from cropnav.dashboard import replay_clips
 
     gate = threading.Event()
     running = []
     concurrent = {"now": 0, "max": 0}
     lock = threading.Lock()
 
-    def slow_clip(self, start, end, fmt, *, fps=10.0, scale=2):
+    def slow_clip(replay_, start, end, fmt, *, fps=10.0, scale=2):
         with lock:
             concurrent["now"] += 1
             concurrent["max"] = max(concurrent["max"], concurrent["now"])
@@ -397,7 +398,7 @@ def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkey
             concurrent["now"] -= 1
         return b"GIF89a", 1
 
-    monkeypatch.setattr(replay.Replay, "clip", slow_clip)
+    monkeypatch.setattr(replay_clips, "clip", slow_clip)
     app = replay.create_replay_app(replay_folder)
     with TestClient(app, base_url="http://127.0.0.1") as c:
         c.post("/api/replay/open", json={"name": "ep.mcap"}, headers=A)
@@ -408,16 +409,16 @@ def test_clip_exports_run_one_at_a_time_with_a_short_queue(replay_folder, monkey
                 c.get("/api/replay/clip", params={"start": 1000.0, "end": 1001.0, "client": "browserA1"}).status_code
             )
 
-        threads = [threading.Thread(target=export) for _ in range(replay.CLIP_QUEUE + 1)]
+        threads = [threading.Thread(target=export) for _ in range(replay_clips.CLIP_QUEUE + 1)]
         for t in threads:
             t.start()
-        assert wait_for(lambda: app.state.clip_waiting["n"] == replay.CLIP_QUEUE + 1, 10)
+        assert wait_for(lambda: app.state.clips.waiting == replay_clips.CLIP_QUEUE + 1, 10)
         extra = c.get("/api/replay/clip", params={"start": 1000.0, "end": 1001.0, "client": "browserA1"})
         assert extra.status_code == 503 and "try again" in extra.json()["detail"]
         gate.set()
         for t in threads:
             t.join(20)
-        assert results == [200] * (replay.CLIP_QUEUE + 1)
+        assert results == [200] * (replay_clips.CLIP_QUEUE + 1)
         assert concurrent["max"] == 1
 
 
@@ -425,8 +426,9 @@ def test_a_clip_over_the_memory_ceiling_is_refused(replay_folder, monkeypatch):
     from fastapi.testclient import TestClient
 
     import cropnav.dashboard.replay as replay
+    from cropnav.dashboard import replay_clips
 
-    monkeypatch.setattr(replay, "CLIP_MEMORY", 1 << 20)
+    monkeypatch.setattr(replay_clips, "CLIP_MEMORY", 1 << 20)
     with TestClient(replay.create_replay_app(replay_folder), base_url="http://127.0.0.1") as c:
         c.post("/api/replay/open", json={"name": "ep.mcap"}, headers=A)
         r = c.get("/api/replay/clip", params={"start": 1000.0, "end": 1002.5, "client": "browserA1"})
@@ -437,7 +439,8 @@ def test_a_clip_over_the_memory_ceiling_is_refused(replay_folder, monkeypatch):
 def test_predict_with_malformed_commands_is_422(replay_folder, commands, tmp_path_factory):
     from fastapi.testclient import TestClient
 
-    from cropnav.dashboard.replay import _typed_sequences, create_replay_app
+    from cropnav.dashboard.replay import create_replay_app
+    from cropnav.dashboard.replay_predict import typed_sequences
 
     if (
         commands
@@ -445,7 +448,7 @@ def test_predict_with_malformed_commands_is_422(replay_folder, commands, tmp_pat
         and not any(isinstance(x, str) for c in commands for x in c)
     ):
         with pytest.raises(ValueError):
-            _typed_sequences(commands, 10)
+            typed_sequences(commands, 10)
     with TestClient(create_replay_app(replay_folder), base_url="http://127.0.0.1") as c:
         c.post("/api/replay/open", json={"name": "ep.mcap"}, headers=A)
         r = c.post("/api/replay/predict", json={"t": 1001.0, "model": "nope", "commands": commands}, headers=A)

@@ -13,6 +13,7 @@ import pytest
 from wire_helpers import free_endpoint
 
 from cropnav.dashboard import overlay as overlay_mod
+from cropnav.dashboard import replay_clips
 from cropnav.dashboard.bench_replay import SPEED, log_camera, make_log
 from cropnav.dashboard.frames import attached_plan, decode_frame_header, encode_frame, frame_header
 from cropnav.dashboard.logs import LogSession
@@ -29,7 +30,7 @@ from cropnav.dashboard.overlay import (
     project_polyline,
     project_trajectories,
 )
-from cropnav.dashboard.replay import Replay
+from cropnav.dashboard.replay_view import Replay
 from cropnav.robot_agent.driver import CameraFrame, VioPose
 from cropnav.robot_agent.sim.car import CarParams, camera_model
 from cropnav.robot_agent.wire import (
@@ -283,13 +284,13 @@ def test_a_replayed_frame_carries_the_plan_reprojected_and_the_clip_draws_those_
     drawn = []
     real = overlay_mod.draw_plan
     monkeypatch.setattr(
-        "cropnav.dashboard.replay.draw_plan",
+        "cropnav.dashboard.replay_clips.draw_plan",
         lambda img, px, colors, chosen, *, scale: (
             drawn.append((px, chosen)),
             real(img, px, colors, chosen, scale=scale),
         ),
     )
-    img = replay.render(t, scale=2, future=False)
+    img = replay_clips.render(replay, t, scale=2, future=False)
     ((px, chosen),) = drawn
     assert px.runs() == sent.runs() and chosen == plan["chosen"]
     # and it drew them: magenta where the chosen trajectory's middle point is
