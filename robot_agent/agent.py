@@ -811,6 +811,8 @@ class Agent:
         deadline = time.monotonic()
         background = self._background_builds
         self._background_builds = background or realtime  # a paced loop must not stop for a world build
+        if self._background_builds:
+            self.warm_up()
         try:
             while not stop.is_set():
                 if seconds is not None and (self.steps - start_steps) * dt >= seconds - EPS:
@@ -829,6 +831,14 @@ class Agent:
                 self._bus.accepting = False  # later requests get an error, not a race with close()
                 self._bus.loop_thread = None
                 self._bus.drain()
+
+    def warm_up(self) -> None:
+        """Before ticking with background world builds: let the driver make now
+        what a build would otherwise make under the loop's feet (the sim's
+        spare renderer context, ``SimDriver.warm_up``)."""
+        warm = getattr(self.driver, "warm_up", None)
+        if callable(warm):
+            warm()
 
     def close(self) -> None:
         """Stop the car, close the episode file, withdraw from the bus."""

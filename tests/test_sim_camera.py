@@ -204,10 +204,13 @@ def test_ground_tiles_are_the_meshes_the_compiler_would_make(drv):
         assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-6)
 
 
-def test_a_pooled_gl_context_draws_the_same_frames(monkeypatch):
-    """A closed renderer's EGL context goes to a pool and the next renderer
-    (another world's too) is made in it: the frames are the same bit for bit
-    as from a fresh context; the pool stays bounded."""
+def test_a_pooled_context_draws_another_world_exactly_as_a_fresh_one(monkeypatch):
+    """A closed renderer's EGL context goes to a pool with its MjrContext; the
+    next renderer, another world's, is made in it: only the meshes and
+    textures are uploaded again (per call, so a loop beside it keeps ticking),
+    and the frames are the same bit for bit as from a fresh context. A world
+    whose model bakes something else into a context (another look's fog) gets
+    a fresh MjrContext in the pooled GL context; the pool stays bounded."""
     import os
 
     from cropnav.robot_agent.sim import sensors
@@ -220,27 +223,69 @@ def test_a_pooled_gl_context_draws_the_same_frames(monkeypatch):
         d.place(2.0, 0.3, 0.2)
         return [d.render_view(), d.render_view(lod=1), d.render_view(size=(160, 90))]
 
-    a = SimDriver(world_seed=3, course_params=PARAMS)
-    b = SimDriver(world_seed=4, course_params=PARAMS)
+    def same(xs, ys):
+        return all(np.array_equal(r0, r1) and np.array_equal(d0, d1) for (r0, d0), (r1, d1) in zip(xs, ys))
+
+    drivers = []
+
+    def driver(seed, **kw):
+        drivers.append(SimDriver(world_seed=seed, course_params=PARAMS, **kw))
+        return drivers[-1]
+
     try:
-        fresh = views(a)
-        gl = a._renderer.gl
-        a._close_renderer()
-        assert sensors._gl_pool == [gl]
-        other = views(b)  # world 4 drawn in world 3's context
-        assert b._renderer.gl is gl and sensors._gl_pool == []
-        b._close_renderer()
-        again = views(a)  # and world 3 again, after world 4
-        assert a._renderer.gl is gl
-        for (r0, d0), (r1, d1) in zip(fresh, again):
-            assert np.array_equal(r0, r1) and np.array_equal(d0, d1)
-        assert np.abs(other[0][0].astype(float) - fresh[0][0]).mean() > 1  # another world, really drawn
-        a.close()
+        b = driver(4)
+        fresh4 = views(b)  # world 4 in a fresh context
+        assert not b._renderer.reused_context
         b.close()
-        c = SimDriver(world_seed=5, course_params=PARAMS)
-        c.advance(0.1)
-        c.close()
+        monkeypatch.setattr(sensors, "_gl_pool", [])
+        a = driver(3)
+        fresh3 = views(a)
+        gl, con = a._renderer.gl, a._renderer.con
+        a._close_renderer()
+        assert [(e.gl, e.con) for e in sensors._gl_pool] == [(gl, con)]
+        c = driver(4)
+        reused4 = views(c)  # world 4 drawn in world 3's MjrContext
+        assert c._renderer.reused_context and c._renderer.con is con and sensors._gl_pool == []
+        assert same(reused4, fresh4)
+        assert np.abs(reused4[0][0].astype(float) - fresh3[0][0]).mean() > 1  # another world, really drawn
+        c._close_renderer()
+        assert same(views(a), fresh3)  # and world 3 again, after world 4
+        a._close_renderer()
+        later = driver(3, appearance=Appearance.two_months_later())
+        later.advance(0.1)
+        assert not later._renderer.reused_context and later._renderer.gl is gl
+        for d in drivers:
+            d.close()
         assert len(sensors._gl_pool) <= sensors._GL_POOL_SIZE
     finally:
-        a.close()
-        b.close()
+        for d in drivers:
+            d.close()
+
+
+def test_warm_up_leaves_a_spare_context_that_the_first_background_build_draws_in(monkeypatch):
+    """``warm_up`` (the live agent calls it before ticking) makes the renderer
+    and one spare context, so that even the first world built in the
+    background is drawn in a reused context (no whole MjrContext, which holds
+    the GIL, beside the loop); it makes no second spare."""
+    import os
+
+    from cropnav.robot_agent.sim import sensors
+
+    if os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        pytest.skip("the pool is for EGL contexts")
+    monkeypatch.setattr(sensors, "_gl_pool", [])
+    d = SimDriver(world_seed=3, course_params=PARAMS)
+    try:
+        d.warm_up()
+        first = d._renderer
+        assert first is not None and len(sensors._gl_pool) == 1
+        d.warm_up()
+        assert d._renderer is first and len(sensors._gl_pool) == 1
+        d.prepare(4)
+        d._pending[1].result(timeout=60)  # built on the prepare thread
+        d.reset(seed=4)
+        assert d._renderer.reused_context and d.world_seed == 4
+        assert len(sensors._gl_pool) == 1  # world 3's renderer left its context for the next world
+        d.advance(0.1)
+    finally:
+        d.close()

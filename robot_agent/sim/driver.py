@@ -45,7 +45,7 @@ from .course import (
     generate_course,
     texture_noise,
 )
-from .sensors import CameraRenderer, ImuModel, SensorParams, VioModel
+from .sensors import CameraRenderer, ImuModel, SensorParams, VioModel, has_spare_context
 
 __all__ = ["GroundTruth", "SimDriver", "SimState", "TerminationParams"]
 
@@ -716,6 +716,20 @@ class SimDriver(Driver):
         if self._renderer is None:
             self._renderer = CameraRenderer(self._render_world, self.camera.width, self.camera.height, self._hfov)
         return self._renderer.render(self.data.qpos, camera=camera, size=size, lod=lod)
+
+    def warm_up(self) -> None:
+        """Make the renderer and one spare renderer context now, while nothing
+        ticks: the first world built in the background (``prepare``) is then
+        drawn in the spare instead of a new ``MjrContext``, which holds the GIL
+        for its whole upload (~0.2 s) and would stall a loop ticking beside
+        the build; from then on each closed renderer leaves its own."""
+        if self._render_world is None:
+            return
+        size = (self.camera.width, self.camera.height, self._hfov)
+        if self._renderer is None:
+            self._renderer = CameraRenderer(self._render_world, *size)
+        if not has_spare_context(self._render_world.model):
+            CameraRenderer(self._render_world, *size).close()
 
     def close(self) -> None:
         self._close_renderer()

@@ -145,13 +145,70 @@ def _gl_context_class():
     return GLContext
 
 
-# EGL contexts that closed renderers leave for the next ones (a new world's):
-# llvmpipe compiles its shaders for a context once, and a renderer made in a
-# used context takes half the CPU time (0.14 s instead of 0.28 s, docs/SIM.md).
+# EGL contexts that closed renderers leave for the next ones (a new world's),
+# each with its MjrContext: llvmpipe compiles its shaders for a context once
+# (a renderer made in a used context takes half the CPU time, docs/SIM.md), and
+# a world whose model bakes the same into a context (:func:`_context_key`) is
+# drawn in the old MjrContext after its meshes and textures are uploaded again,
+# one call per mesh: mujoco.MjrContext(model) holds the GIL for its whole
+# upload (0.17 s), which stalls a loop ticking beside a world built in the
+# background; between the per-mesh calls that loop runs.
 # Two: a world prepared in the background renders while the last one still does.
 _GL_POOL_SIZE = 2
-_gl_pool: list = []
+
+
+@dataclasses.dataclass(eq=False)
+class _PooledGL:
+    gl: object
+    con: mujoco.MjrContext | None  # None: a bare GL context
+    key: tuple | None  # _context_key of the model ``con`` was made for
+
+
+_gl_pool: list[_PooledGL] = []
 _gl_pool_lock = threading.Lock()
+
+
+def _context_key(m: mujoco.MjModel) -> tuple:
+    """What ``mjr_makeContext`` takes from a model besides its meshes, textures
+    and height fields (MuJoCo's render_context.c): the offscreen and shadow
+    buffers, fog, the built-in shapes' resolution and haze, the materials'
+    texture table, the textures' count and types, and the planes' grids. A
+    context made for one model draws another with the same key, once those
+    three are uploaded again (and its lists hold as many meshes and height
+    fields; skins are not reused)."""
+    v = m.vis
+    planes = m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
+    return (
+        float(m.stat.extent),
+        (v.global_.offwidth, v.global_.offheight, float(v.global_.linewidth)),
+        (v.quality.offsamples, v.quality.shadowsize, v.quality.numslices, v.quality.numstacks, v.quality.numquads),
+        tuple(float(x) for x in (v.map.fogstart, v.map.fogend, v.map.haze, v.map.shadowclip, v.map.shadowscale)),
+        tuple(np.asarray(v.rgba.fog, float).tolist()) + tuple(np.asarray(v.rgba.haze, float).tolist()),
+        (m.ntex, m.tex_type.tobytes(), m.nmat, m.mat_texid.tobytes(), m.mat_texuniform.tobytes()),
+        m.mat_texrepeat.tobytes(),
+        (m.geom_size[planes].tobytes(), m.geom_matid[planes].tobytes(), m.nskin),
+    )
+
+
+def _reusable(con: mujoco.MjrContext, key: tuple | None, m: mujoco.MjModel) -> bool:
+    return (
+        key is not None
+        and m.nskin == 0
+        and m.nmesh <= con.rangeMesh // 2
+        and m.nhfield <= con.rangeHField
+        and key == _context_key(m)
+    )
+
+
+def _upload_world(m: mujoco.MjModel, con: mujoco.MjrContext) -> None:
+    """Upload ``m``'s meshes, textures and height fields into a reused context
+    (current on this thread), one call each: other threads run in between."""
+    for i in range(m.nmesh):
+        mujoco.mjr_uploadMesh(m, con, i)
+    for i in range(m.ntex):
+        mujoco.mjr_uploadTexture(m, con, i)
+    for i in range(m.nhfield):
+        mujoco.mjr_uploadHField(m, con, i)
 
 
 def _egl_context_class():
@@ -162,23 +219,47 @@ def _egl_context_class():
     return GLContext
 
 
-def _take_gl(width: int, height: int):
-    """A GL context, current on this thread: a pooled one where there is one
-    (EGL's take no size), else a new one."""
+def _take_gl(width: int, height: int, m: mujoco.MjModel):
+    """(GL context current on this thread, MjrContext drawing ``m`` or None):
+    a pooled pair where one fits ``m`` (its meshes and textures uploaded), else
+    a pooled GL context (its old MjrContext freed), else a new one."""
     cls = _egl_context_class()
-    gl = None
+    entry = None
     if cls is not None:
+        key = _context_key(m)
         with _gl_pool_lock:
-            gl = _gl_pool.pop() if _gl_pool else None
-    if gl is None:
+            fits = [e for e in _gl_pool if e.con is not None and e.key == key]
+            entry = (fits or _gl_pool or [None])[-1]
+            if entry is not None:
+                _gl_pool.remove(entry)
+    if entry is None:
         gl = _gl_context_class()(width, height)
-    gl.make_current()
-    return gl
+        gl.make_current()
+        return gl, None
+    entry.gl.make_current()
+    con = entry.con
+    if con is not None and not _reusable(con, entry.key, m):
+        con.free()
+        con = None
+    if con is not None:
+        _upload_world(m, con)
+    return entry.gl, con
 
 
-def _keep_gl(gl) -> bool:
-    """Put a context whose renderer is freed (current on this thread) in the
-    pool, released from this thread; False where it is not kept."""
+def has_spare_context(m: mujoco.MjModel) -> bool:
+    """Whether the pool holds a context that a renderer of ``m`` would reuse
+    (always False where contexts are not pooled: not EGL)."""
+    if _egl_context_class() is None:
+        return True  # nothing to warm: every renderer makes its own
+    key = _context_key(m)
+    with _gl_pool_lock:
+        return any(e.con is not None and e.key == key for e in _gl_pool)
+
+
+def _keep_gl(gl, con: mujoco.MjrContext | None, key: tuple | None) -> bool:
+    """Put a context whose renderer closed (current on this thread) in the
+    pool with its MjrContext, released from this thread; False where it is
+    not kept."""
     cls = _egl_context_class()
     if cls is None or not isinstance(gl, cls) or sys.is_finalizing():
         return False
@@ -187,7 +268,7 @@ def _keep_gl(gl) -> bool:
             return False
         if not _release_egl():
             return False
-        _gl_pool.append(gl)
+        _gl_pool.append(_PooledGL(gl, con, key))
     return True
 
 
@@ -204,8 +285,9 @@ class CameraRenderer:
         self.hfov = hfov
         m = world.model
         self.data = mujoco.MjData(m)
-        self.gl = _take_gl(m.vis.global_.offwidth, m.vis.global_.offheight)
-        self.con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
+        self.gl, con = _take_gl(m.vis.global_.offwidth, m.vis.global_.offheight, m)
+        self.reused_context = con is not None
+        self.con = con if con is not None else mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
         self.con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self.scene = mujoco.MjvScene(m, maxgeom=4000)
@@ -234,7 +316,7 @@ class CameraRenderer:
         self.frames = 0
         # free the GL objects at close(), garbage collection or interpreter exit
         # (before PyOpenGL is torn down), whichever comes first
-        self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl)
+        self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl, _context_key(m))
 
     def detach(self) -> bool:
         """Release the GL context from the calling thread, so that the thread
@@ -305,17 +387,20 @@ def _release_egl() -> bool:
     return True
 
 
-def _free_gl(con, gl) -> None:
+def _free_gl(con, gl, key) -> None:
     # At interpreter exit the EGL display can be gone before this finalizer runs;
     # then there is nothing left to free (the process's GL state dies with it).
     try:
         gl.make_current()
-        con.free()
     except Exception:
         pass
     else:
-        if _keep_gl(gl):  # for the next renderer
+        if _keep_gl(gl, con, key):  # for the next renderer, its MjrContext too
             return
+        try:
+            con.free()
+        except Exception:
+            pass
     try:
         gl.free()
     except Exception:
