@@ -190,13 +190,19 @@ def _context_key(m: mujoco.MjModel) -> tuple:
     )
 
 
-def _reusable(con: mujoco.MjrContext, key: tuple | None, m: mujoco.MjModel) -> bool:
+def _fits(entry: _PooledGL, key: tuple) -> bool:
+    """Whether a pooled entry's MjrContext was made for a model with this key."""
+    return entry.con is not None and entry.key == key
+
+
+def _reusable(entry: _PooledGL, key: tuple, m: mujoco.MjModel) -> bool:
+    """Whether the entry's MjrContext can draw ``m`` (key ``key``) once its meshes are uploaded."""
+    assert entry.con is not None
     return (
-        key is not None
+        _fits(entry, key)
         and m.nskin == 0
-        and m.nmesh <= con.rangeMesh // 2
-        and m.nhfield <= con.rangeHField
-        and key == _context_key(m)
+        and m.nmesh <= entry.con.rangeMesh // 2
+        and m.nhfield <= entry.con.rangeHField
     )
 
 
@@ -219,16 +225,15 @@ def _egl_context_class():
     return GLContext
 
 
-def _take_gl(width: int, height: int, m: mujoco.MjModel):
+def _take_gl(width: int, height: int, m: mujoco.MjModel, key: tuple):
     """(GL context current on this thread, MjrContext drawing ``m`` or None):
-    a pooled pair where one fits ``m`` (its meshes and textures uploaded), else
-    a pooled GL context (its old MjrContext freed), else a new one."""
+    a pooled pair made for ``m``'s ``key`` (its meshes and textures uploaded),
+    else a pooled GL context (its old MjrContext freed), else a new one."""
     cls = _egl_context_class()
     entry = None
     if cls is not None:
-        key = _context_key(m)
         with _gl_pool_lock:
-            fits = [e for e in _gl_pool if e.con is not None and e.key == key]
+            fits = [e for e in _gl_pool if _fits(e, key)]
             entry = (fits or _gl_pool or [None])[-1]
             if entry is not None:
                 _gl_pool.remove(entry)
@@ -238,7 +243,7 @@ def _take_gl(width: int, height: int, m: mujoco.MjModel):
         return gl, None
     entry.gl.make_current()
     con = entry.con
-    if con is not None and not _reusable(con, entry.key, m):
+    if con is not None and not _reusable(entry, key, m):
         con.free()
         con = None
     if con is not None:
@@ -247,13 +252,14 @@ def _take_gl(width: int, height: int, m: mujoco.MjModel):
 
 
 def has_spare_context(m: mujoco.MjModel) -> bool:
-    """Whether the pool holds a context that a renderer of ``m`` would reuse
-    (always False where contexts are not pooled: not EGL)."""
+    """Whether the pool holds a context that a renderer of ``m`` would reuse;
+    True where contexts are not pooled (not EGL): there is nothing to warm,
+    every renderer makes its own."""
     if _egl_context_class() is None:
-        return True  # nothing to warm: every renderer makes its own
+        return True
     key = _context_key(m)
     with _gl_pool_lock:
-        return any(e.con is not None and e.key == key for e in _gl_pool)
+        return any(_fits(e, key) for e in _gl_pool)
 
 
 def _keep_gl(gl, con: mujoco.MjrContext | None, key: tuple | None) -> bool:
@@ -285,7 +291,8 @@ class CameraRenderer:
         self.hfov = hfov
         m = world.model
         self.data = mujoco.MjData(m)
-        self.gl, con = _take_gl(m.vis.global_.offwidth, m.vis.global_.offheight, m)
+        key = _context_key(m)  # once: the pool's lookup and this renderer's return to it
+        self.gl, con = _take_gl(m.vis.global_.offwidth, m.vis.global_.offheight, m, key)
         self.reused_context = con is not None
         self.con = con if con is not None else mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
@@ -316,7 +323,7 @@ class CameraRenderer:
         self.frames = 0
         # free the GL objects at close(), garbage collection or interpreter exit
         # (before PyOpenGL is torn down), whichever comes first
-        self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl, _context_key(m))
+        self._finalizer = weakref.finalize(self, _free_gl, self.con, self.gl, key)
 
     def detach(self) -> bool:
         """Release the GL context from the calling thread, so that the thread
