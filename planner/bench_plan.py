@@ -13,7 +13,10 @@ anytime planning instead: whole plan steps with a time budget, beside plans
 at a fixed K, under 0, 1 and 2 busy-loop processes, and prints the K that
 fitted. ``--step`` times whole plan steps instead (sampling, encoder,
 rollout, cost, argmin, update: :func:`planner.planning.plan_step`) per model
-and K, ``bicycle`` among the models allowed. Weights are random unless
+and K, ``bicycle`` among the models allowed. ``--floor`` adds, per model and
+K, the plan's matrix-product arithmetic (counted by torch's FlopCounterMode)
+over this machine's float32 product rate on the same threads: the time the
+products alone need, however the rest were fused away. Weights are random unless
 ``--weights`` is given: timing does not depend on them.
 """
 
@@ -43,6 +46,8 @@ __all__ = [
     "time_plan_step",
     "time_parts",
     "time_train_step",
+    "plan_flops",
+    "sgemm_rate",
     "time_budget",
     "busy_loops",
     "main",
@@ -149,6 +154,94 @@ def time_plan(
             row["max_abs_diff"] = _max_diff(model.rollout(enc, actions), model.plan_rollout(enc, actions))
         rows.append(row)
     return rows
+
+
+# --- the arithmetic floor: what the products alone need on this machine -------------------------
+
+
+@torch.inference_mode()
+def plan_flops(model, *, k: int, horizon: int = 10) -> tuple[int, int]:
+    """(encode, plan_rollout) floating-point operations of one plan at K = ``k``, products and
+    convolutions only (torch.utils.flop_counter: mm, addmm, bmm, baddbmm, convolution).
+
+    Counted on one thread: the counter is a dispatch mode of the calling
+    thread, and one thread makes :func:`planner.models.fast.split_rollout`
+    run every part there (the arithmetic does not depend on the split)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model.eval()
+    c = model.config
+    image = torch.zeros(1, 4, c.image_height, c.image_width)
+    state = torch.zeros(1, c.state_dim)
+    actions = torch.zeros(k, horizon, 2)
+    with torch_threads(1):
+        with FlopCounterMode(display=False) as enc_count:
+            enc = model.encode(image, state)
+        with FlopCounterMode(display=False) as roll_count:
+            model.plan_rollout(enc, actions)
+    return int(enc_count.get_total_flops()), int(roll_count.get_total_flops())
+
+
+def sgemm_rate(*, threads: int, rows: int = 512, inner: int = 225, cols: int = 512, seconds: float = 0.5) -> float:
+    """float32 FLOP/s of ``threads`` threads each multiplying (rows, inner) x (inner, cols) on one
+    core, as the planner's rollout splits its samples (defaults: a Crop-LSTM cell's gate product
+    for 512 samples)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def work(_):
+        with torch_threads(1):
+            a, b = torch.randn(rows, inner), torch.randn(inner, cols)
+            out = torch.empty(rows, cols)
+            for _ in range(3):
+                torch.mm(a, b, out=out)
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                torch.mm(a, b, out=out)
+                n += 1
+            return 2.0 * rows * inner * cols * n / (time.perf_counter() - t0)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return float(sum(pool.map(work, range(threads))))
+
+
+def _main_floor(args, models, results) -> None:
+    threads = torch.get_num_threads()
+    rate1 = sgemm_rate(threads=1)
+    rate = sgemm_rate(threads=threads)
+    print(
+        f"\narithmetic floor: matrix products of one plan (encode on one thread, the rollout on {threads}) "
+        f"at this machine's float32 product rate ({rate1 / 1e9:.0f} GFLOP/s on one thread, "
+        f"{rate / 1e9:.0f} on {threads}), against the median plan above"
+    )
+    print(
+        f"{'model':22s} {'K':>5s} {'encode GFLOP':>12s} {'rollout GFLOP':>13s} {'floor ms':>9s} "
+        f"{'plan ms':>8s} {'floor/plan':>10s}"
+    )
+    for label, m in models:
+        if m.name not in ("crop_lstm", "badgr_modified", "badgr_original"):
+            continue
+        for k in args.ks:
+            enc, roll = plan_flops(m, k=k, horizon=args.horizon)
+            floor_ms = (enc / rate1 + roll / rate) * 1e3
+            plan_ms = next((r["plan_ms"] for r in results["plans"] if r["model"] == label and r["K"] == k), None)
+            results.setdefault("floor", []).append(
+                {
+                    "model": label,
+                    "K": k,
+                    "encode_flop": enc,
+                    "rollout_flop": roll,
+                    "sgemm_flops_1": rate1,
+                    "sgemm_flops": rate,
+                    "floor_ms": floor_ms,
+                    "plan_ms": plan_ms,
+                }
+            )
+            share = f"{floor_ms / plan_ms:9.0%}" if plan_ms else f"{'-':>9s}"
+            print(
+                f"{label:22s} {k:5d} {enc / 1e9:12.3f} {roll / 1e9:13.3f} {floor_ms:9.1f} "
+                f"{plan_ms if plan_ms else float('nan'):8.1f} {share:>10s}",
+                flush=True,
+            )
 
 
 # --- where the time goes: each idea of planner.models.fast beside what it replaced -------------
@@ -472,6 +565,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="time whole plan steps instead (sample, encode, rollout, cost, argmin, update) per model and K",
     )
+    p.add_argument(
+        "--floor",
+        action="store_true",
+        help="also print each plan's matrix-product arithmetic and the time it needs at this machine's "
+        "float32 product rate",
+    )
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"), help="the sampler of --step")
     p.add_argument("--json", default=None, help="write the results here too")
     args = p.parse_args(argv)
@@ -547,6 +646,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 flush=True,
             )
     print(f"load average {_load()}")
+    if args.floor:
+        _main_floor(args, models, results)
     if args.parts:
         for label, m in models:
             if m.name != "crop_lstm":

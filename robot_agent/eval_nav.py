@@ -391,6 +391,35 @@ def _warm_up(planner: Any) -> None:
         )
 
 
+def _course_overrides(course: str, items: list[str]) -> dict:
+    """``KEY=VALUE`` changes of a course family's fields -> {field: value}, each checked by building the family."""
+    from .sim.course import FAMILIES
+
+    fields = {f.name: f for f in dataclasses.fields(FAMILIES[course])}
+    out: dict = {}
+    for it in items:
+        key, eq, raw = it.partition("=")
+        if not eq or key not in fields:
+            raise ValueError(f"{it!r} is not FIELD=VALUE with a CourseParams field (e.g. curviness=0.5)")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            raise ValueError(f"{it!r}: {raw!r} is not a number or a JSON list") from None
+        if isinstance(value, list):
+            value = tuple(value)
+        current = getattr(FAMILIES[course], key)
+        if isinstance(current, bool) or not isinstance(value, (int, float, tuple)) or isinstance(value, bool):
+            raise ValueError(f"{it!r}: only numeric fields can be changed here")
+        if isinstance(current, tuple) != isinstance(value, tuple) or (
+            isinstance(value, tuple) and len(value) != len(current)
+        ):
+            raise ValueError(f"{it!r}: {key} is {current!r}; give a value of that shape")
+        if isinstance(value, tuple) and not all(isinstance(v, (int, float)) for v in value):
+            raise ValueError(f"{it!r}: only numeric fields can be changed here")
+        out[key] = value
+    return out
+
+
 def _sim_for(seed: int, opts: dict):
     from .sim import Appearance, SimDriver, TerminationParams
     from .sim.course import FAMILIES
@@ -403,7 +432,7 @@ def _sim_for(seed: int, opts: dict):
             world_seed=seed,
             appearance=appearance,
             render=True,
-            course_params=FAMILIES[opts["course"]],
+            course_params=dataclasses.replace(FAMILIES[opts["course"]], **opts.get("course_set", {})),
             termination_params=terms,
         )
     elif sim.world_seed != seed:
@@ -675,6 +704,14 @@ def build_parser() -> argparse.ArgumentParser:
         "or train (the collection family)",
     )
     p.add_argument(
+        "--course-set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change fields of the course family, e.g. curviness=0.5 (for choosing a family on tuning worlds; "
+        "the report's header names them)",
+    )
+    p.add_argument(
         "--protocol",
         default="paper",
         choices=("paper", "legacy"),
@@ -764,6 +801,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "cropnav eval nav",
             f"--trials takes one number or one per --distance ({len(args.distance)}), got {len(args.trials)}",
         )
+    try:
+        course_set = _course_overrides(args.course, args.course_set)
+    except ValueError as exc:
+        return usage_error("cropnav eval nav", f"--course-set: {exc}")
     weights: dict[str, str] = {}
     planners: list[str] = []
     for spec in args.planner:
@@ -819,6 +860,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "oracle_latency": args.oracle_latency,
         "record_dir": args.record_dir,
         "course": args.course,
+        "course_set": course_set,
         "protocol": args.protocol,
     }
     per_seed: dict[int, list] = collections.defaultdict(list)
@@ -883,7 +925,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"torch {torch.__version__}, {args.threads} thread(s) x "
             + (f"{args.jobs} job(s)" if not args.ray else f"Ray tasks (--ray {args.ray})"),
             f"- worlds {args.world_seed}..{args.world_seed + max(trials) - 1} (trial i in world {args.world_seed} + i), "
-            f"course family {args.course}, appearance {args.appearance}, protocol {args.protocol} "
+            f"course family {args.course}"
+            + (f" with {', '.join(f'{k}={v}' for k, v in course_set.items())}" if course_set else "")
+            + f", appearance {args.appearance}, protocol {args.protocol} "
             f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
             f"goal = course.point_along(distance), given in the start robot frame",
             f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "

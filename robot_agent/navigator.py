@@ -234,6 +234,10 @@ class Navigator:
         """(outcome, success, reason) if the run ends after this tick, else None."""
         if termination is not None:
             return termination.value, False, f"termination: {termination.value}"
+        # A planner that steers by another pose than the VIO's (the oracle: the true one) stops by it too.
+        own = getattr(self.planner, "arrival_pose", None)
+        if own is not None and pose is not None:
+            pose = own(pose)
         d = goal_distance(goal, pose)
         if goal is not None and pose is not None and d <= self.arrival_radius:
             return "arrived", True, f"arrived: {d:.2f} m from the goal"

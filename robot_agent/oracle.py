@@ -18,7 +18,8 @@ through the same :func:`planner.planning.plan_step` as every other planner
 Two things differ from a model, and both favour the oracle, as an upper
 bound should:
 
-- The goal is re-expressed from the true pose, not the VIO's.
+- The goal is re-expressed from the true pose, not the VIO's, and the
+  navigator's arrival check reads the true pose too (:meth:`OraclePlanner.arrival_pose`).
 - A sample whose rollout ends in a termination (stuck, collision, flipped,
   off the map, off the straw when the driver's protocol has it) stops there;
   its remaining points keep the last pose and get bumpiness
@@ -167,6 +168,11 @@ class OraclePlanner(NavigationPlanner):
     def robot_pose(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         gt = self.driver.ground_truth()
         return np.asarray(gt.position), np.asarray(gt.orientation)
+
+    def arrival_pose(self, pose):
+        """The pose the navigator's arrival check reads: the true one, as the goal is expressed from it
+        (with the VIO's, a drifted VIO stopped the car short of a goal it was steering the truth to)."""
+        return self.driver.ground_truth()
 
     def model_input(self, obs: Observation):
         self.model.set_history(obs.imu)

@@ -246,3 +246,28 @@ def test_eval_nav_writes_to_a_fresh_run_folder_and_resumes(tmp_path, monkeypatch
     again = json.loads(report.with_suffix(".json").read_text())["rows"]
     assert sorted(r["world_seed"] for r in again) == [3, 4] and again[0] == rows[0]
     assert main(args + ["--resume"]) == 2  # resuming needs the run's --out
+
+
+def test_course_set_changes_the_family_for_tuning_and_refuses_what_it_cannot_change(tmp_path, monkeypatch, capsys):
+    from cropnav.robot_agent.eval_nav import _course_overrides, main
+
+    assert _course_overrides("test", ["path_width=2.0", "wavelength=[18, 36]"]) == {
+        "path_width": 2.0,
+        "wavelength": (18, 36),
+    }
+    wide = dataclasses.replace(FAMILIES["test"], **_course_overrides("test", ["path_width=2.0"]))
+    # a point 0.9 m beside the start's centreline: beyond the 1.5 m blanket's edge, within a 2 m one
+    assert float(generate_course(3, wide).beyond_straw(2.0, 0.9)) < 0 < float(
+        generate_course(3, FAMILIES["test"]).beyond_straw(2.0, 0.9)
+    )
+    monkeypatch.chdir(tmp_path)
+    for bad, says in (
+        ("curvy=1", "'curvy=1'"),
+        ("path_width=wide", "'wide'"),
+        ("trees=0", "numeric"),
+        ("wavelength=3", "shape"),
+    ):
+        assert main(["--planner", "bicycle", "--course-set", bad, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "--course-set" in err and says in err and "Traceback" not in err
+    assert not (tmp_path / "runs").exists()  # nothing ran

@@ -213,6 +213,33 @@ def test_weights_paths_and_builder():
         build_planner("oracle")
 
 
+def test_the_oracle_stops_on_arrival_by_the_true_pose_it_steers_by_not_a_drifted_vio():
+    from cropnav.robot_agent.navigator import Navigator
+    from cropnav.robot_agent.oracle import OraclePlanner
+    from cropnav.robot_agent.sim import SimDriver
+
+    sim = SimDriver(world_seed=0, render=False)
+    try:
+        cfg = NavigationConfig(samples=SamplerConfig(num_samples=4, constant_fraction=1.0), sampler="random")
+        oracle = OraclePlanner(sim, config=cfg)
+        true = np.asarray(sim.ground_truth().position)
+        # the VIO drifted 1.2 m: it says the car is at a goal that is truly 1.2 m ahead, and the reverse
+        drifted = VioPose(
+            stamp=0.0,
+            position=true + np.array([1.2, 0.0, 0.0]),
+            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+            linear_velocity=np.zeros(3),
+            angular_velocity=np.zeros(3),
+        )
+        ahead, here = true + np.array([1.2, 0.0, 0.0]), true.copy()
+        for planner, goal, expect in ((None, ahead, "arrived"), (oracle, ahead, None), (oracle, here, "arrived")):
+            nav = Navigator(planner, arrival_radius=0.5, time_limit=None)
+            end = nav.ended(0.0, termination=None, goal=goal, pose=drifted)
+            assert (end[0] if end else None) == expect, (planner, goal)
+    finally:
+        sim.close()
+
+
 def test_oracle_rolls_samples_through_the_sim_and_restores_it():
     from cropnav.robot_agent.oracle import OraclePlanner
     from cropnav.robot_agent.sim import SimDriver
