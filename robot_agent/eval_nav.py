@@ -392,7 +392,8 @@ def _warm_up(planner: Any) -> None:
 
 
 def _course_overrides(course: str, items: list[str]) -> dict:
-    """``KEY=VALUE`` changes of a course family's fields -> {field: value}, each checked by building the family."""
+    """``KEY=VALUE`` changes of a course family's numeric fields -> {field: value}, each of the shape of the
+    field's value (a field that is None by default takes a number or a list of numbers)."""
     from .sim.course import FAMILIES
 
     fields = {f.name: f for f in dataclasses.fields(FAMILIES[course])}
@@ -410,8 +411,9 @@ def _course_overrides(course: str, items: list[str]) -> dict:
         current = getattr(FAMILIES[course], key)
         if isinstance(current, bool) or not isinstance(value, (int, float, tuple)) or isinstance(value, bool):
             raise ValueError(f"{it!r}: only numeric fields can be changed here")
-        if isinstance(current, tuple) != isinstance(value, tuple) or (
-            isinstance(value, tuple) and len(value) != len(current)
+        if current is not None and (
+            isinstance(current, tuple) != isinstance(value, tuple)
+            or (isinstance(value, tuple) and len(value) != len(current))
         ):
             raise ValueError(f"{it!r}: {key} is {current!r}; give a value of that shape")
         if isinstance(value, tuple) and not all(isinstance(v, (int, float)) for v in value):

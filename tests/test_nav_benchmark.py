@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -95,6 +96,30 @@ def test_the_test_family_is_deterministic_per_seed_and_leaves_the_training_world
     # every obstacle touches the straw band or lies within 0.3 m of it
     for o in a.obstacles:
         assert float(np.min(a.beyond_straw(*o.footprint().T))) < 0.35
+
+
+def test_dirt_roughness_roughens_the_dirt_margin_and_nothing_else():
+    test = FAMILIES["test"]
+    smooth = generate_course(4003, dataclasses.replace(test, dirt_roughness=None))
+    rough = generate_course(4003, dataclasses.replace(test, dirt_roughness=(0.006, 0.012, 0.015)))
+    changed = np.abs(rough.heights - smooth.heights) > 1e-5
+    # only the dirt between the straw and the road edge (typed rock or root where those lie on it) and
+    # the few cells its roughness is blurred into (6 cells: the blur's kernel radius is 5) move
+    from cropnav.robot_agent.sim.course import DIRT, ROCK, ROOT
+
+    dirt = np.isin(smooth.types, [DIRT, ROCK, ROOT]).astype(np.uint8)
+    near_dirt = cv2.dilate(dirt, np.ones((13, 13), np.uint8)).astype(bool)
+    assert changed.any() and not (changed & ~near_dirt).any()
+    assert rough.trees == smooth.trees and [(o.kind, o.x, o.y) for o in rough.obstacles] == [
+        (o.kind, o.x, o.y) for o in smooth.obstacles
+    ]
+
+    # rougher: the height's small-scale spread over the dirt grows
+    def spread(c):
+        hp = c.heights - cv2.GaussianBlur(c.heights, (0, 0), 4.0)
+        return float(hp[smooth.types == DIRT].std())
+
+    assert spread(rough) > 1.3 * spread(smooth)  # 1.44 on this world; the edge slope is in both
 
 
 def test_obstacles_collide_in_the_physics_and_in_the_batched_check():
@@ -257,8 +282,10 @@ def test_course_set_changes_the_family_for_tuning_and_refuses_what_it_cannot_cha
     }
     wide = dataclasses.replace(FAMILIES["test"], **_course_overrides("test", ["path_width=2.0"]))
     # a point 0.9 m beside the start's centreline: beyond the 1.5 m blanket's edge, within a 2 m one
-    assert float(generate_course(3, wide).beyond_straw(2.0, 0.9)) < 0 < float(
-        generate_course(3, FAMILIES["test"]).beyond_straw(2.0, 0.9)
+    assert (
+        float(generate_course(3, wide).beyond_straw(2.0, 0.9))
+        < 0
+        < float(generate_course(3, FAMILIES["test"]).beyond_straw(2.0, 0.9))
     )
     monkeypatch.chdir(tmp_path)
     for bad, says in (

@@ -113,6 +113,9 @@ class CourseParams:
     # training world has): mean spacing along the path, 0 = none
     obstacle_spacing: float = 0.0
     obstacle_on_straw: float = 0.5  # share that reaches into the straw (the rest lie beside it)
+    # small-scale roughness of the dirt between the straw and the road edge (fine, mid, lumps: m,
+    # as _ROUGHNESS); None: the dirt's default, about as smooth as the straw
+    dirt_roughness: tuple[float, float, float] | None = None
     # (x, y, z, radius, (r, g, b)): bright visual-only spheres, for tests
     markers: tuple[tuple[float, float, float, float, tuple[float, float, float]], ...] = ()
     res: float = 0.05  # physics height-field spacing
@@ -682,6 +685,8 @@ def _generate(seed: int, p: CourseParams) -> Course:
     rough_of = np.zeros((256, 3), np.float32)  # a lookup by area code: one pass, not one per type
     for code, rough in _ROUGHNESS.items():
         rough_of[code] = rough
+    if p.dirt_roughness is not None:
+        rough_of[DIRT] = p.dirt_roughness
     amp = cv2.GaussianBlur(rough_of[area], (0, 0), 1.5)
     h += amp[..., 0] * _noise2d(rng, (ny, nx), 0.7)
     h += amp[..., 1] * _noise2d(rng, (ny, nx), 2.5)
