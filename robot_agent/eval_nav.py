@@ -354,7 +354,10 @@ def _planner_for(name: str, opts: dict, sim: Any):
         budget_share=None,
     )
     if name == "oracle":
-        cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["oracle_samples"]))
+        # the upper bound may look further ahead than the models' training horizon
+        cfg.samples = dc.replace(
+            cfg.samples, num_samples=int(opts["oracle_samples"]), horizon=int(opts.get("oracle_horizon", 10))
+        )
         key = ("oracle", id(sim))
         if key not in _CACHE:
             _CACHE[key] = OraclePlanner(sim, config=cfg)
@@ -725,7 +728,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--oracle-samples",
         type=positive_int,
         default=256,
-        help="K for the oracle (default 256: each is 3 s of physics, ~9 s a plan on 2 cores)",
+        help="K for the oracle (default 256: each is H x 0.3 s of physics; ~17 s a plan on 2 cores at H = 20)",
+    )
+    p.add_argument(
+        "--oracle-horizon",
+        type=positive_int,
+        default=20,
+        help="H for the oracle, steps of 0.3 s (default 20: 6 s; with 10, the models' 3 s, it walked into "
+        "traps that closed within its horizon: docs/NAVIGATION.md)",
     )
     p.add_argument("--sampler", default="mppi", choices=("mppi", "random"))
     p.add_argument("--sampler-seed", type=nonnegative_int, default=0)
@@ -853,6 +863,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sampler_seed": args.sampler_seed,
         "samples": args.samples,
         "oracle_samples": args.oracle_samples,
+        "oracle_horizon": args.oracle_horizon,
         "weights": weights,
         "weights_dir": args.weights_dir,
         "appearance": args.appearance,
@@ -932,7 +943,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             + f", appearance {args.appearance}, protocol {args.protocol} "
             f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
             f"goal = course.point_along(distance), given in the start robot frame",
-            f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s, sampler {args.sampler}, "
+            f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s (oracle {args.oracle_horizon}), "
+            f"sampler {args.sampler}, "
             f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
             f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
             f"(oracle {args.oracle_latency:g} s); time limit distance / {args.timeout_speed:g} m/s + "
@@ -985,6 +997,8 @@ def _merge(args: argparse.Namespace) -> int:
                     "world_seed",
                     "samples",
                     "oracle_samples",
+                    "oracle_horizon",
+                    "course_set",
                     "threads",
                     "jobs",
                     "appearance",

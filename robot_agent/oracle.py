@@ -26,10 +26,12 @@ bound should:
   ``termination_bump`` (5 (m/s^2)^2 by default, above a ditch's ~2): a car
   stuck in the leaves stops shaking, but must not look smooth.
 
-Cost: each sample is 3 s of physics, ~900 steps of ~80 us of CPU (collision
-with the height field is most of it), so K = 256 (``ORACLE_SAMPLES``) is
-~9 s of wall time per plan on 2 cores: closed-loop evaluation does not charge
-it to the oracle (it applies a fixed latency instead; see eval_nav).
+Cost: each sample is H x 0.3 s of physics, ~300 steps of ~80 us of CPU a
+second (collision with the height field is most of it), so K = 256
+(``ORACLE_SAMPLES``) is ~9 s of wall time per plan on 2 cores at the models'
+H = 10 and ~17 s at the H = 20 ``cropnav eval nav`` gives the oracle:
+closed-loop evaluation does not charge it to the oracle (it applies a fixed
+latency instead; see eval_nav).
 """
 
 from __future__ import annotations

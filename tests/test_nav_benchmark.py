@@ -298,3 +298,25 @@ def test_course_set_changes_the_family_for_tuning_and_refuses_what_it_cannot_cha
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "--course-set" in err and says in err and "Traceback" not in err
     assert not (tmp_path / "runs").exists()  # nothing ran
+
+
+def test_the_oracle_plans_over_its_own_horizon_in_eval_nav():
+    from cropnav.robot_agent import eval_nav
+    from cropnav.robot_agent.oracle import rolling_start
+
+    opts = dict(
+        sampler="random", cost_weights="", sampler_seed=0, samples=16, oracle_samples=8, oracle_horizon=20, weights={}
+    )
+    drv = SimDriver(world_seed=4002, render=False, course_params=FAMILIES["test"])
+    try:
+        oracle = eval_nav._planner_for("oracle", opts, drv)
+        assert oracle.config.samples.horizon == 20 and oracle.config.samples.num_samples == 8
+        oracle.plan(rolling_start(drv, goal_along=12.0)())
+        out = oracle.last
+        assert out.positions.shape == (8, 20, 3) and out.commands.shape == (8, 20, 2)
+        # 6 s of constant commands from a rolling start: most samples end farther out than 3 s could take them
+        reach = out.positions[:, -1, :2].norm(dim=1)
+        assert float(reach.max()) > float(out.positions[:, 9, :2].norm(dim=1).max()) + 0.5
+    finally:
+        eval_nav._close_cache()
+        drv.close()
