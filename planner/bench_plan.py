@@ -218,7 +218,7 @@ def _main_floor(args, models, results) -> None:
         f"{'plan ms':>8s} {'floor/plan':>10s}"
     )
     for label, m in models:
-        if m.name not in ("crop_lstm", "badgr_modified", "badgr_original"):
+        if not has_fast_path(m):  # the floor is the planner's path's; crop_image plans by the reference
             continue
         for k in args.ks:
             enc, roll = plan_flops(m, k=k, horizon=args.horizon)

@@ -356,7 +356,7 @@ def _planner_for(name: str, opts: dict, sim: Any):
     if name == "oracle":
         # the upper bound may look further ahead than the models' training horizon
         cfg.samples = dc.replace(
-            cfg.samples, num_samples=int(opts["oracle_samples"]), horizon=int(opts.get("oracle_horizon", 10))
+            cfg.samples, num_samples=int(opts["oracle_samples"]), horizon=int(opts["oracle_horizon"])
         )
         key = ("oracle", id(sim))
         if key not in _CACHE:
@@ -399,28 +399,27 @@ def _course_overrides(course: str, items: list[str]) -> dict:
     field's value (a field that is None by default takes a number or a list of numbers)."""
     from .sim.course import FAMILIES
 
-    fields = {f.name: f for f in dataclasses.fields(FAMILIES[course])}
+    family = FAMILIES[course]
+    names = {f.name for f in dataclasses.fields(family)}
     out: dict = {}
     for it in items:
         key, eq, raw = it.partition("=")
-        if not eq or key not in fields:
+        if not eq or key not in names:
             raise ValueError(f"{it!r} is not FIELD=VALUE with a CourseParams field (e.g. curviness=0.5)")
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
             raise ValueError(f"{it!r}: {raw!r} is not a number or a JSON list") from None
-        if isinstance(value, list):
-            value = tuple(value)
-        current = getattr(FAMILIES[course], key)
-        if isinstance(current, bool) or not isinstance(value, (int, float, tuple)) or isinstance(value, bool):
+        value = tuple(value) if isinstance(value, list) else value
+        current = getattr(family, key)
+        numbers = value if isinstance(value, tuple) else (value,)
+        if isinstance(current, bool) or not all(type(v) in (int, float) for v in numbers):
             raise ValueError(f"{it!r}: only numeric fields can be changed here")
         if current is not None and (
             isinstance(current, tuple) != isinstance(value, tuple)
             or (isinstance(value, tuple) and len(value) != len(current))
         ):
             raise ValueError(f"{it!r}: {key} is {current!r}; give a value of that shape")
-        if isinstance(value, tuple) and not all(isinstance(v, (int, float)) for v in value):
-            raise ValueError(f"{it!r}: only numeric fields can be changed here")
         out[key] = value
     return out
 
@@ -437,7 +436,7 @@ def _sim_for(seed: int, opts: dict):
             world_seed=seed,
             appearance=appearance,
             render=True,
-            course_params=dataclasses.replace(FAMILIES[opts["course"]], **opts.get("course_set", {})),
+            course_params=dataclasses.replace(FAMILIES[opts["course"]], **opts["course_set"]),
             termination_params=terms,
         )
     elif sim.world_seed != seed:
