@@ -78,7 +78,7 @@ SPLITS = ("train", "val", "test")
 def run_split(data, run_dir: str | Path | None) -> tuple[dict[str, np.ndarray], dict]:
     """The train/val/test indices ``cropnav train`` used for the run in ``run_dir``.
 
-    Reads ``split.json`` (test episodes, seed, val_fraction) and
+    Reads ``split.json`` (test episodes, split seed, val_fraction) and
     ``train_config.json`` (seed) when they exist; otherwise the defaults of
     ``cropnav train``: the data set's declared test episodes, else the last
     episode; seed 0; 20 % validation. Returns the split and what was used.
@@ -97,7 +97,8 @@ def run_split(data, run_dir: str | Path | None) -> tuple[dict[str, np.ndarray], 
         declared = (data.info.get("metadata") or {}).get("split", {}).get("test_episodes")
         uniq = sorted(set(episodes.tolist()))
         test_eps = [int(e) for e in declared] if declared is not None else (uniq[-1:] if len(uniq) > 1 else [])
-    seed = int(info.get("seed", 0))
+    # split_seed since 2026-12-17; before, the run's own seed drew its split
+    seed = int(info.get("split_seed", info.get("seed", 0)))
     val_fraction = float(info.get("val_fraction", 0.2))
     split = split_indices(episodes, test_episodes=test_eps, val_fraction=val_fraction, seed=seed)
     for k in SPLITS:  # the run's own counts, when it recorded them, must match: same data, same rule

@@ -21,7 +21,10 @@ validation have taken that long (the epoch under way is cut short, validated,
 checkpointed and counted in metrics.csv's ``steps``/``samples``);
 ``--max-train-samples`` / ``--max-val-samples`` train / validate on a seeded
 random subset of the split; ``--eval-max-samples`` caps each split of
-eval.json. split.json records the split's seed, fraction and what was used.
+eval.json. The train/val split and the validation subsets are drawn by
+``--split-seed`` (0 whatever ``--seed`` is, so every seed of a study is
+validated on the same samples); split.json records both seeds, the
+fraction and what was used.
 
 ``--augment [KEY=VALUE ...]`` jitters the colour of every training sample
 (planner.data.PhotometricAugment: brightness, contrast, colour, soft shadow
@@ -490,6 +493,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--raw-loss", action="store_true", help="Eq. 1 on SI units instead of variance-normalised")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--split-seed",
+        type=int,
+        default=0,
+        help="seed of the train/val split and of the validation subsets (default 0 whatever --seed is, "
+        "so every seed of a study is validated on the same samples)",
+    )
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:1, ...")
     p.add_argument(
         "--resume", nargs="?", const="auto", default=None, help="continue from a checkpoint (default: OUT/last.pt)"
@@ -589,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         test_eps = [int(e) for e in declared]
     else:
         test_eps = uniq[-1:] if len(uniq) > 1 else []
-    split = split_indices(episodes, test_episodes=test_eps, val_fraction=args.val_fraction, seed=args.seed)
+    split = split_indices(episodes, test_episodes=test_eps, val_fraction=args.val_fraction, seed=args.split_seed)
     sets = {k: data.subset(v) for k, v in split.items()}
     if not len(sets["train"]):
         return usage_error(
@@ -598,8 +608,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"--val-fraction {args.val_fraction:g} take all of {args.data}",
         )
     fit_sets = dict(sets)  # what training reads: maybe subsets of the split
-    for key, cap in (("train", args.max_train_samples), ("val", args.max_val_samples)):
-        fit_sets[key] = data.subset(subsample(split[key], cap, seed=args.seed))
+    for key, cap, seed in (
+        ("train", args.max_train_samples, args.seed),
+        ("val", args.max_val_samples, args.split_seed),
+    ):
+        fit_sets[key] = data.subset(subsample(split[key], cap, seed=seed))
     rank = distributed.from_env()
     if rank.distributed and args.batch_size % rank.world:
         return usage_error(
@@ -613,6 +626,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "test_episodes": list(test_eps),
                     **{k: len(v) for k, v in split.items()},
                     "seed": args.seed,
+                    "split_seed": args.split_seed,
                     "val_fraction": args.val_fraction,
                     "max_train_samples": args.max_train_samples,
                     "max_val_samples": args.max_val_samples,
@@ -690,7 +704,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     table = {
         split_name: evaluate(
             best,
-            data.subset(subsample(split[split_name], args.eval_max_samples, seed=args.seed)),
+            data.subset(subsample(split[split_name], args.eval_max_samples, seed=args.split_seed)),
             batch_size=config.batch_size,
             device=resolve_device(config.device),
             alpha=config.alpha,

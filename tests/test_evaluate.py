@@ -67,17 +67,35 @@ def runs(dataset_dir, tmp_path_factory):
 
 def test_run_split_is_the_one_train_used(dataset_dir, runs):
     data = ShardDataset(dataset_dir)
+    ref = split_indices(data.episodes(), test_episodes=[1], seed=0)
     for (_, seed), path in runs.items():
+        # every --seed of a study is validated on the same samples: the split has its own seed, 0 by default
         split, info = run_split(data, path.parent)
-        ref = split_indices(data.episodes(), test_episodes=[1], seed=seed)
-        assert info == {"test_episodes": [1], "seed": seed, "val_fraction": 0.2}
+        assert info == {"test_episodes": [1], "seed": 0, "val_fraction": 0.2}
         for k in ("train", "val", "test"):
             np.testing.assert_array_equal(split[k], ref[k])
         recorded = json.loads((path.parent / "split.json").read_text())
         assert recorded["used_val"] == 8 and recorded["val"] == len(ref["val"])
+        assert recorded["seed"] == seed and recorded["split_seed"] == 0
     # No run folder: cropnav train's defaults (last episode held out, seed 0).
     split, info = run_split(data, None)
     assert info["test_episodes"] == [1] and info["seed"] == 0
+
+
+def test_split_seed_draws_another_split_and_old_runs_keep_theirs(dataset_dir, tmp_path):
+    data = ShardDataset(dataset_dir)
+    run = tmp_path / "run"
+    args = ["--model", "badgr_original", "--data", str(dataset_dir), "--out", str(run), "--epochs", "0"]
+    assert train_main([*args, "--split-seed", "1", "--no-progress", "--device", "cpu", "--set", *TINY]) == 0
+    split, info = run_split(data, run)
+    ref1 = split_indices(data.episodes(), test_episodes=[1], seed=1)
+    np.testing.assert_array_equal(split["val"], ref1["val"])
+    assert not np.array_equal(ref1["val"], split_indices(data.episodes(), test_episodes=[1], seed=0)["val"])
+    # a run from before --split-seed recorded only its seed, which then drew its split
+    recorded = json.loads((run / "split.json").read_text())
+    del recorded["split_seed"]
+    (run / "split.json").write_text(json.dumps({**recorded, "seed": 1}))
+    np.testing.assert_array_equal(run_split(data, run)[0]["val"], ref1["val"])
 
 
 def test_metrics_are_the_si_mses_of_the_loss(dataset_dir):
