@@ -790,6 +790,50 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# What a trial's row depends on besides its planner, distance and world: a resumed run must not mix two of these.
+_ROW_SETTINGS = (
+    "course",
+    "course_set",
+    "protocol",
+    "appearance",
+    "samples",
+    "sampler",
+    "sampler_seed",
+    "cost_weights",
+    "weights",
+    "oracle_samples",
+    "oracle_horizon",
+    "latency",
+    "oracle_latency",
+    "timeout_speed",
+    "timeout_margin",
+)
+
+
+def _row_settings(opts: dict) -> dict:
+    return json.loads(json.dumps({k: opts[k] for k in _ROW_SETTINGS}, default=str))
+
+
+def _settings_mismatch(path: Path, settings: dict) -> str | None:
+    """Why the journal next to ``path`` was run with other settings than ``settings``; None when it was not
+    (or when it predates the settings file, 2026-12-17: its rows are taken as they are)."""
+    if not path.exists():
+        return None
+    try:
+        before = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        return f"{path} is unreadable ({e}); pass another --out"
+    changed = [k for k in _ROW_SETTINGS if before.get(k) != settings[k]]
+    if not changed:
+        return None
+    k = changed[0]
+    return (
+        f"its trials were run with {k}={json.dumps(before.get(k))}, this command gives {json.dumps(settings[k])}"
+        + (f" (and {len(changed) - 1} more setting(s))" if len(changed) > 1 else "")
+        + "; give the run's settings or another --out"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from cropnav.planner.cli_args import model_file_problem, usage_error
     from cropnav.planner.cost import CostWeights
@@ -842,19 +886,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
         args.out = str(Path("runs") / "eval_nav" / stamp / "nav.md")
     out_path = Path(args.out) if args.out else None
-    done: list[dict] = []
-    journal = out_path.with_suffix(".rows.jsonl") if out_path else None
-    if journal is not None:
-        journal.parent.mkdir(parents=True, exist_ok=True)
-        if args.resume and journal.exists():
-            for line in journal.read_text().splitlines():
-                try:
-                    done.append(json.loads(line))
-                except json.JSONDecodeError:
-                    continue  # a line cut short by a kill
-        elif journal.exists():
-            journal.unlink()
-    finished = {(r["planner"], float(r["distance"]), int(r["world_seed"])) for r in done}
     opts = {
         "threads": args.threads,
         "sampler": args.sampler,
@@ -875,6 +906,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         "course_set": course_set,
         "protocol": args.protocol,
     }
+    done: list[dict] = []
+    journal = out_path.with_suffix(".rows.jsonl") if out_path else None
+    if journal is not None:
+        journal.parent.mkdir(parents=True, exist_ok=True)
+        settings_file = out_path.with_suffix(".settings.json")
+        settings = _row_settings(opts)
+        if args.resume and journal.exists():
+            problem = _settings_mismatch(settings_file, settings)
+            if problem:
+                return usage_error("cropnav eval nav", f"--resume {out_path}: {problem}")
+            for line in journal.read_text().splitlines():
+                try:
+                    done.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue  # a line cut short by a kill
+        elif journal.exists():
+            journal.unlink()
+        settings_file.write_text(json.dumps(settings, indent=1))
+    finished = {(r["planner"], float(r["distance"]), int(r["world_seed"])) for r in done}
     per_seed: dict[int, list] = collections.defaultdict(list)
     for d, n in zip(args.distance, trials):
         for i in range(n):

@@ -271,6 +271,14 @@ def test_eval_nav_writes_to_a_fresh_run_folder_and_resumes(tmp_path, monkeypatch
     again = json.loads(report.with_suffix(".json").read_text())["rows"]
     assert sorted(r["world_seed"] for r in again) == [3, 4] and again[0] == rows[0]
     assert main(args + ["--resume"]) == 2  # resuming needs the run's --out
+    # resuming with other settings would mix two benchmarks' rows in one table: refused, nothing runs
+    capsys.readouterr()
+    before = journal.read_text()
+    changed = [*args[:-2], "5", "--no-progress", "--out", str(report), "--resume"]
+    assert main(changed) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "timeout_margin=4.0, this command gives 5.0" in err
+    assert journal.read_text() == before
 
 
 def test_course_set_changes_the_family_for_tuning_and_refuses_what_it_cannot_change(tmp_path, monkeypatch, capsys):
