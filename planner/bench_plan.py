@@ -508,7 +508,7 @@ def _main_step(args, models) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .cli_args import ArgumentParser, nonnegative_int, positive_float, positive_int, usage_error
+    from .cli_args import ArgumentParser, key_values, nonnegative_int, positive_float, positive_int, usage_error
 
     p = ArgumentParser(prog="cropnav bench plan", description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -578,15 +578,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--models bicycle needs --step")
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {}
-    for it in args.overrides:
-        k, eq, v = it.partition("=")
-        try:
-            if not eq or not k:
-                raise ValueError
-            overrides[k] = json.loads(v)
-        except ValueError:
-            return usage_error(p.prog, f"--set: {it!r} is not KEY=VALUE with a JSON value (e.g. image_width=168)")
+    try:
+        overrides = key_values(args.overrides)
+    except ValueError as exc:
+        return usage_error(p.prog, f"--set: {exc} (e.g. image_width=168)")
     try:
         device = torch.device(args.device)
         torch.empty(0, device=device)

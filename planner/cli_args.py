@@ -13,6 +13,8 @@ and exits 1; neither shows a traceback unless ``--debug`` (any command, or
   :func:`nonnegative_int`, :func:`finite_float`, :func:`positive_float`,
   :func:`nonnegative_float`, :func:`probability`, :func:`port`, :func:`any_port`,
   :func:`endpoint`; :func:`int_at_least` and :func:`float_range` build others.
+- :func:`key_values`: ``KEY=VALUE`` words (``--set``, ``--augment``,
+  ``--max-samples``, ``--course-set``) to a dict, the value read as JSON.
 - :func:`usage_error` for checks after parsing (prints the line, returns 2);
   :func:`model_file_problem` says why a file given as a model is not one.
 - :func:`run_main`: calls a command's ``main(argv)`` and turns an uncaught
@@ -26,10 +28,12 @@ imports torch when it is called).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
+from typing import Any
 
 __all__ = [
     "ArgumentParser",
@@ -51,6 +55,7 @@ __all__ = [
     "endpoint",
     "ENDPOINT_EXAMPLE",
     "model_file_problem",
+    "key_values",
 ]
 
 DEBUG_ENV = "CROPNAV_DEBUG"
@@ -132,6 +137,27 @@ def usage_error(prog: str, message: str) -> int:
     """A bad value found after parsing: one line on stderr; returns the exit status 2."""
     print(f"{prog}: error: {' '.join(str(message).split())}", file=sys.stderr, flush=True)
     return 2
+
+
+def key_values(
+    items: Sequence[str], *, keys: Collection[str] | None = None, expect: str = "KEY=VALUE", strict: bool = False
+) -> dict[str, Any]:
+    """``KEY=VALUE`` words -> {KEY: VALUE}, VALUE read as JSON (``168``, ``[18, 36]``, ``true``) and, unless
+    ``strict``, kept as text when it is not JSON (``backbone=mobilenet``). ValueError naming the word when it
+    has no ``=``, no key or a key not in ``keys`` (``expect`` says what was expected), or a value that is
+    not JSON when ``strict``. The caller checks the values' types and ranges."""
+    out: dict[str, Any] = {}
+    for it in items:
+        key, eq, raw = it.partition("=")
+        if not eq or not key or (keys is not None and key not in keys):
+            raise ValueError(f"{it!r} is not {expect}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            if strict:
+                raise ValueError(f"{it!r}: {raw!r} is not a number, a JSON list or true/false") from None
+            out[key] = raw
+    return out
 
 
 def model_file_problem(path) -> str | None:

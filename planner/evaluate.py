@@ -370,18 +370,18 @@ def _offline_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def offline_main(args: argparse.Namespace) -> int:
-    from .cli_args import model_file_problem, usage_error
+    from .cli_args import key_values, model_file_problem, usage_error
     from .models import load_model
 
     prog = "cropnav eval offline"
-    caps: dict[str, int | None] = {}
-    for it in args.max_samples:
-        k, _, v = it.partition("=")
-        if k not in SPLITS or not v.isdigit() or int(v) < 1:
-            return usage_error(
-                prog, f"--max-samples expects SPLIT=N with SPLIT in {', '.join(SPLITS)} and N >= 1, got {it!r}"
-            )
-        caps[k] = int(v)
+    expect = f"SPLIT=N with SPLIT in {', '.join(SPLITS)} and N >= 1"
+    try:
+        caps: dict[str, int | None] = key_values(args.max_samples, keys=SPLITS, expect=expect)
+    except ValueError as exc:
+        return usage_error(prog, f"--max-samples: {exc}")
+    for k, n in caps.items():
+        if type(n) is not int or n < 1:
+            return usage_error(prog, f"--max-samples: {k}={n} is not {expect}")
     if not (Path(args.data) / "index.json").exists():
         return usage_error(prog, f"--data {args.data}: not a data set (no index.json)")
     for m in args.models:

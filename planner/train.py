@@ -457,19 +457,6 @@ def subsample(indices: np.ndarray, cap: int | None, *, seed: int = 0) -> np.ndar
     return np.sort(rng.choice(indices, size=max(int(cap), 0), replace=False))
 
 
-def _parse_overrides(items: Sequence[str]) -> dict:
-    out = {}
-    for it in items:
-        k, _, v = it.partition("=")
-        if not _:
-            raise SystemExit(f"--set expects KEY=VALUE, got {it!r}")
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
-
-
 def build_parser() -> argparse.ArgumentParser:
     from .cli_args import ArgumentParser, float_range, nonnegative_float, nonnegative_int, positive_float, positive_int
 
@@ -576,13 +563,19 @@ def _check_args(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .cli_args import usage_error
+    from .cli_args import key_values, usage_error
     from .data import ShardDataset, split_indices
 
     args = build_parser().parse_args(argv)
     problem = _check_args(args)
     if problem:
         return usage_error("cropnav train", problem)
+    words: dict[str, dict] = {}
+    for option, items in (("--set", args.overrides), ("--augment", args.augment)):
+        try:
+            words[option] = key_values(items or [])
+        except ValueError as exc:
+            return usage_error("cropnav train", f"{option}: {exc}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -650,7 +643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         max_steps_per_epoch=args.max_steps,
         progress=not args.no_progress,
         time_budget_s=None if args.time_budget is None else args.time_budget * 60.0,
-        augment=None if args.augment is None else _parse_overrides(args.augment),
+        augment=None if args.augment is None else words["--augment"],
     )
     try:
         config.augmentation()
@@ -668,7 +661,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         seed_everything(args.seed)
         w, h = data.image_size
-        overrides = _parse_overrides(args.overrides)
+        overrides = words["--set"]
         for key, val in (("image_width", w), ("image_height", h)):
             if overrides.setdefault(key, val) != val:
                 return usage_error("cropnav train", f"--set {key}={overrides[key]} does not match the data set ({val})")

@@ -397,20 +397,18 @@ def _warm_up(planner: Any) -> None:
 def _course_overrides(course: str, items: list[str]) -> dict:
     """``KEY=VALUE`` changes of a course family's numeric fields -> {field: value}, each of the shape of the
     field's value (a field that is None by default takes a number or a list of numbers)."""
+    from cropnav.planner.cli_args import key_values
+
     from .sim.course import FAMILIES
 
     family = FAMILIES[course]
     names = {f.name for f in dataclasses.fields(family)}
-    out: dict = {}
-    for it in items:
-        key, eq, raw = it.partition("=")
-        if not eq or key not in names:
-            raise ValueError(f"{it!r} is not FIELD=VALUE with a CourseParams field (e.g. curviness=0.5)")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            raise ValueError(f"{it!r}: {raw!r} is not a number or a JSON list") from None
-        value = tuple(value) if isinstance(value, list) else value
+    out = key_values(
+        items, keys=names, expect="FIELD=VALUE with a CourseParams field (e.g. curviness=0.5)", strict=True
+    )
+    for key, value in out.items():
+        it = f"{key}={json.dumps(value)}"
+        value = out[key] = tuple(value) if isinstance(value, list) else value
         current = getattr(family, key)
         numbers = value if isinstance(value, tuple) else (value,)
         if isinstance(current, bool) or not all(type(v) in (int, float) for v in numbers):
@@ -420,7 +418,6 @@ def _course_overrides(course: str, items: list[str]) -> dict:
             or (isinstance(value, tuple) and len(value) != len(current))
         ):
             raise ValueError(f"{it!r}: {key} is {current!r}; give a value of that shape")
-        out[key] = value
     return out
 
 

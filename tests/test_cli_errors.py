@@ -38,6 +38,10 @@ BAD = [
     (["eval", "offline", "--data", "{R}/empty", "--models", "{R}/junk.pt"], 2, "empty"),
     (["eval", "offline", "--data", "{R}/ds", "--models", "x.pt", "--repeats", "0"], 2, "'0'"),
     (["eval", "offline", "--data", "{R}/ds", "--models", "x.pt", "--max-samples", "train=-3"], 2, "train=-3"),
+    (["eval", "offline", "--data", "{R}/ds", "--models", "x.pt", "--max-samples", "tests=5"], 2, "tests=5"),
+    (["eval", "offline", "--data", "{R}/ds", "--models", "x.pt", "--max-samples", "val=2.5"], 2, "val=2.5"),
+    (["train", "--data", "{R}/ds", "--out", "{R}/run", "--set", "hidden"], 2, "'hidden'"),
+    (["train", "--data", "{R}/ds", "--out", "{R}/run", "--augment", "=0.3"], 2, "'=0.3'"),
     (["eval", "nav", "--planner", "x={R}/junk.pt", "--out", ""], 2, "junk.pt"),
     (["eval", "nav", "--distance", "nan"], 2, "'nan'"),
     (["eval", "nav", "--distance", "0"], 2, "'0'"),
@@ -153,6 +157,15 @@ def test_an_uncaught_failure_is_one_line_and_exit_1_unless_debug(capsys, monkeyp
 
 
 def test_argument_types():
+    kv = cli_args.key_values
+    assert kv(["a=1", "b=[18, 36]", "c=mobilenet", "d=true"]) == {"a": 1, "b": [18, 36], "c": "mobilenet", "d": True}
+    for bad in (["a"], ["=1"]):
+        with pytest.raises(ValueError, match=repr(bad[0])):
+            kv(bad)
+    with pytest.raises(ValueError, match="'c=1' is not SPLIT=N"):
+        kv(["c=1"], keys=("train", "val"), expect="SPLIT=N")
+    with pytest.raises(ValueError, match="'wide' is not a number"):
+        kv(["w=wide"], strict=True)
     assert cli_args.positive_int("3") == 3 and cli_args.nonnegative_int("0") == 0
     assert cli_args.port("8080") == 8080 and cli_args.any_port("0") == 0
     assert cli_args.endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:7447"
