@@ -362,7 +362,7 @@ def _planner_for(name: str, opts: dict, sim: Any):
         if key not in _CACHE:
             _CACHE[key] = OraclePlanner(sim, config=cfg)
         return _CACHE[key]
-    cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["samples"]))
+    cfg.samples = dc.replace(cfg.samples, num_samples=int(opts["samples"]), horizon=int(opts["horizon"]))
     key = ("model", name)
     if key not in _CACHE:
         spec = opts["weights"].get(name, name)
@@ -727,6 +727,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="K for the oracle (default 256: each is H x 0.3 s of physics; ~17 s a plan on 2 cores at H = 20)",
     )
     p.add_argument(
+        "--horizon",
+        type=positive_int,
+        default=10,
+        help="H for the model planners, steps of 0.3 s (default 10: the 3 s they were trained on; the "
+        "models unroll any H, beyond 10 they extrapolate)",
+    )
+    p.add_argument(
         "--oracle-horizon",
         type=positive_int,
         default=20,
@@ -798,6 +805,7 @@ _ROW_SETTINGS = (
     "sampler_seed",
     "cost_weights",
     "weights",
+    "horizon",
     "oracle_samples",
     "oracle_horizon",
     "latency",
@@ -890,6 +898,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sampler_seed": args.sampler_seed,
         "samples": args.samples,
         "oracle_samples": args.oracle_samples,
+        "horizon": args.horizon,
         "oracle_horizon": args.oracle_horizon,
         "weights": weights,
         "weights_dir": args.weights_dir,
@@ -989,7 +998,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             + f", appearance {args.appearance}, protocol {args.protocol} "
             f"({'off the straw ends a trial' if args.protocol == 'paper' else 'no off_path termination'}); "
             f"goal = course.point_along(distance), given in the start robot frame",
-            f"- K = {args.samples} (oracle {args.oracle_samples}), H = 10 x 0.3 s (oracle {args.oracle_horizon}), "
+            f"- K = {args.samples} (oracle {args.oracle_samples}), H = {args.horizon} x 0.3 s (oracle {args.oracle_horizon}), "
             f"sampler {args.sampler}, "
             f"cost weights {args.cost_weights or 'default (goal 12, bumpy 1, ori 0.5, z 1)'}",
             f"- delay: {'measured plan wall time' if args.latency is None else f'{args.latency:g} s'} "
@@ -1043,6 +1052,7 @@ def _merge(args: argparse.Namespace) -> int:
                     "world_seed",
                     "samples",
                     "oracle_samples",
+                    "horizon",
                     "oracle_horizon",
                     "course_set",
                     "threads",

@@ -313,7 +313,15 @@ def test_the_oracle_plans_over_its_own_horizon_in_eval_nav():
     from cropnav.robot_agent.oracle import rolling_start
 
     opts = dict(
-        sampler="random", cost_weights="", sampler_seed=0, samples=16, oracle_samples=8, oracle_horizon=20, weights={}
+        sampler="random",
+        cost_weights="",
+        sampler_seed=0,
+        samples=16,
+        horizon=15,
+        oracle_samples=8,
+        oracle_horizon=20,
+        weights={},
+        weights_dir=None,
     )
     drv = SimDriver(world_seed=4002, render=False, course_params=FAMILIES["test"])
     try:
@@ -325,6 +333,11 @@ def test_the_oracle_plans_over_its_own_horizon_in_eval_nav():
         # 6 s of constant commands from a rolling start: most samples end farther out than 3 s could take them
         reach = out.positions[:, -1, :2].norm(dim=1)
         assert float(reach.max()) > float(out.positions[:, 9, :2].norm(dim=1).max()) + 0.5
+        # and a model planner plans over --horizon, its own (here the bicycle, which unrolls any H too)
+        model = eval_nav._planner_for("bicycle", opts, drv)
+        assert model.config.samples.horizon == 15 and model.config.samples.num_samples == 16
+        model.plan(rolling_start(drv, goal_along=12.0)())
+        assert model.last.positions.shape == (16, 15, 3)
     finally:
         eval_nav._close_cache()
         drv.close()
