@@ -129,6 +129,11 @@ class DelayedPlanner:
         self.name = planner.name
         self.period = planner.period
         self.applied: list[float] = []
+        # The navigator stops by the planner's own pose when it has one (the oracle: the true pose);
+        # a wrapper that hid it made the oracle stop by the VIO's (arrived_odometry_only, 1.1 m off at 45 m).
+        own = getattr(planner, "arrival_pose", None)
+        if own is not None:
+            self.arrival_pose = own
 
     def reset(self) -> None:
         reset = getattr(self.planner, "reset", None)

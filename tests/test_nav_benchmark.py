@@ -341,3 +341,44 @@ def test_the_oracle_plans_over_its_own_horizon_in_eval_nav():
     finally:
         eval_nav._close_cache()
         drv.close()
+
+
+def test_the_oracle_stops_by_the_true_pose_through_eval_navs_latency_wrapper():
+    from cropnav.robot_agent import eval_nav
+    from cropnav.robot_agent.driver import VioPose
+    from cropnav.robot_agent.navigator import Navigator
+
+    opts = dict(
+        sampler="random",
+        cost_weights="",
+        sampler_seed=0,
+        samples=4,
+        horizon=10,
+        oracle_samples=4,
+        oracle_horizon=10,
+        weights={},
+        weights_dir=None,
+    )
+    drv = SimDriver(world_seed=4003, render=False, course_params=FAMILIES["test"])
+    try:
+        wrapped = eval_nav.DelayedPlanner(eval_nav._planner_for("oracle", opts, drv), eval_nav.DelayedDriver(drv))
+        nav = Navigator(wrapped, arrival_radius=0.5, time_limit=None)
+        truth = np.asarray(drv.ground_truth().position, dtype=np.float64)
+        drifted = VioPose(
+            stamp=0.0,
+            position=truth + np.array([1.2, 0.0, 0.0]),
+            orientation=np.array([0, 0, 0, 1.0]),
+            linear_velocity=np.zeros(3),
+            angular_velocity=np.zeros(3),
+        )
+        # the VIO says 1.2 m off, the truth is at the goal: the oracle has arrived
+        assert nav.ended(0.0, termination=None, goal=truth, pose=drifted)[0] == "arrived"
+        # the VIO is at the goal, the truth 1.2 m short: it has not
+        assert nav.ended(0.0, termination=None, goal=drifted.position, pose=drifted) is None
+        # a model planner keeps stopping by the VIO
+        bicycle = eval_nav.DelayedPlanner(eval_nav._planner_for("bicycle", opts, drv), eval_nav.DelayedDriver(drv))
+        model = Navigator(bicycle, arrival_radius=0.5, time_limit=None)
+        assert model.ended(0.0, termination=None, goal=drifted.position, pose=drifted)[0] == "arrived"
+    finally:
+        eval_nav._close_cache()
+        drv.close()
