@@ -39,6 +39,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import math
 import os
 import sys
 import time
@@ -113,11 +114,11 @@ class BuildConfig:
     shard_size: int = 512
     test_episode: str = "last"  # 'last', 'longest', 'none' or an episode id (see docs/DATASET.md)
     val_fraction: float = 0.2  # recorded with the split (planner.data.split_indices)
-    # s: an episode that ended stuck or in a collision goes on this long with the car
-    # held where it stopped (planner.labels.hold_after_termination), so that windows run
-    # into the termination; 3 s = the horizon (every such window); 0 = off. Never for an
-    # episode whose log already holds the seconds after it (continued_past_termination)
-    hold_after_termination: float = 3.0
+    # s after a collision or stall that windows can run into: an episode that ended so goes
+    # on with the car held where it stopped (planner.labels.hold_after_termination) for this
+    # long, less what its log already simulated past the termination (continued_seconds);
+    # None = the horizon, H x dt (every window that starts before the termination), 0 = off
+    hold_after_termination: float | None = None
 
 
 class EpisodeError(Exception):
@@ -494,47 +495,71 @@ TERMINATIONS_HELD = (
 )  # the car stays where it stopped (not off_map, flipped: no ground truth of that)
 
 
-def continued_past_termination(episode_end: dict[str, str]) -> bool:
-    """Whether the episode's driver simulated on past a collision or stall
-    (``continue_after_s`` > 0 in its end metadata, written by
-    ``robot_agent.recorder``), so that its log already holds the seconds after
-    the termination. A log without the field (written before it existed, or by
-    another tool) is a legacy one: False."""
+def continued_seconds(episode_end: dict[str, str]) -> float:
+    """Seconds the episode's driver simulated on past a collision or stall
+    (``continue_after_s`` in its end metadata, written by
+    ``robot_agent.recorder``): its log already holds them. A log without the
+    field (written before it existed, or by another tool) is a legacy one: 0."""
     value = (episode_end or {}).get("continue_after_s", "")
     try:
-        return float(value) > 0 if value not in ("", None) else False
+        seconds = float(value) if value not in ("", None) else 0.0
     except (TypeError, ValueError):
-        return False
+        return 0.0
+    return seconds if math.isfinite(seconds) and seconds > 0 else 0.0
 
 
-def after_termination(episode_end: dict[str, str], cfg: BuildConfig, *, damaged: str = "") -> str:
+def continued_past_termination(episode_end: dict[str, str]) -> bool:
+    """Whether the log holds simulated seconds after its collision or stall (:func:`continued_seconds` > 0)."""
+    return continued_seconds(episode_end) > 0
+
+
+def hold_seconds(cfg: BuildConfig, label: LabelConfig) -> float:
+    """The seconds after a termination that windows may run into: ``cfg.hold_after_termination``,
+    or the horizon (H x dt) when it is None, so that a longer horizon does not lose its collisions."""
+    if cfg.hold_after_termination is None:
+        return float(label.horizon) * float(label.dt)
+    return float(cfg.hold_after_termination)
+
+
+def appended_hold(episode_end: dict[str, str], hold: float, *, damaged: str = "") -> float:
+    """Seconds of held pose appended to the episode: ``hold`` less what its log simulated past the
+    termination, for an intact episode that ended stuck or in a collision; else 0."""
+    if (episode_end or {}).get("ended_by", "") not in TERMINATIONS_HELD or damaged:
+        return 0.0
+    return max(0.0, float(hold) - continued_seconds(episode_end))
+
+
+def after_termination(episode_end: dict[str, str], hold: float, *, damaged: str = "") -> str:
     """What follows the episode's end in its samples: ``"continued"`` (it ended
-    stuck or in a collision and its log holds the seconds after, simulated:
-    nothing is appended), ``"held"`` (it ended so, legacy log, intact, and
-    ``cfg.hold_after_termination`` > 0: the car held where it stopped), or
-    ``""`` (neither: another ending, a truncated log, or the hold off)."""
+    stuck or in a collision and its log holds the seconds after, simulated;
+    a held pose is appended only for what the log lacks of ``hold``: see
+    :func:`appended_hold`), ``"held"`` (it ended so, legacy log, intact, and
+    ``hold`` > 0: the car held where it stopped), or ``""`` (neither: another
+    ending, a truncated log, or the hold off)."""
     if (episode_end or {}).get("ended_by", "") not in TERMINATIONS_HELD:
         return ""
     if continued_past_termination(episode_end):
         return "continued"
-    if cfg.hold_after_termination > 0 and not damaged:
+    if hold > 0 and not damaged:
         return "held"
     return ""
 
 
 def episode_samples(
-    streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = "", continued: bool = False
+    streams: Streams, label: LabelConfig, cfg: BuildConfig, *, ended_by: str = "", continued: float = 0.0
 ) -> tuple[Samples, dict[str, int]]:
     """Label one episode's streams: make_samples, then :func:`filter_samples`.
 
-    With ``cfg.hold_after_termination`` an intact episode that ended by a
-    termination in :data:`TERMINATIONS_HELD` is continued with the car held
-    (planner.labels.hold_after_termination) before labelling, unless
-    ``continued``: its driver simulated past the termination already
-    (:func:`continued_past_termination`), the log holds those seconds."""
+    An intact episode that ended by a termination in :data:`TERMINATIONS_HELD`
+    is continued with the car held (planner.labels.hold_after_termination)
+    before labelling, for :func:`hold_seconds` less the ``continued`` seconds
+    its driver already simulated past the termination (the log holds those):
+    a 3 s continuation covers a 3 s horizon, and a 6 s one gets 3 s held."""
     es = streams.streams
-    if cfg.hold_after_termination > 0 and ended_by in TERMINATIONS_HELD and not continued and not streams.damaged:
-        es = hold_after_termination(es, cfg.hold_after_termination)
+    end = {"ended_by": ended_by, "continue_after_s": str(continued)}
+    held = appended_hold(end, hold_seconds(cfg, label), damaged=streams.damaged)
+    if held > 0:
+        es = hold_after_termination(es, held)
     raw = make_samples(es, config=label)
     frames = len(range(0, len(es.camera_stamps), max(int(label.stride), 1)))
     kept, dropped = filter_samples(raw, es, label, cfg, damaged=bool(streams.damaged))
@@ -652,6 +677,7 @@ class EpisodeReport:
     seconds: float = 0.0  # wall time spent
     # after its collision or stall: "continued" (simulated, in the log), "held" (appended), "" (neither)
     after_termination: str = ""
+    held_s: float = 0.0  # s of held pose appended (for a continued log: what it lacked of the horizon)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -669,6 +695,8 @@ class EpisodeReport:
         ended = self.episode_end.get("ended_by", "")
         if self.after_termination == "continued":
             s += f"; continued past its {ended} in the log ({self.episode_end.get('continue_after_s')} s simulated)"
+            if self.held_s > 0:
+                s += f", then held {self.held_s:g} s"
         elif self.after_termination == "held":
             s += f"; held after its {ended}"
         if self.status == "truncated":
@@ -809,7 +837,7 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         "built_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "inputs": [str(p) for p in inputs],
         "labels": dataclasses.asdict(label),
-        "build": dataclasses.asdict(cfg),
+        "build": {**dataclasses.asdict(cfg), "hold_after_termination": hold_seconds(cfg, label)},
         "sources": [r.to_dict() for r in reports],
     }
     try:
@@ -844,13 +872,15 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
                         f"camera_info changes within the episode ({streams.camera_changes} messages differ)"
                     )
                 _check_images(streams, cam)
-                rep.after_termination = after_termination(rep.episode_end, cfg, damaged=streams.damaged)
+                hold = hold_seconds(cfg, label)
+                rep.after_termination = after_termination(rep.episode_end, hold, damaged=streams.damaged)
+                rep.held_s = appended_hold(rep.episode_end, hold, damaged=streams.damaged)
                 samples, dropped = episode_samples(
                     streams,
                     label,
                     cfg,
                     ended_by=rep.episode_end.get("ended_by", ""),
-                    continued=continued_past_termination(rep.episode_end),
+                    continued=continued_seconds(rep.episode_end),
                 )
             except EpisodeError as exc:
                 rep.status, rep.reason = "skipped", str(exc)
@@ -1065,10 +1095,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float_range(0.0, 30.0, unit="s"),
         default=BuildConfig.hold_after_termination,
         metavar="S",
-        help="continue episodes that ended stuck or in a collision for S seconds with the car held where it "
-        f"stopped, so that windows run into the termination (default {BuildConfig.hold_after_termination:g}; "
-        "0: off). Episodes whose log says the simulator went on past the termination "
-        "(collect --continue-after) are never held; see docs/DATASET.md",
+        help="let windows run S seconds past a collision or stall: episodes that ended so go on with the car held "
+        "where it stopped, for S less what their log simulated past the termination (collect --continue-after) "
+        "(default: the horizon, H x dt; 0: off); see docs/DATASET.md",
     )
     b.add_argument(
         "--shard-size", type=positive_int, default=BuildConfig.shard_size, help="samples per shard (default 512)"

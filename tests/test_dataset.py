@@ -482,7 +482,7 @@ def test_the_index_keeps_metadata_set_after_the_last_shard(tmp_path):
     [("stuck", "", True), ("collision", "", True), ("time_limit", "", False), ("stuck", "cut at byte 9", False)],
 )
 def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended_by, damaged, extra):
-    from cropnav.robot_agent.dataset import BuildConfig, Streams, episode_samples
+    from cropnav.robot_agent.dataset import BuildConfig, Streams, episode_samples, hold_seconds
 
     es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
     st = Streams(
@@ -490,6 +490,30 @@ def test_hold_after_termination_applies_to_intact_terminated_episodes_only(ended
     )
     label = LabelConfig()
     base, _ = episode_samples(st, label, BuildConfig(hold_after_termination=0.0), ended_by=ended_by)
-    assert BuildConfig().hold_after_termination == 3.0  # on by default: the shipped weights' data
+    assert hold_seconds(BuildConfig(), label) == 3.0  # on by default (the horizon): the shipped weights' data
     held, _ = episode_samples(st, label, BuildConfig(hold_after_termination=3.0), ended_by=ended_by)
     assert (len(held) > len(base) + 20) is extra  # 3 s more of 10 Hz frames start windows
+
+
+def test_a_continued_log_is_held_for_what_it_lacks_of_the_horizon():
+    from cropnav.robot_agent.dataset import BuildConfig, Streams, appended_hold, episode_samples, hold_seconds
+
+    es = poses_streams(duration=8.0, position_fn=lambda t: np.stack([t, 0 * t, 0 * t], axis=1), yaw_fn=lambda t: 0 * t)
+    st = Streams(origin_ns=0, streams=es, color_ns=np.zeros(0, np.int64), depth_ns=np.zeros(0, np.int64), damaged="")
+    short, long_ = LabelConfig(), LabelConfig(horizon=20)
+    assert hold_seconds(BuildConfig(), short) == pytest.approx(3.0)
+    assert hold_seconds(BuildConfig(), long_) == pytest.approx(6.0)  # the default follows the horizon
+    assert hold_seconds(BuildConfig(hold_after_termination=1.5), long_) == 1.5
+    end = {"ended_by": "collision", "continue_after_s": "3"}
+    assert appended_hold(end, 3.0) == 0.0 and appended_hold(end, 6.0) == pytest.approx(3.0)
+    assert appended_hold({"ended_by": "time_limit", "continue_after_s": "3"}, 6.0) == 0.0
+    assert appended_hold(end, 6.0, damaged="cut at byte 9") == 0.0
+    assert appended_hold({"ended_by": "stuck", "continue_after_s": "nan"}, 6.0) == 6.0  # unreadable: a legacy log
+    # 3 s horizon: a 3 s continuation covers it, nothing is appended
+    plain, _ = episode_samples(st, short, BuildConfig(hold_after_termination=0.0), ended_by="collision")
+    cont, _ = episode_samples(st, short, BuildConfig(), ended_by="collision", continued=3.0)
+    assert len(cont) == len(plain)
+    # 6 s horizon: the 3 s the log lacks are held, so windows start up to 3 s later (30 more 10 Hz frames)
+    plain20, _ = episode_samples(st, long_, BuildConfig(hold_after_termination=0.0), ended_by="collision")
+    cont20, _ = episode_samples(st, long_, BuildConfig(), ended_by="collision", continued=3.0)
+    assert len(cont20) >= len(plain20) + 25
