@@ -16,7 +16,7 @@ trajectories stay on the ground they were planned over. Pixels travel packed
 plan message, base64 in a frame header's overlay, :meth:`Pixels.packed`) so
 that a frame header with K = 1024 trajectories stays near 40 kB and the plan
 message at 45-50 kB. The colour map (viridis, low cost dark, high cost yellow)
-is shared with the page (static/app.js has the same stops) and the 3D scene.
+is shared with the page (static/overlay.js has the same stops) and the 3D scene.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ __all__ = [
     "camera_json",
 ]
 
-# matplotlib's viridis at 17 evenly spaced stops; static/app.js holds the same.
+# matplotlib's viridis at 17 evenly spaced stops; static/overlay.js holds the same.
 VIRIDIS = np.array(
     [
         [0x44, 0x01, 0x54],
