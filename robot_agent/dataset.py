@@ -955,6 +955,10 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
         # after a collision or stall: simulated on in the log / a held pose appended (--hold-after-termination)
         "continued": sum(r.status != "skipped" and r.after_termination == "continued" for r in reports),
         "held": sum(r.status != "skipped" and r.after_termination == "held" for r in reports),
+        # continued ones held on for what their log lacked of the horizon (appended_hold)
+        "topped_up": sum(
+            r.status != "skipped" and r.after_termination == "continued" and r.held_s > 0 for r in reports
+        ),
         "samples": int(index["count"]),
         "wall_seconds": round(wall, 2),
         "samples_per_second": round(index["count"] / wall, 1) if wall > 0 else None,
@@ -973,8 +977,9 @@ def _build(inputs, out, *, label, config, overwrite, progress, echo) -> dict:
 
 def _after_termination_counts(sm: dict) -> str:
     return (
-        f"{sm.get('continued', 0)} episode(s) continued in the log (simulated), "
-        f"{sm.get('held', 0)} held (--hold-after-termination)"
+        f"{sm.get('continued', 0)} episode(s) continued in the log (simulated)"
+        + (f" ({sm['topped_up']} of them then held to the horizon)" if sm.get("topped_up") else "")
+        + f", {sm.get('held', 0)} held (--hold-after-termination)"
     )
 
 

@@ -257,6 +257,20 @@ def test_the_builder_holds_only_the_episodes_that_stopped_at_their_collision(col
         assert a["bump"][held][-1] == pytest.approx(0.0, abs=1e-12)
     assert a["bump"][last][-1] > 1e-6
 
+    # a 6 s horizon: the continued log's 3 s are topped up with 3 s held, so its windows still
+    # start up to its termination (without, it would lose the 3 s of windows that see the tree coming)
+    capsys.readouterr()
+    longer = collision_logs.root / "h20"
+    assert main(["build", str(collision_logs.on), "-o", str(longer), "--horizon", "20", *small]) == 0
+    printed = capsys.readouterr().out
+    assert "continued past its collision in the log (3 s simulated), then held 3 s" in printed
+    assert "1 episode(s) continued in the log (simulated) (1 of them then held to the horizon)" in printed
+    md20 = json.loads((longer / "index.json").read_text())["metadata"]
+    assert md20["build"]["hold_after_termination"] == pytest.approx(6.0) and md20["sources"][0]["held_s"] == 3.0
+    # as many windows as at 3 s (one may fall at the held end's rounding); without the top-up the
+    # windows of the last 3 s before the tree would be lost
+    assert n_mixed[2] - 1 <= md20["summary"]["samples"] <= n_mixed[2]
+
 
 # --- 2. appearance randomisation -----------------------------------------------------
 
