@@ -214,6 +214,7 @@ def test_weights_paths_and_builder():
 
 
 def test_the_oracle_stops_on_arrival_by_the_true_pose_it_steers_by_not_a_drifted_vio():
+    from cropnav.robot_agent.eval_nav import DelayedDriver, DelayedPlanner
     from cropnav.robot_agent.navigator import Navigator
     from cropnav.robot_agent.oracle import OraclePlanner
     from cropnav.robot_agent.sim import SimDriver
@@ -232,7 +233,13 @@ def test_the_oracle_stops_on_arrival_by_the_true_pose_it_steers_by_not_a_drifted
             angular_velocity=np.zeros(3),
         )
         ahead, here = true + np.array([1.2, 0.0, 0.0]), true.copy()
-        for planner, goal, expect in ((None, ahead, "arrived"), (oracle, ahead, None), (oracle, here, "arrived")):
+        # and through eval nav's latency wrapper, which once hid the oracle's arrival_pose (session 10):
+        # the oracle still stops by the truth, a model by its VIO
+        late_oracle = DelayedPlanner(oracle, DelayedDriver(sim))
+        late_model = DelayedPlanner(build_planner("bicycle"), DelayedDriver(sim))
+        cases = [(None, ahead, "arrived"), (oracle, ahead, None), (oracle, here, "arrived")]
+        cases += [(late_oracle, ahead, None), (late_oracle, here, "arrived"), (late_model, ahead, "arrived")]
+        for planner, goal, expect in cases:
             nav = Navigator(planner, arrival_radius=0.5, time_limit=None)
             end = nav.ended(0.0, termination=None, goal=goal, pose=drifted)
             assert (end[0] if end else None) == expect, (planner, goal)
