@@ -341,4 +341,3 @@ def test_the_oracle_plans_over_its_own_horizon_in_eval_nav():
     finally:
         eval_nav._close_cache()
         drv.close()
-
